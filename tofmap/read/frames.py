@@ -1,0 +1,114 @@
+"""The ToF frame type and the lazy frame source every frame reader implements."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from tofmap.errors import TofmapError
+
+
+@dataclass
+class Frame:
+    """One ToF frame in the camera frame C (x right, y down, z forward), metres.
+
+    ``xyz`` is (H, W, 3) float32 for organised frames (NaN where invalid) or (N, 1, 3)
+    for unorganised clouds (PLY/PCD). ``confidence`` is in [0, 1] and ``amplitude`` is
+    the gray value in sensor units; both (H, W) or None.
+    """
+
+    index: int
+    t: float
+    xyz: np.ndarray
+    confidence: np.ndarray | None = None
+    amplitude: np.ndarray | None = None
+    organised: bool = True
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.xyz.shape[0], self.xyz.shape[1]
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(H, W) bool: a finite point with positive depth."""
+        z = self.xyz[..., 2]
+        return np.isfinite(z) & (z > 0)
+
+    def points(self) -> np.ndarray:
+        """The valid points as (M, 3) float64, camera frame, metres."""
+        return self.xyz[self.valid].astype(np.float64)
+
+
+def clean_xyz(xyz: np.ndarray) -> np.ndarray:
+    """float32 copy with invalid points (Z <= 0 or non-finite anywhere) set to NaN."""
+    out = np.array(xyz, dtype=np.float32, copy=True)
+    bad = ~np.isfinite(out).all(axis=-1) | ~(out[..., 2] > 0)
+    out[bad] = np.nan
+    return out
+
+
+def normalise_confidence(conf: np.ndarray | None) -> np.ndarray | None:
+    """Confidence as float32 in [0, 1]: integer input is divided by its type's maximum
+    (Royale writes 0-255 in uint8 or uint16)."""
+    if conf is None:
+        return None
+    conf = np.asarray(conf)
+    if np.issubdtype(conf.dtype, np.integer):
+        top = 255.0 if conf.max(initial=0) <= 255 else float(np.iinfo(conf.dtype).max)
+        return (conf.astype(np.float32) / top).clip(0, 1)
+    return conf.astype(np.float32).clip(0, 1)
+
+
+class FrameSource:
+    """A lazy, indexable sequence of frames: only timestamps are held, a frame is read
+    when asked for. Subclasses set ``path``, ``timestamps`` and implement ``_read``."""
+
+    format_name = "frames"
+    path: Path
+    timestamps: np.ndarray  # (N,) float64 seconds, camera clock
+    expected_shape: tuple[int, int] | None = None
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    def __getitem__(self, i: int) -> Frame:
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"frame {i} out of range 0..{n - 1}")
+        try:
+            frame = self._read(i)
+        except TofmapError:
+            raise
+        except Exception as exc:  # an unreadable file is the user's data, not our bug
+            raise TofmapError(f"cannot read frame: {exc}", path=self.describe(i), frame=i) from exc
+        if frame.organised and self.expected_shape is not None and frame.shape != self.expected_shape:
+            raise TofmapError(
+                f"frame has shape {frame.shape[0]}×{frame.shape[1]}, expected "
+                f"{self.expected_shape[0]}×{self.expected_shape[1]} like the first frame",
+                path=self.describe(i), frame=i)
+        return frame
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def describe(self, i: int) -> str:
+        """The file holding frame i, for messages."""
+        return str(self.path)
+
+    def _read(self, i: int) -> Frame:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def first_shape(self) -> tuple[int, int] | None:
+        """Shape of frame 0 (read once), which every later frame must match."""
+        if len(self) == 0:
+            return None
+        if self.expected_shape is None:
+            f = self._read(0)
+            self.expected_shape = f.shape if f.organised else None
+            return f.shape
+        return self.expected_shape
