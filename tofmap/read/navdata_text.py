@@ -146,17 +146,24 @@ def read_navdata_text(path: str | Path, lenient: bool = False) -> NavData:
         else:
             data_lines.append(i)
 
-    def fail(i: int) -> None:
-        fieldname, msg = _line_problem(lines[i].rstrip(b"\r").split(b":"), columns)
-        raise TofmapError(msg or "malformed line", path=path, line=i + 1, field=fieldname or None)
+    def problem(i: int) -> tuple[str | None, str]:
+        return _line_problem(lines[i].rstrip(b"\r").split(b":"), columns)
+
+    def fail_at_first_problem() -> None:
+        """Strict mode: raise for the first malformed line in file order."""
+        for i in sorted(data_lines + bad_lines):
+            fieldname, msg = problem(i)
+            if msg:
+                raise TofmapError(msg, path=path, line=i + 1, field=fieldname or None)
+        raise TofmapError("navdata could not be parsed; please report this file", path=path)
 
     if bad_lines and not lenient:
-        fail(bad_lines[0])
+        fail_at_first_problem()
     table = _parse_rows(lines, data_lines, columns)
     if table is None:  # some field did not parse: find the lines exactly
-        bad_fields = [i for i in data_lines if _line_problem(lines[i].rstrip(b"\r").split(b":"), columns)[1]]
         if not lenient:
-            fail(bad_fields[0] if bad_fields else data_lines[0])
+            fail_at_first_problem()
+        bad_fields = [i for i in data_lines if problem(i)[1]]
         bad_lines = sorted(bad_lines + bad_fields)
         bad_set = set(bad_fields)
         data_lines = [i for i in data_lines if i not in bad_set]

@@ -1,0 +1,1 @@
+"""Navigation: from raw navdata to attitude, velocity and position estimates."""

@@ -1,0 +1,92 @@
+"""What a recording holds, as a dict (for ``--json``) and as text for people."""
+from __future__ import annotations
+
+import numpy as np
+
+from tofmap.nav.outliers import outlier_mask
+from tofmap.read.recording import Recording
+
+
+def summarise(rec: Recording) -> dict:
+    """Streams, columns and units, rates, duration, frames, findings, ground truth."""
+    out: dict = {"path": str(rec.path), "format": rec.format,
+                 "camera": {"model": rec.camera.model, "fov_deg": list(rec.camera.fov_deg),
+                            "range_m": list(rec.camera.range_m)}}
+    nav = rec.navdata
+    if nav is not None:
+        t = nav.t
+        out["navdata"] = {
+            "file": str(nav.path) if nav.path else None,
+            "samples": int(len(nav.table)),
+            "rate_hz": round(nav.rate_hz(), 3),
+            "start_s": float(t[0]),
+            "duration_s": round(nav.duration_s(), 3),
+            "columns": {c: {"unit_in_file": nav.file_units.get(c, ""), "unit": nav.units.get(c, "")}
+                        for c in nav.table.columns},
+            "outliers": {c: int(m.sum()) for c, m in outlier_mask(nav.table).items()},
+        }
+    else:
+        out["navdata"] = None
+    frames = rec.frames
+    if frames is not None and len(frames):
+        ts = frames.timestamps
+        first = frames[0]
+        h, w = first.shape
+        out["frames"] = {
+            "count": len(frames),
+            "format": frames.format_name,
+            "rate_hz": round(float(1 / np.median(np.diff(ts))), 3) if len(ts) > 1 else None,
+            "start_s": float(ts[0]),
+            "duration_s": round(float(ts[-1] - ts[0]), 3),
+            "resolution": [w, h] if first.organised else None,
+            "organised": first.organised,
+            "points_first_frame": int(first.valid.sum()),
+            "valid_fraction_first_frame": round(float(first.valid.mean()), 4),
+            "has_confidence": first.confidence is not None,
+            "has_amplitude": first.amplitude is not None,
+        }
+    else:
+        out["frames"] = None
+    gt = rec.ground_truth
+    out["ground_truth"] = None if gt is None else {
+        "poses": len(gt), "duration_s": round(float(gt.t[-1] - gt.t[0]), 3),
+        "path_length_m": round(gt.path_length(), 3)}
+    out["findings"] = rec.report.to_dict()
+    return out
+
+
+def format_summary(s: dict) -> str:
+    """The summary as a few lines of text."""
+    lines = [f"recording  {s['path']}  (layout: {s['format']})"]
+    nav = s["navdata"]
+    if nav:
+        lines.append(f"navdata    {nav['samples']} samples at {nav['rate_hz']:.1f} Hz over {nav['duration_s']:.1f} s"
+                     f"  ({nav['file']})")
+        cols = ", ".join(f"{c}[{u['unit_in_file']}]" if u["unit_in_file"] else c for c, u in nav["columns"].items())
+        lines.append(f"  columns  {cols}")
+        outl = {c: n for c, n in nav["outliers"].items() if n}
+        lines.append("  outliers " + (", ".join(f"{c}: {n}" for c, n in outl.items()) if outl else "none")
+                     + "  (beyond 1.25× the operating ranges; repaired by the navigation stage)")
+    else:
+        lines.append("navdata    none")
+    fr = s["frames"]
+    if fr:
+        res = f"{fr['resolution'][0]}×{fr['resolution'][1]}" if fr["resolution"] else "unorganised"
+        rate = f" at {fr['rate_hz']:.2f} Hz" if fr["rate_hz"] else ""
+        lines.append(f"frames     {fr['count']} frames{rate} over {fr['duration_s']:.1f} s, {res} ({fr['format']}), "
+                     f"first frame {fr['points_first_frame']} valid points ({100 * fr['valid_fraction_first_frame']:.1f} %)")
+    else:
+        lines.append("frames     none")
+    gt = s["ground_truth"]
+    lines.append("ground truth " + (f"{gt['poses']} poses over {gt['duration_s']:.1f} s, path {gt['path_length_m']:.2f} m"
+                                    if gt else "none"))
+    if s["findings"]:
+        lines.append("findings")
+        for f in s["findings"]:
+            where = ", ".join(str(p) for p in f["positions"][:8])
+            more = " …" if f["count"] > min(8, len(f["positions"])) else ""
+            detail = f" ({f['detail']})" if f["detail"] else ""
+            lines.append(f"  {f['stream']}: {f['count']} {f['kind']}{detail}" + (f" at {where}{more}" if where else ""))
+    else:
+        lines.append("findings   none")
+    return "\n".join(lines)

@@ -1,0 +1,216 @@
+"""A recording: navdata, ToF frames, camera model and optional ground truth, whatever
+layout the folder uses (docs/recording.md). ``open_recording`` picks the reader."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tofmap.errors import TofmapError
+from tofmap.read.frames import FrameSource
+from tofmap.read.navdata_text import NavData, read_navdata_text
+from tofmap.read.report import ReadReport
+from tofmap.trajectory import Trajectory, read_tum
+
+FORMATS = ("tofmap", "ardrone-mat", "npz", "npy-stack", "mat", "cloud", "tum")
+
+#: camera → body for a camera looking along body +x (docs/conventions.md)
+DEFAULT_T_BODY_CAMERA = [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+@dataclass
+class CameraModel:
+    """The ToF camera: image size (px), field of view (deg, H × V), range (m), frame
+    rate (Hz), mounting T_body_camera (4 × 4, camera → body) and, for depth-image
+    layouts, pinhole intrinsics (px) and depth scale (units per metre)."""
+
+    model: str = "pmd Pico Flexx"
+    width: int = 224
+    height: int = 171
+    fov_deg: tuple[float, float] = (62.0, 45.0)
+    range_m: tuple[float, float] = (0.1, 4.0)
+    fps: float = 5.0
+    T_body_camera: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_T_BODY_CAMERA))
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    depth_scale: float | None = None
+    distortion: list[float] | None = None
+
+    @classmethod
+    def from_toml(cls, section: dict, path: Path) -> "CameraModel":
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(section) - known)
+        if unknown:
+            raise TofmapError(f"unknown [camera] keys {unknown}; known: {sorted(known)}", path=path)
+        cam = cls(**{k: v for k, v in section.items() if k != "T_body_camera"})
+        if "T_body_camera" in section:
+            T = np.asarray(section["T_body_camera"], dtype=float)
+            if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
+                    or not np.isclose(np.linalg.det(T[:3, :3]), 1.0, atol=1e-6):
+                raise TofmapError("[camera] T_body_camera must be a 4×4 rigid transform", path=path)
+            cam.T_body_camera = T
+        return cam
+
+
+@dataclass
+class Recording:
+    """Everything a recording holds. ``frames`` is lazy (``len``, index, iterate)."""
+
+    path: Path
+    format: str
+    navdata: NavData | None
+    frames: FrameSource | None
+    camera: CameraModel
+    ground_truth: Trajectory | None
+    meta: dict
+    report: ReadReport
+
+    @property
+    def camera_offset_s(self) -> float:
+        """Known offset, camera clock − navdata clock (s), from recording.toml."""
+        return float(self.meta.get("clock", {}).get("camera_offset_s", 0.0))
+
+
+def _load_meta(folder: Path) -> dict:
+    toml_path = folder / "recording.toml"
+    if not toml_path.exists():
+        return {}
+    try:
+        return tomllib.loads(toml_path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise TofmapError(f"not valid TOML: {exc}", path=toml_path) from None
+
+
+def _frames_folder(folder: Path) -> Path:
+    return folder / "frames" if (folder / "frames").is_dir() else folder
+
+
+def _index_suffix(index: Path) -> str:
+    """Suffix of the first file named in a ``t file`` list ('' when none)."""
+    for line in index.read_text().splitlines():
+        s = line.strip()
+        if s and not s.startswith("#"):
+            parts = s.split()
+            return Path(parts[1]).suffix.lower() if len(parts) == 2 else ""
+    return ""
+
+
+def _is_ardrone_mat(path: Path) -> bool:
+    import scipy.io
+
+    try:
+        return "topicsOut" in {name for name, *_ in scipy.io.whosmat(path)}
+    except Exception:
+        return False
+
+
+def detect_format(path: Path) -> str:
+    """The layout of a recording path, from the files it holds."""
+    if path.is_file():
+        if path.suffix.lower() == ".mat" and _is_ardrone_mat(path):
+            return "ardrone-mat"
+        raise TofmapError("a recording is a folder (or an ardrone_autonomy .mat export)", path=path)
+    if (path / "recording.toml").exists() and (path / "frames" / "frames.txt").exists() \
+            and _index_suffix(path / "frames" / "frames.txt") == ".npz":
+        return "tofmap"
+    if (path / "depth.txt").exists():
+        return "tum"
+    fdir = _frames_folder(path)
+    if (fdir / "frames.npy").exists():
+        return "npy-stack"
+    if (fdir / "frames.txt").exists():
+        suffix = _index_suffix(fdir / "frames.txt")
+        by_suffix = {".npz": "npz", ".ply": "cloud", ".pcd": "cloud", ".mat": "mat"}
+        if suffix in by_suffix:
+            return by_suffix[suffix]
+    mats = sorted(fdir.glob("*.mat"))
+    if mats:
+        return "ardrone-mat" if _is_ardrone_mat(mats[0]) else "mat"
+    if (path / "navdata.txt").exists():
+        return "tofmap"
+    raise TofmapError("cannot tell the recording's layout: expected recording.toml + frames/, depth.txt, "
+                      "frames.npy, frames.txt, .mat files or navdata.txt (see docs/recording.md)", path=path)
+
+
+def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | None:
+    fdir = _frames_folder(path)
+    if fmt in ("tofmap", "npz"):
+        from tofmap.read.frames_npz import INDEX_NAME, NpzFrames
+
+        return NpzFrames(fdir) if (fdir / INDEX_NAME).exists() else None
+    if fmt == "npy-stack":
+        from tofmap.read.frames_stack import NpyStackFrames
+
+        return NpyStackFrames(fdir)
+    if fmt == "mat":
+        from tofmap.read.frames_mat import MatFrames
+
+        return MatFrames(fdir)
+    if fmt == "cloud":
+        from tofmap.read.frames_cloud import CloudFrames
+
+        return CloudFrames(fdir)
+    if fmt == "tum":
+        from tofmap.read.tum_rgbd import TumDepthFrames
+
+        intrinsics = {k: getattr(camera, k) for k in ("fx", "fy", "cx", "cy", "depth_scale", "distortion")
+                      if getattr(camera, k) is not None}
+        return TumDepthFrames(path, intrinsics=intrinsics or None)
+    return None
+
+
+def open_recording(path: str | Path, format: str | None = None, lenient: bool = False) -> Recording:
+    """Open a recording of any supported layout (``format`` forces one of FORMATS).
+    Navdata and ground truth are read now; frames are read when used."""
+    path = Path(path)
+    if not path.exists():
+        raise TofmapError("no such recording", path=path)
+    if format is not None and format not in FORMATS:
+        raise TofmapError(f"unknown format '{format}'; known: {', '.join(FORMATS)}")
+    fmt = format or detect_format(path)
+    folder = path if path.is_dir() else path.parent
+    meta = _load_meta(folder)
+    camera = CameraModel.from_toml(meta.get("camera", {}), folder / "recording.toml")
+    report = ReadReport()
+    navdata: NavData | None = None
+    ground_truth: Trajectory | None = None
+
+    if fmt == "ardrone-mat":
+        from tofmap.read.ardrone_mat import read_ardrone_mat
+
+        mat = path if path.is_file() else sorted(_frames_folder(path).glob("*.mat"))[0]
+        navdata, ground_truth = read_ardrone_mat(mat)
+        frames = None
+    else:
+        frames = _open_frames(fmt, path, camera)
+        nav_file = folder / meta.get("navdata", {}).get("file", "navdata.txt")
+        if nav_file.exists():
+            navdata = read_navdata_text(nav_file, lenient=lenient)
+        elif fmt == "tum" and (folder / "accelerometer.txt").exists():
+            from tofmap.read.tum_rgbd import read_tum_accelerometer
+
+            navdata = read_tum_accelerometer(folder / "accelerometer.txt")
+    if navdata is not None:
+        report.merge(navdata.report)
+
+    gt_name = meta.get("ground_truth", {}).get("file")
+    candidates = [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]
+    for name in candidates:
+        if (folder / name).exists():
+            ground_truth = read_tum(folder / name)
+            break
+    if frames is not None and len(frames) > 1:
+        dt = np.diff(frames.timestamps)
+        period = float(np.median(dt))
+        gaps = np.flatnonzero(dt > 2.5 * period)
+        if len(gaps):
+            f = report.finding("frames", "gaps", detail=f"longest {dt[gaps].max():.3f} s; a gap is > 2.5× "
+                               f"the median frame period {period * 1e3:.1f} ms")
+            for k in gaps:
+                f.add(f"frame {k + 1}")
+    return Recording(path=path, format=fmt, navdata=navdata, frames=frames, camera=camera,
+                     ground_truth=ground_truth, meta=meta, report=report)
