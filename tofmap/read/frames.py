@@ -85,11 +85,14 @@ class FrameSource:
             raise
         except Exception as exc:  # an unreadable file is the user's data, not our bug
             raise TofmapError(f"cannot read frame: {exc}", path=self.describe(i), frame=i) from exc
-        if frame.organised and self.expected_shape is not None and frame.shape != self.expected_shape:
-            raise TofmapError(
-                f"frame has shape {frame.shape[0]}×{frame.shape[1]}, expected "
-                f"{self.expected_shape[0]}×{self.expected_shape[1]} like the first frame",
-                path=self.describe(i), frame=i)
+        if frame.organised:
+            if i == 0 and self.expected_shape is None:
+                self.expected_shape = frame.shape
+            expected = self.first_shape()
+            if frame.shape != expected:
+                raise TofmapError(
+                    f"frame has shape {frame.shape[0]}×{frame.shape[1]}, expected "
+                    f"{expected[0]}×{expected[1]} like the first frame", path=self.describe(i), frame=i)
         return frame
 
     def __iter__(self) -> Iterator[Frame]:
@@ -104,11 +107,7 @@ class FrameSource:
         raise NotImplementedError
 
     def first_shape(self) -> tuple[int, int] | None:
-        """Shape of frame 0 (read once), which every later frame must match."""
-        if len(self) == 0:
-            return None
-        if self.expected_shape is None:
-            f = self._read(0)
-            self.expected_shape = f.shape if f.organised else None
-            return f.shape
+        """Shape of frame 0 (read once), which every later organised frame must match."""
+        if self.expected_shape is None and len(self):
+            self.expected_shape = self[0].shape
         return self.expected_shape
