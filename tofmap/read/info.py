@@ -5,6 +5,7 @@ import numpy as np
 
 from tofmap.nav.outliers import outlier_mask
 from tofmap.read.recording import Recording
+from tofmap.read.report import Finding
 
 
 def summarise(rec: Recording) -> dict:
@@ -82,11 +83,7 @@ def format_summary(s: dict) -> str:
                                     if gt else "none"))
     if s["findings"]:
         lines.append("findings")
-        for f in s["findings"]:
-            where = ", ".join(str(p) for p in f["positions"][:8])
-            more = " …" if f["count"] > min(8, len(f["positions"])) else ""
-            detail = f" ({f['detail']})" if f["detail"] else ""
-            lines.append(f"  {f['stream']}: {f['count']} {f['kind']}{detail}" + (f" at {where}{more}" if where else ""))
+        lines.extend("  " + Finding(**f).describe() for f in s["findings"])
     else:
         lines.append("findings   none")
     return "\n".join(lines)

@@ -8,7 +8,8 @@ MAX_POSITIONS = 20  # positions kept per finding; the count is always complete
 
 @dataclass
 class Finding:
-    """One kind of problem in one stream: how often, and where (first positions)."""
+    """One kind of problem in one stream: how often, and where (the first positions:
+    ints are file line numbers, strings name frames)."""
 
     stream: str
     kind: str
@@ -22,7 +23,7 @@ class Finding:
             self.positions.append(position)
 
     def describe(self) -> str:
-        where = ", ".join(str(p) for p in self.positions)
+        where = ", ".join(f"line {p}" if isinstance(p, int) else str(p) for p in self.positions)
         more = " …" if self.count > len(self.positions) else ""
         text = f"{self.stream}: {self.count} {self.kind}"
         if self.detail:

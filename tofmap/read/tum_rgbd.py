@@ -24,11 +24,13 @@ from tofmap.trajectory import Trajectory, read_tum
 DEPTH_INDEX = "depth.txt"
 
 #: TUM freiburg1 calibration (depth is registered to the RGB camera, so the RGB
-#: intrinsics apply). The distortion d = [k1, k2, p1, p2, k3] is given for reference
-#: but not applied by default: the driver registered depth to the colour image with
-#: its factory pinhole model, and on fr1_xyz the pinhole back-projection aligns
-#: frames better under the ground truth than undistorting with these coefficients
-#: (see tests/test_read_tum.py). Pass ``distortion`` to apply it.
+#: intrinsics apply). Its distortion d = [k1, k2, p1, p2, k3] is NOT applied by
+#: default: the OpenNI driver registered depth to the colour image through its
+#: factory pinhole model, so the registered depth image is not lens-distorted like
+#: the colour image. Measured on fr1_xyz (frames 0 and 30 put into the world with
+#: the ground truth, median nearest-neighbour distance): 0.48 cm pinhole, 0.60 cm
+#: with this distortion undistorted (0.33 cm with TUM's own 525/525/319.5/239.5).
+#: Pass ``"distortion": FR1_DISTORTION`` to apply it.
 FR1_INTRINSICS = {"fx": 517.3, "fy": 516.5, "cx": 318.6, "cy": 255.3, "depth_scale": 5000.0}
 FR1_DISTORTION = [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
 
@@ -51,9 +53,10 @@ def check_intrinsics(intrinsics: dict | None, where: str | Path) -> dict:
             value = float(intrinsics.get(key, FR1_INTRINSICS["depth_scale"]))
         except (TypeError, ValueError):
             raise TofmapError(f"'{intrinsics[key]}' is not a number", path=where, field=key) from None
-        if not np.isfinite(value) or (key in ("fx", "fy", "depth_scale") and value <= 0):
-            raise TofmapError(f"{key} = {value} must be finite" + (" and positive" if key != "cx" and key != "cy"
-                                                                   else ""), path=where, field=key)
+        positive = key in ("fx", "fy", "depth_scale")
+        if not np.isfinite(value) or (positive and value <= 0):
+            raise TofmapError(f"{key} = {value} must be finite{' and positive' if positive else ''}",
+                              path=where, field=key)
         out[key] = value
     dist = intrinsics.get("distortion")
     if dist is not None:
