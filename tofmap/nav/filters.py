@@ -24,7 +24,8 @@ def iir_alpha(cutoff_hz: float, rate_hz: float) -> float:
     return math.exp(-2.0 * math.pi * cutoff_hz / rate_hz)
 
 
-def _apply(b: np.ndarray, a: np.ndarray, x: np.ndarray, zero_phase: bool) -> np.ndarray:
+def run_filter(b: np.ndarray, a: np.ndarray, x: np.ndarray, zero_phase: bool) -> np.ndarray:
+    """Apply the filter b/a along axis 0, started at the first sample (no transient)."""
     x = np.asarray(x, dtype=float)
     if len(x) == 0:
         return x.copy()
@@ -42,7 +43,7 @@ def _apply(b: np.ndarray, a: np.ndarray, x: np.ndarray, zero_phase: bool) -> np.
 def iir_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, zero_phase: bool = True) -> np.ndarray:
     """Single-pole low-pass y[k] = (1 − α)·x[k] + α·y[k−1]."""
     alpha = iir_alpha(cutoff_hz, rate_hz)
-    return _apply(np.array([1.0 - alpha]), np.array([1.0, -alpha]), x, zero_phase)
+    return run_filter(np.array([1.0 - alpha]), np.array([1.0, -alpha]), x, zero_phase)
 
 
 def iir_highpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, zero_phase: bool = True) -> np.ndarray:
@@ -58,4 +59,4 @@ def moving_average(x: np.ndarray, window: int, zero_phase: bool = True) -> np.nd
     if window < 1:
         raise ValueError("moving-average window must be at least 1 sample")
     b = np.full(window, 1.0 / window)
-    return _apply(b, np.array([1.0]), x, zero_phase)
+    return run_filter(b, np.array([1.0]), x, zero_phase)

@@ -16,8 +16,9 @@ motor1..motor4     ``ardroneNav.motor`` (PWM 0-255)      (none)
 =================  ====================================  ===============
 
 The gyro stream has its own timestamps: it is interpolated linearly to the navdata
-times, and left NaN (counted in the report) where no gyro sample lies within
-``GYRO_TOLERANCE_PERIODS`` gyro periods. In the tud-cor files both streams carry the
+times (held at the end values outside its span), and left NaN (counted in the
+report) where no gyro sample lies within ``GYRO_TOLERANCE_PERIODS`` median gyro
+periods. In the tud-cor files both streams carry the
 same stamps, so the match is exact.
 
 ``optitrack`` gives the ground truth: ``pos`` (m) and ``orient``, a quaternion in ROS
@@ -30,7 +31,7 @@ file the tilt agrees best with the firmware's when the rigid body's x axis is tu
 about 90-95° about z from the drone's x axis, so the marker frame is not the body
 frame B; an alignment stage has to estimate that offset.
 
-Report positions are sample indices (0-based) in the stream named.
+Report positions are "sample k", k the 0-based index in the stream named.
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.read.frames_mat import V73_ADVICE
-from tofmap.read.navdata_text import Column, NavData, _check_time, _check_values
+from tofmap.read.navdata_text import GAP_FACTOR, STREAM, NavData
 from tofmap.read.report import ReadReport
 from tofmap.trajectory import Trajectory
 from tofmap.units import si_scale
@@ -77,7 +78,8 @@ class _Struct:
 
     def sub(self, field: str) -> "_Struct":
         if not self.has(field):
-            raise TofmapError(f"missing struct field {self.name}.{field}", path=self.path, field=f"{self.name}.{field}")
+            name = f"{self.name}.{field}"
+            raise TofmapError(f"missing struct field {name}", path=self.path, field=name)
         return _Struct(getattr(self.value, field), f"{self.name}.{field}", self.path)
 
     def array(self, field: str, rows: int | None, n: int | None = None) -> np.ndarray:
@@ -89,10 +91,9 @@ class _Struct:
         except (TypeError, ValueError):
             raise TofmapError("is not a numeric array", path=self.path, field=name) from None
         expected = (n,) if rows is None else (rows, n)
-        if a.ndim != len(expected) or (rows is not None and a.shape[0] != rows) or (n is not None and a.shape[-1] != n):
-            shown = "N" if n is None else n
-            raise TofmapError(f"has shape {a.shape}, expected {(shown,) if rows is None else (rows, shown)}",
-                              path=self.path, field=name)
+        if a.ndim != len(expected) or any(e is not None and s != e for s, e in zip(a.shape, expected)):
+            shown = tuple("N" if e is None else e for e in expected)
+            raise TofmapError(f"has shape {a.shape}, expected {shown}", path=self.path, field=name)
         return a
 
 
@@ -112,7 +113,7 @@ def _increasing(t: np.ndarray, stream: str, report: ReadReport) -> np.ndarray:
     keep = np.flatnonzero(t > np.maximum.accumulate(np.concatenate([[-np.inf], t[:-1]])))
     dropped = np.setdiff1d(np.arange(len(t)), keep)
     for k in dropped:
-        report.add(stream, "samples with a timestamp going backwards or repeating, dropped", int(k))
+        report.add(stream, "samples with a timestamp going backwards or repeating, dropped", f"sample {k}")
     return keep
 
 
@@ -131,18 +132,18 @@ def _match_gyro(t_nav: np.ndarray, imu: _Struct, report: ReadReport) -> np.ndarr
     far = nearest > tol
     out[:, far] = np.nan
     for j in np.flatnonzero(far):
-        report.add("navdata", f"samples without a gyro sample within {tol * 1e3:.1f} ms (gx gy gz NaN)", int(j))
+        report.add(STREAM, f"samples without a gyro sample within {tol * 1e3:.1f} ms (gx gy gz NaN)", f"sample {j}")
     return out
 
 
-def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory | None:
+def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory:
     t = _stamps(ot)
     pos = ot.array("pos", 3, len(t))
     quat = ot.array("orient", 4, len(t)).T  # ROS order x, y, z, w
     norm = np.linalg.norm(quat, axis=1)
     good = np.isfinite(pos).all(axis=0) & np.isfinite(quat).all(axis=1) & (np.abs(norm - 1) < 0.1)
     for k in np.flatnonzero(~good):
-        report.add("optitrack", "poses without a finite position and unit quaternion, dropped", int(k))
+        report.add("optitrack", "poses without a finite position and unit quaternion, dropped", f"sample {k}")
     idx = np.flatnonzero(good)
     idx = idx[_increasing(t[idx], "optitrack", report)]
     if len(idx) == 0:
@@ -154,6 +155,28 @@ def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory | None:
                           f"(median body-z·world-z {up:.2f}); check the quaternion order",
                           path=ot.path, field=f"{ot.name}.orient")
     return Trajectory(t[idx], pos[:, idx].T.copy(), rot)
+
+
+def _check_navdata(table: pd.DataFrame, report: ReadReport) -> None:
+    """Report time order problems, gaps and non-finite values (as navdata_text does)."""
+    dt = np.diff(table["t"].to_numpy())
+    for k in np.flatnonzero(dt < 0):
+        report.add(STREAM, "timestamps going backwards", f"sample {k + 1}")
+    for k in np.flatnonzero(dt == 0):
+        report.add(STREAM, "duplicate timestamps", f"sample {k + 1}")
+    pos = dt[dt > 0]
+    if len(pos):
+        period = float(np.median(pos))
+        gaps = np.flatnonzero(dt > GAP_FACTOR * period)
+        if len(gaps):
+            f = report.finding(STREAM, "gaps", detail=f"longest {dt[gaps].max():.3f} s; a gap is > "
+                               f"{GAP_FACTOR:g}× the median period {period * 1e3:.2f} ms")
+            for k in gaps:
+                f.add(f"sample {k + 1}")
+    for name in table.columns[1:]:
+        bad = np.flatnonzero(~np.isfinite(table[name].to_numpy()))
+        for k in bad:
+            report.add(STREAM, f"non-finite values in '{name}' (kept as NaN)", f"sample {k}")
 
 
 def read_ardrone_mat(path: str | Path) -> tuple[NavData, Trajectory | None]:
@@ -176,18 +199,14 @@ def read_ardrone_mat(path: str | Path) -> tuple[NavData, Trajectory | None]:
     raw.update(zip(("vx", "vy", "vz"), nav.array("vLin", 3, n)))
     raw["altitude"] = nav.array("altd", None, n)
     raw.update(zip((f"motor{k}" for k in range(1, 5)), nav.array("motor", 4, n)))
-    columns = [Column("t", "s", "s", 1.0)]
-    table = {"t": t}
+    table, units, file_units = {"t": t}, {"t": "s"}, {"t": "s"}
     for name, unit in COLUMNS:
-        si_unit, scale = si_scale(unit)
-        columns.append(Column(name, unit, si_unit, scale))
+        units[name], scale = si_scale(unit)
+        file_units[name] = unit
         table[name] = raw[name] * scale
     table["yaw"] = np.pi - np.mod(np.pi - table["yaw"], 2 * np.pi)  # wrap into (-pi, pi]
     frame = pd.DataFrame(table)
-    positions = np.arange(n, dtype=np.int64)
-    frame, positions = _check_time(frame, positions, path, False, report)
-    _check_values(frame, columns, positions, report)
-    navdata = NavData(table=frame, units={c.name: c.si_unit for c in columns},
-                      file_units={c.name: c.unit for c in columns}, path=path, report=report)
+    _check_navdata(frame, report)
+    navdata = NavData(table=frame, units=units, file_units=file_units, path=path, report=report)
     trajectory = _trajectory(top.sub("optitrack"), report) if top.has("optitrack") else None
     return navdata, trajectory

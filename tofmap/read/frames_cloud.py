@@ -40,7 +40,7 @@ class CloudFrames(FrameSource):
             raise TofmapError("point-cloud file not found", path=where, frame=i)
         # open3d does not raise on a bad file: it warns and returns an empty cloud
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            cloud = o3d.io.read_point_cloud(where, remove_nan_point=True, remove_infinite_point=True)
+            cloud = o3d.io.read_point_cloud(where, remove_nan_points=True, remove_infinite_points=True)
         points = np.asarray(cloud.points, dtype=np.float32)
         if len(points) == 0:
             raise TofmapError("empty or unreadable point cloud (no finite points)", path=where, frame=i)

@@ -98,8 +98,8 @@ class MatFrames(FrameSource):
         present = {name: shape for name, shape, _ in _mat(sio.whosmat, f, frame)}
         missing = [n for n in XYZ_NAMES if n not in present]
         if missing:
-            raise TofmapError(f"missing variable(s) {', '.join(missing)} (found {', '.join(sorted(present)) or 'none'})",
-                              path=f, frame=frame)
+            found = ", ".join(sorted(present)) or "none"
+            raise TofmapError(f"missing variable(s) {', '.join(missing)} (found {found})", path=f, frame=frame)
         shape = present["Z"]
         if len(shape) not in (2, 3):
             raise TofmapError(f"'Z' has shape {shape}, expected H × W or H × W × N", path=f, frame=frame)

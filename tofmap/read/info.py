@@ -24,7 +24,10 @@ def summarise(rec: Recording) -> dict:
             "duration_s": round(nav.duration_s(), 3),
             "columns": {c: {"unit_in_file": nav.file_units.get(c, ""), "unit": nav.units.get(c, "")}
                         for c in nav.table.columns},
-            "outliers": {c: int(m.sum()) for c, m in outlier_mask(nav.table).items()},
+            "axes": nav.axes,
+            # the operating ranges are for body axes (z up); camera-axis data is not checked
+            "outliers": ({c: int(m.sum()) for c, m in outlier_mask(nav.table).items()}
+                         if nav.axes == "body" else None),
         }
     else:
         out["navdata"] = None
@@ -65,9 +68,12 @@ def format_summary(s: dict) -> str:
                      f"  ({nav['file']})")
         cols = ", ".join(f"{c}[{u['unit_in_file']}]" if u["unit_in_file"] else c for c, u in nav["columns"].items())
         lines.append(f"  columns  {cols}")
-        outl = {c: n for c, n in nav["outliers"].items() if n}
-        lines.append("  outliers " + (", ".join(f"{c}: {n}" for c, n in outl.items()) if outl else "none")
-                     + "  (beyond 1.25× the operating ranges; repaired by the navigation stage)")
+        if nav["outliers"] is None:
+            lines.append(f"  outliers not checked: vectors are in {nav['axes']} axes, the operating ranges in body axes")
+        else:
+            outl = {c: n for c, n in nav["outliers"].items() if n}
+            lines.append("  outliers " + (", ".join(f"{c}: {n}" for c, n in outl.items()) if outl else "none")
+                         + "  (beyond 1.25× the operating ranges; repaired by the navigation stage)")
     else:
         lines.append("navdata    none")
     fr = s["frames"]

@@ -49,6 +49,7 @@ class NavData:
     path: Path | None = None
     report: ReadReport = field(default_factory=ReadReport)
     lines: np.ndarray | None = None  # (N,) file line number of each row, 1-based
+    axes: str = "body"               # frame of the vector columns: "body", or "camera" (TUM accelerometer)
 
     @property
     def t(self) -> np.ndarray:
@@ -177,10 +178,10 @@ def read_navdata_text(path: str | Path, lenient: bool = False) -> NavData:
     for col in columns:
         if col.si_unit != TEXT_UNIT and col.scale != 1.0:
             table[col.name] = table[col.name] * col.scale
-    table, line_numbers = _check_time(table, line_numbers, path, lenient, report)
+    table, line_numbers = check_time(table, line_numbers, path, lenient, report)
     if len(table) == 0:
         raise TofmapError("no valid navdata samples", path=path)
-    _check_values(table, columns, line_numbers, report)
+    check_values(table, columns, line_numbers, report)
     return NavData(table=table,
                    units={c.name: c.si_unit for c in columns},
                    file_units={c.name: c.unit for c in columns},
@@ -206,7 +207,7 @@ def _parse_rows(lines: list[bytes], idx: list[int], columns: list[Column]) -> pd
         return None
 
 
-def _check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenient: bool,
+def check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenient: bool,
                 report: ReadReport) -> tuple[pd.DataFrame, np.ndarray]:
     """Drop (lenient) or reject rows without a finite time; report order problems and gaps."""
     t = table["t"].to_numpy()
@@ -237,7 +238,7 @@ def _check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenie
     return table, line_numbers
 
 
-def _check_values(table: pd.DataFrame, columns: list[Column], line_numbers: np.ndarray,
+def check_values(table: pd.DataFrame, columns: list[Column], line_numbers: np.ndarray,
                   report: ReadReport) -> None:
     for col in columns[1:]:
         if col.si_unit == TEXT_UNIT:

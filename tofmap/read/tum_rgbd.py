@@ -17,7 +17,7 @@ import pandas as pd
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource
 from tofmap.read.frames_npz import read_frame_index
-from tofmap.read.navdata_text import Column, NavData, _check_time, _check_values
+from tofmap.read.navdata_text import Column, NavData, check_time, check_values
 from tofmap.read.report import ReadReport
 from tofmap.trajectory import Trajectory, read_tum
 
@@ -39,18 +39,21 @@ UNDISTORT_TOLERANCE = 1e-7  # normalised image coordinates
 
 
 def check_intrinsics(intrinsics: dict | None, where: str | Path) -> dict:
-    """Complete and validate pinhole intrinsics: ``fx fy cx cy`` (pixels) required,
-    ``depth_scale`` (units per metre, default 5000) and ``distortion`` (k1 k2 p1 p2 k3,
-    default none) optional; other keys are ignored. None gives the TUM fr1 values."""
-    if intrinsics is None:
-        return {**FR1_INTRINSICS, "distortion": None}
-    missing = [k for k in ("fx", "fy", "cx", "cy") if k not in intrinsics]
-    if missing:
+    """Complete and validate pinhole intrinsics ``fx fy cx cy`` (pixels; all four, or
+    none for the TUM fr1 values), ``depth_scale`` (units per metre, default 5000) and
+    ``distortion`` (k1 k2 p1 p2 k3, default none); other keys are ignored."""
+    intrinsics = dict(intrinsics or {})
+    pinhole = ("fx", "fy", "cx", "cy")
+    missing = [k for k in pinhole if k not in intrinsics]
+    if len(missing) == len(pinhole):
+        intrinsics = {**FR1_INTRINSICS, **intrinsics}
+    elif missing:
         raise TofmapError(f"camera intrinsics lack {', '.join(missing)} (pixels)", path=where, field=missing[0])
+    intrinsics.setdefault("depth_scale", FR1_INTRINSICS["depth_scale"])
     out = {}
-    for key in ("fx", "fy", "cx", "cy", "depth_scale"):
+    for key in pinhole + ("depth_scale",):
         try:
-            value = float(intrinsics.get(key, FR1_INTRINSICS["depth_scale"]))
+            value = float(intrinsics[key])
         except (TypeError, ValueError):
             raise TofmapError(f"'{intrinsics[key]}' is not a number", path=where, field=key) from None
         positive = key in ("fx", "fy", "depth_scale")
@@ -116,8 +119,8 @@ def resized_intrinsics(intr: dict, native: tuple[int, int], size: tuple[int, int
 class TumDepthFrames(FrameSource):
     """TUM RGB-D depth images as organised frames, metres, camera frame C.
 
-    ``intrinsics``: dict as for ``check_intrinsics`` (None: TUM freiburg1, no
-    distortion). ``stride``: keep every stride-th image of ``depth.txt``.
+    ``intrinsics``: dict as for ``check_intrinsics`` (None: TUM freiburg1 pinhole,
+    no distortion, 5000 units/m). ``stride``: keep every stride-th image of ``depth.txt``.
     ``resize_to``: (W, H), e.g. (224, 171) for Pico Flexx resolution: the depth image
     is resampled nearest-neighbour and the intrinsics scaled to match.
     """
@@ -225,13 +228,14 @@ def read_tum_accelerometer(path: str | Path, lenient: bool = False) -> NavData:
         line_numbers.append(lineno)
     table = pd.DataFrame(np.asarray(rows, dtype=np.float64).reshape(-1, 4), columns=names)
     lines = np.asarray(line_numbers, dtype=np.int64)
-    table, lines = _check_time(table, lines, path, lenient, report)
+    table, lines = check_time(table, lines, path, lenient, report)
     if len(table) == 0:
         raise TofmapError("no accelerometer samples", path=path)
     columns = [Column("t", "s", "s", 1.0)] + [Column(n, "m/s^2", "m/s2", 1.0) for n in names[1:]]
-    _check_values(table, columns, lines, report)
+    check_values(table, columns, lines, report)
     return NavData(table=table, units={c.name: c.si_unit for c in columns},
-                   file_units={c.name: c.unit for c in columns}, path=path, report=report, lines=lines)
+                   file_units={c.name: c.unit for c in columns}, path=path, report=report, lines=lines,
+                   axes="camera")
 
 
 def _is_float(text: str) -> bool:
