@@ -64,9 +64,9 @@ class ImuConfig:
     """Accelerometer, gyroscope and magnetometer (body axes). Biases are drawn once a
     run, each axis N(0, σ); noise is white, per sample."""
 
-    accel_noise_g: Vec3 = (0.00045, 0.00005, 0.00344)
+    accel_noise_g: Vec3 = (0.00046, 0.000055, 0.0035)
     accel_bias_g: Vec3 = (0.02, 0.02, 0.04)
-    gyro_noise_deg_s: Vec3 = (0.041, 0.043, 0.049)
+    gyro_noise_deg_s: Vec3 = (0.042, 0.043, 0.050)
     gyro_bias_deg_s: Vec3 = (0.05, 0.05, 0.05)
     #: earth field: total intensity, inclination (downward), declination (from +x)
     mag_field_uT: float = 48.0

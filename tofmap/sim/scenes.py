@@ -134,7 +134,7 @@ HALLWAY_DOORS = [5.0 + 7.0 * k for k in range(8)]
 HALLWAY_WINDOWS = [8.5 + 7.0 * k for k in range(8)]
 HALLWAY_TILES = [1.0 + 1.5 * k for k in range(39)]
 TILE_HALF_M = 0.3
-DARK_TILE_REFLECTIVITY = 0.02
+DARK_TILE_REFLECTIVITY = 0.002   # amplitude ≤ 2 even head-on at 1 m: below the threshold
 
 
 def hallway() -> Scene:

@@ -124,10 +124,9 @@ def synthesize(motion: Motion, scene: Scene, cfg: SimConfig, rng: np.random.Gene
     for s, d in zip(starts, lengths):
         in_burst |= (tau >= s) & (tau < s + d)
     sigma = np.where(in_burst, vo.burst_noise_mm_s, vo.noise_mm_s)[:, None] * 1e-3
-    v_b = (v_b + vo_bias + rng.standard_normal((n, 2)) * sigma) * (state != LANDED)[:, None]
+    v_b = np.where((state == LANDED)[:, None], 0.0, v_b + vo_bias + rng.standard_normal((n, 2)) * sigma)
     inj.update(vo_bias_mm_s=(vo_bias * 1e3).tolist(), vo_bursts=int(bursts),
-               vo_burst_start_s=(motion_t0_free := starts).tolist(), vo_burst_duration_s=lengths.tolist())
-    del motion_t0_free
+               vo_burst_start_t=(clk.t0 + starts).tolist(), vo_burst_duration_s=lengths.tolist())
 
     alt = altitude(scene.raycaster, motion.position(tau)) + rng.standard_normal(n) * cfg.altimeter.noise_m
     if cfg.altimeter.resolution_m > 0:

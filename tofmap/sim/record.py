@@ -1,0 +1,131 @@
+"""Write a complete synthetic recording (docs/recording.md) with exact ground truth."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import tomli_w
+from tqdm import tqdm
+
+from tofmap import __version__
+from tofmap.atomic import atomic_write_text
+from tofmap.errors import TofmapError
+from tofmap.read.frames_npz import write_frame_index, write_npz_frame
+from tofmap.read.navdata_text import write_navdata_text
+from tofmap.sim import scenes, sensors
+from tofmap.sim.camera import ToFCamera
+from tofmap.sim.config import SimConfig
+from tofmap.sim.motion import Motion, build_motion
+from tofmap.trajectory import write_tum
+
+SCENARIOS = ("workspace", "hallway", "flight")
+_SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room}
+_DESCRIPTIONS = {
+    "workspace": "rig on a chair in a furnished room, still, then turned 360° about the vertical",
+    "hallway": "rig pushed 49 m along a 60 m corridor with door recesses, windows and dark floor tiles",
+    "flight": "quadrotor in a furnished room: take-off, two figure-eights with yaw swings, landing",
+}
+
+
+def frame_times(duration_s: float, fps: float) -> np.ndarray:
+    """True frame instants τ (s since the recording start): the middle of each 1/fps slot."""
+    return (np.arange(int(np.floor(duration_s * fps + 1e-9))) + 0.5) / fps
+
+
+def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None = None, still_s: float = 30.0,
+             progress: bool = False, config: SimConfig | None = None) -> Path:
+    """Simulate ``scenario`` and write the recording folder ``out`` atomically.
+
+    ``frames`` truncates the recording to that many camera frames (duration frames/fps,
+    the still period first); ``still_s`` is the still period at the start (s).
+    Returns ``out``. Raises TofmapError for an unknown scenario, a non-empty ``out`` or
+    more frames than the scenario has.
+    """
+    cfg = config or SimConfig()
+    if scenario not in SCENARIOS:
+        raise TofmapError(f"unknown scenario '{scenario}'; known: {', '.join(SCENARIOS)}")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise TofmapError("output exists and is not an empty folder", path=out)
+    motion = build_motion(scenario, still_s)
+    fps = cfg.camera.fps
+    available = len(frame_times(motion.duration_s, fps))
+    if frames is not None and not 1 <= frames <= available:
+        raise TofmapError(f"frames must be 1–{available} for '{scenario}' with a {still_s:g} s still period, "
+                          f"got {frames}")
+    duration = motion.duration_s if frames is None else frames / fps
+    scene = _SCENES[scenario]()
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)          # mkdtemp makes 0700; the recording is an ordinary folder
+        nav = sensors.synthesize(motion, scene, cfg, np.random.default_rng([seed, 0]), duration)
+        write_navdata_text(tmp / "navdata.txt", nav.table, sensors.FILE_UNITS)
+        gt = motion.trajectory(cfg.clock.t0, nav.true_t - cfg.clock.t0)
+        write_tum(tmp / "groundtruth.tum", gt, comment=(
+            f"ground truth of tofmap simulate '{scenario}' seed {seed}: world <- body\n"
+            "time: true time = the navdata clock without its jitter (s)"))
+        if not o3d.io.write_triangle_mesh(str(tmp / "scene.ply"), scene.mesh):
+            raise TofmapError("could not write the scene mesh", path=tmp / "scene.ply")
+        stamps = _write_frames(tmp / "frames", motion, scene, cfg, seed, duration, progress)
+        atomic_write_text(tmp / "recording.toml", tomli_w.dumps(
+            _metadata(scenario, seed, still_s, duration, len(stamps), cfg, motion, nav)))
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _write_frames(folder: Path, motion: Motion, scene: scenes.Scene, cfg: SimConfig, seed: int, duration: float,
+                  progress: bool) -> np.ndarray:
+    """Render and write every frame at its true time; return the camera-clock stamps."""
+    folder.mkdir()
+    tau = frame_times(duration, cfg.camera.fps)
+    poses = motion.trajectory(0.0, tau).matrices()
+    camera = ToFCamera(scene, cfg.camera)
+    names = []
+    for k in tqdm(range(len(tau)), disable=not progress, desc="simulating frames", unit="frame"):
+        img = camera.render(poses[k], np.random.default_rng([seed, 1, k]))
+        names.append(f"{k:06d}.npz")
+        write_npz_frame(folder / names[-1], img.xyz, img.confidence, img.amplitude)
+    clk = cfg.clock
+    jitter = np.random.default_rng([seed, 2]).standard_normal(len(tau)) * clk.camera_jitter_s
+    stamps = clk.t0 + tau + clk.camera_offset_s + np.clip(jitter, -0.4 / cfg.camera.fps, 0.4 / cfg.camera.fps)
+    write_frame_index(folder, stamps, names)
+    return stamps
+
+
+def _metadata(scenario: str, seed: int, still_s: float, duration: float, n_frames: int, cfg: SimConfig,
+              motion: Motion, nav: sensors.Navdata) -> dict:
+    cam, clk = cfg.camera, cfg.clock
+    return {
+        "recording": {"name": scenario, "description": _DESCRIPTIONS[scenario],
+                      "created_by": f"tofmap simulate {__version__}"},
+        "camera": {"model": "pmd Pico Flexx", "width": cam.width, "height": cam.height,
+                   "fov_deg": list(cam.fov_deg), "range_m": list(cam.range_m), "fps": cam.fps,
+                   "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+                   "T_body_camera": [list(row) for row in cam.T_body_camera]},
+        "clock": {"camera_offset_s": 0.0,
+                  "notes": "simulated; no offset is known — the true one is [simulation] camera_offset_s"},
+        "ground_truth": {"file": "groundtruth.tum", "frame": "world <- body", "clock": "true time (navdata)"},
+        "simulation": {
+            "scenario": scenario, "seed": seed, "still_s": float(still_s), "duration_s": float(duration),
+            "frames": n_frames, "t0": clk.t0, "scene": "scene.ply",
+            "frame_time": "true instant of frame k = t0 + (k + 0.5) / fps; stamp = that + camera_offset_s + jitter",
+            "camera_offset_s": clk.camera_offset_s, "camera_jitter_s": clk.camera_jitter_s,
+            "navdata_jitter_s": clk.navdata_jitter_s,
+            "events_t": {name: clk.t0 + tau for name, tau in motion.events.items()},
+            "outliers": nav.injected["outliers"],
+            "injected": {k: v for k, v in nav.injected.items() if k != "outliers"},
+            "config": dataclasses.asdict(cfg),
+        },
+    }
