@@ -191,3 +191,20 @@ def test_cli_bad_input_is_one_clear_line(tmp_path):
     assert finding == {"stream": "navdata", "kind": "malformed lines skipped", "count": 1, "positions": [8],
                        "detail": ""}
     assert "Traceback" not in run_cli("info", tmp_path / "missing").stderr
+
+
+def test_depth_storage_back_projects_through_the_pinhole(tmp_path):
+    h, w = 171, 224
+    fx, fy, cx, cy = 186.4, 206.4, 111.5, 85.0
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    z = 1.0 + 0.5 * np.sin(u / 30.0) + 0.002 * v
+    xyz = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)
+    xyz[10:20, 10:20] = np.nan
+    folder = make_recording(tmp_path / "rec", n_frames=1)
+    write_npz_frame(folder / "frames" / "000000.npz", xyz, intrinsics=(fx, fy, cx, cy))
+    f = open_recording(folder).frames[0]
+    assert not f.valid[10:20, 10:20].any() and f.valid.sum() == h * w - 100
+    ok = f.valid
+    np.testing.assert_allclose(f.xyz[ok], xyz[ok], atol=0.0006 * 1.0 * max(1, np.abs(xyz[ok][:, :2]).max() + 1))
+    assert np.abs(f.xyz[ok][:, 2] - xyz[ok][:, 2]).max() <= 0.0005 + 1e-6  # 1 mm quantisation
+    assert (folder / "frames" / "000000.npz").stat().st_size < 0.5 * h * w * 6

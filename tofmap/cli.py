@@ -52,11 +52,17 @@ def info(rec: Path, fmt: str | None, lenient: bool, as_json: bool):
               help="Stop after this many camera frames (default: the whole scenario).")
 @click.option("--still", "still_s", type=click.FloatRange(min=0), default=30.0, show_default=True,
               help="Length of the still period at the start, seconds.")
-def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float):
+@click.option("--no-amplitude", is_flag=True, help="Leave the amplitude images out (smaller recordings).")
+def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float, no_amplitude: bool):
     """Write a synthetic recording of SCENARIO to OUT, with exact ground truth."""
-    from tofmap.sim import simulate as run
+    from dataclasses import replace
 
-    path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True)
+    from tofmap.sim import SimConfig, simulate as run
+
+    config = SimConfig()
+    if no_amplitude:
+        config = replace(config, camera=replace(config.camera, write_amplitude=False))
+    path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config)
     click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
-from tofmap.atomic import atomic_path, atomic_write_text
+from tofmap.atomic import atomic_write_text
+from tofmap.export import write_point_cloud
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
 from tofmap.trajectory import Trajectory, write_tum
@@ -56,8 +57,7 @@ def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
     written = [("info.json", "what the recording holds (tofmap info --json)")]
     if rec.frames is not None and rec.ground_truth is not None:
         cloud, traj = ground_truth_map(rec)
-        with atomic_path(out / "groundtruth_map.ply") as tmp:
-            o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False)
+        write_point_cloud(out / "groundtruth_map.ply", cloud)
         write_tum(out / "groundtruth_camera.tum", traj, comment="ground-truth camera poses, world <- camera, camera clock")
         written += [("groundtruth_map.ply", f"{len(cloud.points)} points: every frame placed by the ground truth "
                      f"({MAP_VOXEL_M * 100:.0f} cm voxels); what registration should reproduce"),

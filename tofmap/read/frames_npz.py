@@ -3,8 +3,11 @@ a frame holding ``xyz`` (H, W, 3) in metres, camera frame C, or ``X``, ``Y``, ``
 (H, W) each; optional ``confidence`` and ``amplitude`` (H, W).
 
 ``xyz`` may be stored as integers with a float ``xyz_scale`` (metres per unit), e.g.
-int16 millimetres with ``xyz_scale = 0.001``, which compresses well. Invalid pixels
-are stored as Z = 0 (or NaN) and read as NaN.
+int16 millimetres with ``xyz_scale = 0.001``, which compresses well. A pinhole frame
+may instead hold ``depth`` (H, W) — Z in metres, or integers with ``depth_scale``
+(metres per unit) — and ``intrinsics`` = [fx, fy, cx, cy] (pixels), from which xyz is
+back-projected: a third of the size. Invalid pixels are stored as Z = 0 (or NaN)
+and read as NaN.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import numpy as np
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
+from tofmap.read.pinhole import pixel_rays
 
 INDEX_NAME = "frames.txt"
 
@@ -52,6 +56,8 @@ def xyz_from_arrays(arrays, where: str, frame: int) -> np.ndarray:
     """(H, W, 3) float32 metres from an ``xyz`` array (with optional ``xyz_scale``) or
     from ``X``, ``Y``, ``Z``; invalid pixels become NaN."""
     keys = set(arrays.keys()) if hasattr(arrays, "keys") else set(arrays)
+    if "depth" in keys and "xyz" not in keys:
+        return _xyz_from_depth(arrays, keys, where, frame)
     if "xyz" in keys:
         xyz = np.asarray(arrays["xyz"])
         if xyz.ndim != 3 or xyz.shape[2] != 3:
@@ -69,6 +75,37 @@ def xyz_from_arrays(arrays, where: str, frame: int) -> np.ndarray:
             raise TofmapError("integer 'xyz' needs 'xyz_scale' (metres per unit)", path=where, frame=frame)
         xyz = xyz.astype(np.float32) * np.float32(arrays["xyz_scale"])
     return clean_xyz(xyz)
+
+
+def _xyz_from_depth(arrays, keys: set, where: str, frame: int) -> np.ndarray:
+    depth = np.asarray(arrays["depth"])
+    if depth.ndim != 2:
+        raise TofmapError(f"'depth' has shape {depth.shape}, expected (H, W)", path=where, frame=frame)
+    if "intrinsics" not in keys:
+        raise TofmapError("'depth' needs 'intrinsics' = [fx, fy, cx, cy]", path=where, frame=frame)
+    intr = np.asarray(arrays["intrinsics"], dtype=float).ravel()
+    if intr.shape != (4,) or not np.all(np.isfinite(intr)) or intr[0] <= 0 or intr[1] <= 0:
+        raise TofmapError(f"'intrinsics' must be [fx, fy, cx, cy] with fx, fy > 0, found {intr.tolist()}",
+                          path=where, frame=frame)
+    if np.issubdtype(depth.dtype, np.integer):
+        if "depth_scale" not in keys:
+            raise TofmapError("integer 'depth' needs 'depth_scale' (metres per unit)", path=where, frame=frame)
+        z = depth.astype(np.float32) * np.float32(arrays["depth_scale"])
+    else:
+        z = depth.astype(np.float32)
+    rays = _rays(depth.shape, tuple(intr))
+    return clean_xyz(rays * z[..., None])
+
+
+_RAY_CACHE: dict = {}
+
+
+def _rays(shape: tuple[int, int], intr: tuple[float, ...]) -> np.ndarray:
+    key = (shape, intr)
+    if key not in _RAY_CACHE:
+        _RAY_CACHE.clear()
+        _RAY_CACHE[key] = pixel_rays(shape, dict(zip(("fx", "fy", "cx", "cy"), intr)))
+    return _RAY_CACHE[key]
 
 
 class NpzFrames(FrameSource):
@@ -96,14 +133,21 @@ class NpzFrames(FrameSource):
 
 
 def write_npz_frame(path: str | Path, xyz: np.ndarray, confidence: np.ndarray | None = None,
-                    amplitude: np.ndarray | None = None, millimetres: bool = True) -> None:
+                    amplitude: np.ndarray | None = None, millimetres: bool = True,
+                    intrinsics: tuple[float, float, float, float] | None = None) -> None:
     """Write one frame atomically. ``xyz`` (H, W, 3) metres, NaN where invalid; stored
-    as int16 mm (``millimetres``, range ±32 m) or float32. ``confidence`` in [0, 1] is
-    stored as uint8 0–255; ``amplitude`` as uint16."""
+    as int16 mm (``millimetres``, range ±32 m) or float32 — or, given the pinhole
+    ``intrinsics`` (fx, fy, cx, cy) the points lie on, as uint16 mm depth (Z, up to
+    65 m). ``confidence`` in [0, 1] is stored as uint8 0–255; ``amplitude`` as uint16."""
     xyz = np.asarray(xyz, dtype=np.float32)
     invalid = ~np.isfinite(xyz).all(axis=-1)
     arrays: dict[str, np.ndarray] = {}
-    if millimetres:
+    if intrinsics is not None:
+        z = np.where(invalid, 0, np.round(xyz[..., 2] * 1000.0)).clip(0, 65535)
+        arrays["depth"] = z.astype(np.uint16)
+        arrays["depth_scale"] = np.float32(0.001)
+        arrays["intrinsics"] = np.asarray(intrinsics, dtype=np.float64)
+    elif millimetres:
         q = np.where(invalid[..., None], 0, np.round(xyz * 1000.0)).clip(-32767, 32767).astype(np.int16)
         arrays["xyz"] = q
         arrays["xyz_scale"] = np.float32(0.001)

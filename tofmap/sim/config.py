@@ -41,6 +41,8 @@ class CameraConfig:
     amplitude_min: float = 3.0
     #: confidence rises linearly from 0 at amplitude_min to 1 at this amplitude
     amplitude_full_confidence: float = 60.0
+    #: write the amplitude image into each frame (a third of a frame's size on disk)
+    write_amplitude: bool = True
 
     @property
     def fx(self) -> float:

@@ -92,11 +92,13 @@ def _write_frames(folder: Path, motion: Motion, scene: scenes.Scene, cfg: SimCon
     tau = frame_times(duration, cfg.camera.fps)
     poses = motion.trajectory(0.0, tau).matrices()
     camera = ToFCamera(scene, cfg.camera)
+    intrinsics = (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy)  # frames are pinhole: store depth
     names = []
     for k in tqdm(range(len(tau)), disable=not progress, desc="simulating frames", unit="frame"):
         img = camera.render(poses[k], np.random.default_rng([seed, 1, k]))
         names.append(f"{k:06d}.npz")
-        write_npz_frame(folder / names[-1], img.xyz, img.confidence, img.amplitude)
+        amplitude = img.amplitude if cfg.camera.write_amplitude else None
+        write_npz_frame(folder / names[-1], img.xyz, img.confidence, amplitude, intrinsics=intrinsics)
     clk = cfg.clock
     jitter = np.random.default_rng([seed, 2]).standard_normal(len(tau)) * clk.camera_jitter_s
     stamps = clk.t0 + tau + clk.camera_offset_s + np.clip(jitter, -0.4 / cfg.camera.fps, 0.4 / cfg.camera.fps)

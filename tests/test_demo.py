@@ -1,0 +1,32 @@
+"""`tofmap demo` on the bundled recording: runs, writes what it says, and its map fits the scene."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), "demo", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert f"outputs in {out}/" in r.stdout
+    info = json.loads((out / "info.json").read_text())
+    assert info["frames"]["count"] == 80 and info["navdata"]["rate_hz"] > 199
+    cloud = o3d.io.read_point_cloud(str(out / "groundtruth_map.ply"))
+    assert len(cloud.points) > 50_000
+    # every mapped point lies near the true scene surface (radial noise σ = 1 mm + 0.5 % of range,
+    # i.e. about 1.3 cm at 2.5 m; a wrong pose or mounting would put points decimetres off)
+    mesh = o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(ROOT / "data/demo/scene.ply")))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh)
+    d = scene.compute_distance(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32))).numpy()
+    assert np.median(d) < 0.025 and np.quantile(d, 0.95) < 0.06
+    assert len((out / "groundtruth_camera.tum").read_text().splitlines()) == 81
