@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from tofmap.trajectory import read_tum
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -29,4 +31,4 @@ def test_demo_end_to_end(tmp_path):
     scene.add_triangles(mesh)
     d = scene.compute_distance(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32))).numpy()
     assert np.median(d) < 0.025 and np.quantile(d, 0.95) < 0.06
-    assert len((out / "groundtruth_camera.tum").read_text().splitlines()) == 81
+    assert len(read_tum(out / "groundtruth_camera.tum")) == 80
