@@ -47,6 +47,11 @@ class NavResult:
         return Rotation.from_quat(self.states[["qx", "qy", "qz", "qw"]].to_numpy())
 
 
+def _columns(table: pd.DataFrame, cols: list[str]) -> np.ndarray:
+    """A writable float copy of the columns (pandas may hand out read-only views)."""
+    return np.array(table[cols].to_numpy(dtype=float), dtype=float)
+
+
 def _has(table: pd.DataFrame, cols) -> bool:
     return all(c in table for c in cols) and all(table[c].notna().any() for c in cols)
 
@@ -113,12 +118,12 @@ def estimate_navigation(nav: NavData, config: NavConfig | None = None,
         except TofmapError as exc:
             notes.append(f"no still calibration ({exc}); biases not removed")
     t = clean["t"].to_numpy(float)
-    gyro = clean[["gx", "gy", "gz"]].to_numpy(float)
-    acc = clean[["ax", "ay", "az"]].to_numpy(float)
+    gyro = _columns(clean, ["gx", "gy", "gz"])
+    acc = _columns(clean, ["ax", "ay", "az"])
     if calibration is not None:
         gyro = gyro - calibration.bias("gyro")
         acc = acc - calibration.bias("accel")
-    mag = clean[["mx", "my", "mz"]].to_numpy(float) if _has(clean, ("mx", "my", "mz")) and cfg.use_magnetometer \
+    mag = _columns(clean, ["mx", "my", "mz"]) if _has(clean, ("mx", "my", "mz")) and cfg.use_magnetometer \
         else None
     if mag is not None and calibration is not None and calibration.mag_hard_iron is not None:
         mag = mag - np.asarray(calibration.mag_hard_iron)
@@ -136,7 +141,7 @@ def estimate_navigation(nav: NavData, config: NavConfig | None = None,
     yaw0 = None
     fw_all = None
     if have_fw:
-        fw_raw = clean[["roll", "pitch", "yaw"]].to_numpy(float)
+        fw_raw = _columns(clean, ["roll", "pitch", "yaw"])
         yaw0 = float(fw_raw[0, 2])
     for seg in segments:
         ts, f, w = t[seg], acc[seg], gyro[seg]
