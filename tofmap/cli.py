@@ -45,7 +45,7 @@ def info(rec: Path, fmt: str | None, lenient: bool, as_json: bool):
 
 
 @cli.command()
-@click.argument("scenario", type=click.Choice(["workspace", "hallway", "flight"]))
+@click.argument("scenario", type=click.Choice(["workspace", "hallway", "flight", "yaw-holds"]))
 @click.argument("out", type=REC)
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same recording).")
 @click.option("--frames", type=click.IntRange(min=1), default=None,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tofmap.nav.filters import run_filter
+from tofmap.nav.filters import single_pole
 from tofmap.units import STANDARD_GRAVITY
 
 
@@ -81,11 +81,12 @@ def attitude_from_accel_mag(f: np.ndarray, m: np.ndarray | None, yaw_offset: flo
     return Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
 
 
-def blend(a: Rotation, b: Rotation, weight_b: float | np.ndarray) -> Rotation:
-    """Geodesic blend per sample: Exp(w·Log(b·aᵀ))·a (w = 0 gives a, 1 gives b)."""
-    w = np.asarray(weight_b, dtype=float)
+def blend_tilt_yaw(a: Rotation, b: Rotation, weight_tilt: float, weight_yaw: float) -> Rotation:
+    """Move ``a`` toward ``b`` by ``weight_tilt`` in the horizontal (tilt) components of
+    the world-frame difference rotation and by ``weight_yaw`` in its vertical (heading)
+    component: Exp(W·Log(b·aᵀ))·a with W = diag(w_tilt, w_tilt, w_yaw)."""
     delta = (b * a.inv()).as_rotvec()
-    return Rotation.from_rotvec(delta * (w[:, None] if w.ndim else w)) * a
+    return Rotation.from_rotvec(delta * np.array([weight_tilt, weight_tilt, weight_yaw])) * a
 
 
 def complementary(gyro_att: Rotation, meas_att: Rotation, x: float, zero_phase: bool = True,
@@ -99,8 +100,7 @@ def complementary(gyro_att: Rotation, meas_att: Rotation, x: float, zero_phase: 
     err = _unwrap_rotvec(err)
     if meas_weight is not None:
         err = _hold_where_untrusted(err, meas_weight)
-    alpha = 1.0 - x
-    smooth = run_filter(np.array([1.0 - alpha]), np.array([1.0, -alpha]), err, zero_phase)
+    smooth = single_pole(err, 1.0 - x, zero_phase)
     return Rotation.from_rotvec(smooth) * gyro_att
 
 

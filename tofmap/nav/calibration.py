@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import tomli_w
+from scipy.spatial.transform import Rotation
 
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
@@ -163,3 +164,26 @@ def crossover_hz(fast_density: float, fast_instability: float, slow_density: flo
     slow = slow_density / np.sqrt(taus)
     k = int(np.argmax(fast >= slow)) if np.any(fast >= slow) else len(taus) - 1
     return float(np.clip(1.0 / (2 * math.pi * taus[k]), 0.005, 5.0))
+
+
+def fit_hard_iron(mag: np.ndarray, attitude: Rotation, min_span_deg: float = 60.0) -> np.ndarray | None:
+    """The magnetometer's horizontal hard-iron offset (T, body axes; z left 0) from a
+    stretch where the attitude (e.g. the integrated gyro, good over short times but
+    with an unknown yaw offset) turns through at least ``min_span_deg`` of yaw.
+
+    Levelled by the attitude's roll and pitch, the field is m_h,k = Rz(ψ_k)ᵀ·u + c with
+    u the (unknown) horizontal earth field and c the offset: linear least squares in
+    (u, c). None when the heading range is too small to separate u from c."""
+    eul = attitude.as_euler("ZYX")
+    yaw = np.unwrap(eul[:, 0])
+    if np.degrees(yaw.max() - yaw.min()) < min_span_deg:
+        return None
+    tilt = Rotation.from_euler("YX", eul[:, 1:3])
+    mh = tilt.apply(mag)[:, :2]
+    c, s = np.cos(yaw), np.sin(yaw)
+    ones, zeros = np.ones_like(c), np.zeros_like(c)
+    a = np.concatenate([np.column_stack([c, s, ones, zeros]), np.column_stack([-s, c, zeros, ones])])
+    b = np.concatenate([mh[:, 0], mh[:, 1]])
+    ok = np.isfinite(b)
+    sol, *_ = np.linalg.lstsq(a[ok], b[ok], rcond=None)
+    return np.array([sol[2], sol[3], 0.0])

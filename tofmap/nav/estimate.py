@@ -1,9 +1,10 @@
-"""From navdata to fused navigation states: outliers → calibration → filters →
-attitude → velocity → position, restarted cleanly across gaps.
+"""From navdata to fused navigation states: outliers → still calibration → attitude →
+velocity → position, restarted cleanly across gaps.
 
 World frame of the estimate (docs/conventions.md): z up, origin at the body's
-position at the first sample, yaw zero where the first firmware yaw (or, without
-firmware, the first magnetometer heading) is zero.
+position at the first sample, yaw zero where the first firmware yaw is zero (without
+firmware: where the first magnetometer heading is zero; without either: the first
+sample's heading).
 """
 from __future__ import annotations
 
@@ -17,16 +18,41 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.nav import attitude as att
-from tofmap.nav.calibration import Calibration, calibrate_still
+from tofmap.nav.calibration import Calibration, calibrate_still, fit_hard_iron
 from tofmap.nav.config import NavConfig
-from tofmap.nav.filters import iir_lowpass, moving_average, run_filter
+from tofmap.nav.filters import iir_lowpass, moving_average, single_pole
 from tofmap.nav.outliers import replace_outliers
 from tofmap.read.navdata_text import NavData
 from tofmap.units import STANDARD_GRAVITY
 
 GRAVITY_W = np.array([0.0, 0.0, -STANDARD_GRAVITY])
-#: AR.Drone control states in which the firmware attitude is the flying one
-FLYING_STATES = {3, 4, 7, 9}
+#: AR.Drone control states in which it sits on the ground (default, init, landed);
+#: its firmware attitude jumps when it leaves or enters them
+LANDED_STATES = (0, 1, 2)
+#: low-pass (Hz) on the odometry velocity before it is differentiated into an acceleration
+ODOMETRY_ACCEL_CUTOFF_HZ = 1.0
+
+
+@dataclass
+class NavInputs:
+    """Navdata made ready for fusion: outliers replaced, biases removed, SI units, body
+    axes. Optional streams are None when the recording lacks them."""
+
+    t: np.ndarray
+    rate_hz: float
+    gyro: np.ndarray                       # (N, 3) rad/s
+    accel: np.ndarray                      # (N, 3) m/s², specific force
+    mag: np.ndarray | None                 # (N, 3) T
+    firmware: np.ndarray | None            # (N, 3) roll, pitch, yaw (rad)
+    state: np.ndarray | None               # (N,) AR.Drone control state
+    odometry: np.ndarray | None            # (N, 2) vx, vy (m/s, body axes)
+    altitude: np.ndarray | None            # (N,) m
+    segments: list[slice]
+    gaps: list[tuple[float, float]]
+    still: tuple[float, float] | None
+    calibration: Calibration | None
+    outliers: dict[str, dict[str, int]]
+    notes: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -34,22 +60,24 @@ class NavResult:
     """Fused states and what went into them. ``states`` columns: t (s), roll, pitch,
     yaw (rad, ZYX), qx qy qz qw (R_WB), vx vy vz (m/s, world), x y z (m, world),
     segment (gap-free stretch). ``sources`` holds the single-source attitudes
-    (gyro, accel_mag, firmware) and the fused one (complementary) at the same times."""
+    (gyro, accel_mag, firmware, where present) and the fused one at the same times."""
 
     states: pd.DataFrame
     sources: dict[str, Rotation]
-    calibration: Calibration | None
-    outliers: dict[str, dict[str, int]]
-    gaps: list[tuple[float, float]]
-    notes: list[str] = field(default_factory=list)
+    inputs: NavInputs
+    method: str
 
     def rotations(self) -> Rotation:
         return Rotation.from_quat(self.states[["qx", "qy", "qz", "qw"]].to_numpy())
 
+    @property
+    def notes(self) -> list[str]:
+        return self.inputs.notes
 
-def _columns(table: pd.DataFrame, cols: list[str]) -> np.ndarray:
+
+def _columns(table: pd.DataFrame, cols) -> np.ndarray:
     """A writable float copy of the columns (pandas may hand out read-only views)."""
-    return np.array(table[cols].to_numpy(dtype=float), dtype=float)
+    return np.array(table[list(cols)].to_numpy(dtype=float), dtype=float)
 
 
 def _has(table: pd.DataFrame, cols) -> bool:
@@ -64,183 +92,227 @@ def segments_between_gaps(t: np.ndarray, gap_s: float) -> list[slice]:
     return [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= 2]
 
 
-def _circular_mean(a: np.ndarray) -> float:
-    return float(np.arctan2(np.nanmean(np.sin(a)), np.nanmean(np.cos(a))))
+def prepare(nav: NavData, cfg: NavConfig, calibration: Calibration | None = None) -> NavInputs:
+    """Replace outliers, find gaps, calibrate on the still period (unless given a
+    calibration), subtract biases."""
+    table = nav.table
+    if nav.axes != "body":
+        raise TofmapError(f"navigation needs body-axis navdata; this is in {nav.axes} axes", path=nav.path)
+    for cols, what in ((("gx", "gy", "gz"), "gyroscope"), (("ax", "ay", "az"), "accelerometer")):
+        if not _has(table, cols):
+            raise TofmapError(f"navigation needs {what} columns {' '.join(cols)}", path=nav.path)
+    notes: list[str] = []
+    clean, outliers = replace_outliers(table, window=cfg.outlier_window)
+    for col, c in outliers.items():
+        if c["unrepaired"]:
+            notes.append(f"{c['unrepaired']} '{col}' samples had no good neighbour and stay NaN")
+    t = clean["t"].to_numpy(dtype=float).copy()
+    rate = nav.rate_hz()
+    still = None
+    if calibration is None and cfg.calibrate_from_still:
+        try:
+            calibration = calibrate_still(clean, rate)
+        except TofmapError as exc:
+            notes.append(f"no still calibration ({exc.message}); biases not removed")
+    if calibration is not None:
+        still = (calibration.still_start_s, calibration.still_end_s)
+    gyro = _columns(clean, ("gx", "gy", "gz"))
+    acc = _columns(clean, ("ax", "ay", "az"))
+    odo = _columns(clean, ("vx", "vy")) if _has(clean, ("vx", "vy")) else None
+    if calibration is not None:
+        gyro -= calibration.bias("gyro")
+        acc -= calibration.bias("accel")
+        if odo is not None:
+            odo -= calibration.bias("odometry")[:2]
+    mag = _columns(clean, ("mx", "my", "mz")) if _has(clean, ("mx", "my", "mz")) and cfg.use_magnetometer else None
+    if mag is not None and calibration is not None and calibration.mag_hard_iron is not None:
+        mag -= np.asarray(calibration.mag_hard_iron)
+    firmware = _columns(clean, ("roll", "pitch", "yaw")) if _has(clean, ("roll", "pitch", "yaw")) else None
+    state = clean["state"].to_numpy(dtype=float).copy() if "state" in clean else None
+    alt = clean["altitude"].to_numpy(dtype=float).copy() if _has(clean, ("altitude",)) and cfg.use_altitude else None
+    segments = segments_between_gaps(t, cfg.gap_s)
+    gaps = [(float(t[s.start - 1]), float(t[s.start])) for s in segments[1:]]
+    if gaps:
+        notes.append(f"{len(gaps)} gaps longer than {cfg.gap_s} s: filters restarted after each")
+    for cols in (gyro, acc):
+        bad = ~np.isfinite(cols).all(axis=1)
+        if bad.any():  # NaN never propagates: hold the last good sample
+            cols[:] = pd.DataFrame(cols).ffill().bfill().to_numpy()
+            notes.append(f"{int(bad.sum())} samples without a gyro/accelerometer value held from the last good one")
+    return NavInputs(t, rate, gyro, acc, mag, firmware, state, odo, alt, segments, gaps, still, calibration,
+                     outliers, notes)
 
 
-def firmware_attitude(table: pd.DataFrame, reference: Rotation, window: int) -> Rotation:
-    """The firmware's roll/pitch/yaw as rotations, moving-averaged (``window`` samples,
-    on sin/cos for yaw so the wrap does not smear), with the AR.Drone's jump at
-    landed ↔ flying transitions removed: each control-state stretch is re-aligned so
-    its offset to ``reference`` continues that of the stretch before."""
-    roll = moving_average(table["roll"].to_numpy(float), window)
-    pitch = moving_average(table["pitch"].to_numpy(float), window)
-    yaw_raw = table["yaw"].to_numpy(float)
-    yaw = np.arctan2(moving_average(np.sin(yaw_raw), window), moving_average(np.cos(yaw_raw), window))
+def firmware_attitude(firmware: np.ndarray, state: np.ndarray | None, reference: Rotation,
+                      window: int) -> Rotation:
+    """The firmware's roll/pitch/yaw as rotations, moving-averaged over ``window``
+    samples (yaw through sin/cos, so the wrap does not smear), with the AR.Drone's jump
+    where it leaves or enters the landed states removed: after each such transition
+    the firmware is re-aligned so that its offset to ``reference`` carries on."""
+    roll = moving_average(firmware[:, 0], window)
+    pitch = moving_average(firmware[:, 1], window)
+    yaw = np.arctan2(moving_average(np.sin(firmware[:, 2]), window), moving_average(np.cos(firmware[:, 2]), window))
     fw = Rotation.from_euler("ZYX", np.column_stack([yaw, pitch, roll]))
-    if "state" not in table:
+    if state is None:
         return fw
-    flying = np.isin(table["state"].to_numpy(), list(FLYING_STATES))
-    changes = np.flatnonzero(np.diff(flying.astype(int))) + 1
+    landed = np.isin(state, LANDED_STATES)
+    changes = np.flatnonzero(np.diff(landed.astype(int))) + 1
     if not len(changes):
         return fw
     n = max(window, 20)
-    corr = Rotation.identity(len(fw))
+    quats = fw.as_quat()
     total = Rotation.identity()
     bounds = np.concatenate([changes, [len(fw)]])
     for start, stop in zip(bounds[:-1], bounds[1:]):
         before = slice(max(start - n, 0), start)
         after = slice(start, min(start + n, stop))
-        off_before = (reference[before] * fw[before].inv()).mean()
-        off_after = (reference[after] * fw[after].inv()).mean()
-        total = off_before * off_after.inv() * total  # undo the jump, keep the earlier offset
-        corr[start:stop] = Rotation.concatenate([total] * (stop - start)) if stop > start else corr[start:stop]
-    return corr * fw
+        off_before = (reference[before] * (total * fw[before]).inv()).mean()
+        off_after = (reference[after] * (total * fw[after]).inv()).mean()
+        total = off_before.inv() * off_after * total  # the offset just after equals the one just before
+        quats[start:stop] = (total * fw[start:stop]).as_quat()
+    return Rotation.from_quat(quats)
 
 
-def estimate_navigation(nav: NavData, config: NavConfig | None = None,
-                        calibration: Calibration | None = None) -> NavResult:
-    """Fuse a recording's navdata into attitude, velocity and position (complementary
-    filters; ``config.method = "ekf"`` selects the Kalman filter instead)."""
-    cfg = config or NavConfig()
-    table = nav.table
-    if nav.axes != "body":
-        raise TofmapError(f"navigation needs body-axis navdata; {nav.path} is in {nav.axes} axes")
-    if not _has(table, ("gx", "gy", "gz")) or not _has(table, ("ax", "ay", "az")):
-        raise TofmapError("navigation needs gyroscope (gx gy gz) and accelerometer (ax ay az) columns",
-                          path=nav.path)
-    notes: list[str] = []
-    clean, outliers = replace_outliers(table, window=cfg.outlier_window)
-    rate = nav.rate_hz()
-    if calibration is None and cfg.calibrate_from_still:
-        try:
-            calibration = calibrate_still(clean, rate)
-        except TofmapError as exc:
-            notes.append(f"no still calibration ({exc}); biases not removed")
-    t = clean["t"].to_numpy(float)
-    gyro = _columns(clean, ["gx", "gy", "gz"])
-    acc = _columns(clean, ["ax", "ay", "az"])
-    if calibration is not None:
-        gyro = gyro - calibration.bias("gyro")
-        acc = acc - calibration.bias("accel")
-    mag = _columns(clean, ["mx", "my", "mz"]) if _has(clean, ("mx", "my", "mz")) and cfg.use_magnetometer \
-        else None
-    if mag is not None and calibration is not None and calibration.mag_hard_iron is not None:
-        mag = mag - np.asarray(calibration.mag_hard_iron)
-    have_fw = _has(clean, ("roll", "pitch", "yaw")) and cfg.firmware_w < 1.0
-    segments = segments_between_gaps(t, cfg.gap_s)
-    gaps = [(float(t[s.start - 1]), float(t[s.start])) for s in segments[1:]]
-    if cfg.method == "ekf":
-        from tofmap.nav.ekf import run_ekf
+def _odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarray:
+    """Horizontal world acceleration (N, 3) from the differentiated, low-passed odometry."""
+    ts = inp.t[seg]
+    vb = np.column_stack([inp.odometry[seg], np.zeros(len(ts))])
+    vw = rot.apply(np.nan_to_num(vb))
+    if len(ts) < 4 or inp.rate_hz / 2 <= ODOMETRY_ACCEL_CUTOFF_HZ:
+        return np.zeros_like(vw)
+    vw = iir_lowpass(vw, ODOMETRY_ACCEL_CUTOFF_HZ, inp.rate_hz)
+    aw = np.gradient(vw, ts, axis=0)
+    aw[:, 2] = 0.0
+    return aw
 
-        return run_ekf(clean, t, gyro, acc, mag, segments, gaps, outliers, calibration, cfg, notes)
 
-    # --- attitude, per gap-free segment ---------------------------------------------
-    n = len(t)
-    q = {k: np.full((n, 4), np.nan) for k in ("gyro", "accel_mag", "firmware", "complementary")}
+def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
+    """Attitude by complementary filtering on SO(3) (``tofmap.nav.attitude``), fused
+    with the firmware estimate; velocity and position by ``velocity_position``."""
+    n = len(inp.t)
+    q = {k: np.full((n, 4), np.nan) for k in ("gyro", "accel_mag", "firmware", "fused")}
+    x = cfg.complementary_x
+    hard_iron_done = inp.calibration is not None and inp.calibration.mag_hard_iron is not None
     yaw0 = None
-    fw_all = None
-    if have_fw:
-        fw_raw = _columns(clean, ["roll", "pitch", "yaw"])
-        yaw0 = float(fw_raw[0, 2])
-    for seg in segments:
-        ts, f, w = t[seg], acc[seg], gyro[seg]
-        head = slice(0, max(2, min(len(ts), int(0.5 * rate))))
-        m = None if mag is None else mag[seg]
-        roll0, pitch0 = att.tilt_from_accel(f[head].mean(axis=0, keepdims=True))
+    prev_end: Rotation | None = None
+    for seg in inp.segments:
+        ts, f, w = inp.t[seg], inp.accel[seg], inp.gyro[seg]
+        head = slice(0, max(2, min(len(ts), int(0.5 * inp.rate_hz))))
+        roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[head].mean(axis=0, keepdims=True)))
+        fw = inp.firmware[seg] if inp.firmware is not None else None
+        if yaw0 is None:
+            yaw0 = float(fw[0, 2]) if fw is not None else 0.0
+        start_yaw = prev_end.as_euler("ZYX")[0] if prev_end is not None else yaw0
+        r_gyro = att.integrate_gyro(ts, w, Rotation.from_euler("ZYX", [start_yaw, pitch0, roll0]))
+        m = None if inp.mag is None else inp.mag[seg]
+        if m is not None and not hard_iron_done:
+            offset = fit_hard_iron(m, r_gyro)
+            if offset is not None:
+                m = m - offset
+                inp.notes.append(f"magnetometer hard-iron offset estimated from the turns: "
+                                 f"{np.round(offset * 1e6, 2).tolist()} µT (x, y)")
+            else:
+                inp.notes.append("heading range too small to estimate the magnetometer's hard-iron offset")
+        if inp.odometry is not None and cfg.velocity_aided_tilt:
+            f = f - r_gyro.inv().apply(_odometry_accel_world(inp, r_gyro, seg))
+        yaw_fallback = fw[:, 2] if fw is not None else r_gyro.as_euler("ZYX")[:, 0]
         yaw_offset = 0.0
         if m is not None:
-            heading = att.heading_from_mag(m[head], np.full(len(m[head]), roll0[0]), np.full(len(m[head]), pitch0[0]))
-            h0 = _circular_mean(heading)
-            if yaw0 is None:
-                yaw0 = h0
-            yaw_offset = yaw0 - h0 if seg is segments[0] else yaw_offset_first
-            if seg is segments[0]:
-                yaw_offset_first = yaw_offset
-        start_yaw = yaw0 if yaw0 is not None else 0.0
-        if seg is not segments[0] and not np.isnan(q["complementary"][seg.start - 1]).any():
-            start_yaw = Rotation.from_quat(q["complementary"][seg.start - 1]).as_euler("ZYX")[0]
-        initial = Rotation.from_euler("ZYX", [start_yaw, pitch0[0], roll0[0]])
-        r_gyro = att.integrate_gyro(ts, w, initial)
-        fw_seg = None
-        if have_fw:
-            fw_seg = Rotation.from_euler("ZYX", fw_raw[seg][:, ::-1])
-        yaw_fallback = (fw_seg.as_euler("ZYX")[:, 0] if fw_seg is not None
-                        else r_gyro.as_euler("ZYX")[:, 0])
+            r_tilt = att.attitude_from_accel_mag(f, None)
+            eul = r_tilt.as_euler("ZYX")
+            heading = att.heading_from_mag(m, eul[:, 2], eul[:, 1])
+            # align the magnetic heading to the estimate's yaw over the segment's start
+            ref_yaw = r_gyro.as_euler("ZYX")[head, 0]
+            yaw_offset = float(np.angle(np.mean(np.exp(1j * (ref_yaw - heading[head])))))
         r_meas = att.attitude_from_accel_mag(f, m, yaw_offset, yaw_fallback=yaw_fallback)
         trust = att.accel_trust(f, cfg.accel_trust_width_g)
-        r_imu = att.complementary(r_gyro, r_meas, cfg.complementary_x, cfg.zero_phase, trust)
-        q["gyro"][seg] = r_gyro.as_quat()
-        q["accel_mag"][seg] = r_meas.as_quat()
+        r_imu = att.complementary(r_gyro, r_meas, x, cfg.zero_phase, trust)
         fused = r_imu
-        if fw_seg is not None:
-            r_fw = firmware_attitude(clean.iloc[seg], r_imu, cfg.firmware_window)
+        if fw is not None:
+            state = inp.state[seg] if inp.state is not None else None
+            r_fw = firmware_attitude(fw, state, r_imu, cfg.firmware_window)
             q["firmware"][seg] = r_fw.as_quat()
-            fused = att.blend(r_fw, r_imu, cfg.firmware_w)
-        q["complementary"][seg] = fused.as_quat()
-    valid = ~np.isnan(q["complementary"]).any(axis=1)
-    if not valid.all():
-        notes.append(f"{int((~valid).sum())} samples in stretches too short to filter; attitude held")
-        q["complementary"] = pd.DataFrame(q["complementary"]).ffill().bfill().to_numpy()
-    rot = Rotation.from_quat(q["complementary"])
+            if cfg.w_tilt < 1.0 or cfg.w_yaw < 1.0:
+                fused = att.blend_tilt_yaw(r_fw, r_imu, cfg.w_tilt, cfg.w_yaw)
+        q["gyro"][seg], q["accel_mag"][seg], q["fused"][seg] = r_gyro.as_quat(), r_meas.as_quat(), fused.as_quat()
+        prev_end = fused[-1]
+    return _result(inp, cfg, q, "complementary")
 
-    # --- velocity and position ---------------------------------------------------------
-    vel, pos = velocity_position(clean, t, acc, rot, segments, calibration, cfg, rate)
+
+def _fill(qs: np.ndarray) -> np.ndarray:
+    return pd.DataFrame(qs).ffill().bfill().to_numpy()
+
+
+def _result(inp: NavInputs, cfg: NavConfig, q: dict[str, np.ndarray], method: str) -> NavResult:
+    if np.isnan(q["fused"]).any():
+        inp.notes.append(f"{int(np.isnan(q['fused']).any(axis=1).sum())} samples in stretches too short to "
+                         "filter: attitude held")
+    rot = Rotation.from_quat(_fill(q["fused"]))
+    vel, pos = velocity_position(inp, rot, cfg)
     eul = rot.as_euler("ZYX")
-    states = pd.DataFrame({"t": t, "roll": eul[:, 2], "pitch": eul[:, 1], "yaw": eul[:, 0]})
+    states = pd.DataFrame({"t": inp.t, "roll": eul[:, 2], "pitch": eul[:, 1], "yaw": eul[:, 0]})
     states[["qx", "qy", "qz", "qw"]] = rot.as_quat()
     states[["vx", "vy", "vz"]] = vel
     states[["x", "y", "z"]] = pos
-    seg_id = np.zeros(n, dtype=int)
-    for k, seg in enumerate(segments):
+    seg_id = np.zeros(len(inp.t), dtype=int)
+    for k, seg in enumerate(inp.segments):
         seg_id[seg] = k
     states["segment"] = seg_id
-    sources = {k: Rotation.from_quat(pd.DataFrame(v).ffill().bfill().to_numpy())
-               for k, v in q.items() if not np.isnan(v).all()}
-    return NavResult(states, sources, calibration, outliers, gaps, notes)
+    sources = {k: Rotation.from_quat(_fill(v)) for k, v in q.items() if not np.isnan(v).all()}
+    return NavResult(states, sources, inp, method)
 
 
-def velocity_position(table: pd.DataFrame, t: np.ndarray, acc: np.ndarray, rot: Rotation, segments: list[slice],
-                      calibration: Calibration | None, cfg: NavConfig, rate: float) -> tuple[np.ndarray, np.ndarray]:
+def velocity_position(inp: NavInputs, rot: Rotation, cfg: NavConfig) -> tuple[np.ndarray, np.ndarray]:
     """World velocity and position: integrated acceleration (R·f + g) complemented by
-    the odometry velocity (horizontal) and the ultrasonic altitude (vertical) with the
-    velocity weight ``cfg.velocity_y``; zero velocity over the still period."""
-    n = len(t)
-    a_w = rot.apply(acc) + GRAVITY_W
-    have_odo = _has(table, ("vx", "vy")) and cfg.velocity_y > 0
+    the odometry velocity (horizontal) and the ultrasonic altitude (vertical), weight
+    ``cfg.velocity_y`` per sample; zero velocity over the still period."""
+    n = len(inp.t)
+    a_w = rot.apply(inp.accel) + GRAVITY_W
     odo_w = None
-    if have_odo:
-        vb = np.column_stack([table["vx"].to_numpy(float), table["vy"].to_numpy(float), np.zeros(n)])
-        if calibration is not None:
-            vb[:, :2] -= calibration.bias("odometry")[:2]
-        odo_w = rot.apply(np.nan_to_num(vb))
-    still_end = calibration.still_end_s if calibration is not None else -math.inf
-    alt = table["altitude"].to_numpy(float) if _has(table, ("altitude",)) and cfg.use_altitude else None
-    vel = np.zeros((n, 3))
-    pos = np.zeros((n, 3))
+    if inp.odometry is not None and cfg.velocity_y > 0:
+        odo_w = rot.apply(np.nan_to_num(np.column_stack([inp.odometry, np.zeros(n)])))
+    still_end = inp.still[1] if inp.still is not None else -math.inf
+    alt = inp.altitude
+    vel, pos = np.zeros((n, 3)), np.zeros((n, 3))
     alpha = 1.0 - cfg.velocity_y
-    for seg in segments:
-        ts = t[seg]
+    base = None
+    if alt is not None and np.isfinite(alt).any():
+        base = alt[np.isfinite(alt)][0]
+    for seg in inp.segments:
+        ts = inp.t[seg]
         a = a_w[seg].copy()
         still = ts <= still_end
         a[still] = 0.0
         v0 = vel[seg.start - 1] if seg.start > 0 else np.zeros(3)
-        v_int = v0 + cumulative_trapezoid(a, ts, axis=0, initial=0.0)
-        v = v_int.copy()
+        v = v0 + cumulative_trapezoid(a, ts, axis=0, initial=0.0)
         if odo_w is not None:
-            err = odo_w[seg][:, :2] - v_int[:, :2]
-            err[still] = -v_int[still, :2]
-            v[:, :2] += run_filter(np.array([1.0 - alpha]), np.array([1.0, -alpha]), err, cfg.zero_phase)
+            err = odo_w[seg][:, :2] - v[:, :2]
+            err[still] = -v[still, :2]
+            v[:, :2] += single_pole(err, alpha, cfg.zero_phase)
         v[still] = 0.0
         p0 = pos[seg.start - 1] if seg.start > 0 else np.zeros(3)
         p = p0 + cumulative_trapezoid(v, ts, axis=0, initial=0.0)
-        if alt is not None:
+        if base is not None:
             a_seg = alt[seg]
             ok = np.isfinite(a_seg)
-            if ok.any():
-                base = alt[np.isfinite(alt)][0]
-                z_meas = np.where(ok, a_seg - base, np.interp(ts, ts[ok], a_seg[ok] - base))
-                err = z_meas - p[:, 2]
-                p[:, 2] += run_filter(np.array([1.0 - alpha]), np.array([1.0, -alpha]), err, cfg.zero_phase)
+            if ok.sum() >= 2:
+                z_meas = np.interp(ts, ts[ok], a_seg[ok]) - base
+                p[:, 2] += single_pole(z_meas - p[:, 2], alpha, cfg.zero_phase)
         vel[seg], pos[seg] = v, p
     return vel, pos
+
+
+def estimate_navigation(nav: NavData, config: NavConfig | None = None,
+                        calibration: Calibration | None = None) -> NavResult:
+    """Fuse a recording's navdata into attitude, velocity and position:
+    complementary filters (default) or, with ``config.method = "ekf"``, the
+    error-state Kalman filter."""
+    cfg = config or NavConfig()
+    inp = prepare(nav, cfg, calibration)
+    if cfg.method == "complementary":
+        return complementary_estimate(inp, cfg)
+    if cfg.method == "ekf":
+        from tofmap.nav.ekf import ekf_estimate
+
+        return ekf_estimate(inp, cfg)
+    raise TofmapError(f"unknown navigation method '{cfg.method}'; known: complementary, ekf")

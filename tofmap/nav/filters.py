@@ -40,10 +40,14 @@ def run_filter(b: np.ndarray, a: np.ndarray, x: np.ndarray, zero_phase: bool) ->
     return y
 
 
-def iir_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, zero_phase: bool = True) -> np.ndarray:
-    """Single-pole low-pass y[k] = (1 − α)·x[k] + α·y[k−1]."""
-    alpha = iir_alpha(cutoff_hz, rate_hz)
+def single_pole(x: np.ndarray, alpha: float, zero_phase: bool = True) -> np.ndarray:
+    """y[k] = (1 − α)·x[k] + α·y[k−1], for a given α in [0, 1)."""
     return run_filter(np.array([1.0 - alpha]), np.array([1.0, -alpha]), x, zero_phase)
+
+
+def iir_lowpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, zero_phase: bool = True) -> np.ndarray:
+    """Single-pole low-pass y[k] = (1 − α)·x[k] + α·y[k−1], α from the cutoff (Hz)."""
+    return single_pole(x, iir_alpha(cutoff_hz, rate_hz), zero_phase)
 
 
 def iir_highpass(x: np.ndarray, cutoff_hz: float, rate_hz: float, zero_phase: bool = True) -> np.ndarray:

@@ -70,6 +70,12 @@ class ImuConfig:
     accel_bias_g: Vec3 = (0.02, 0.02, 0.04)
     gyro_noise_deg_s: Vec3 = (0.042, 0.043, 0.050)
     gyro_bias_deg_s: Vec3 = (0.05, 0.05, 0.05)
+    #: in-run bias drift: random walk of the gyro / accelerometer bias, σ per √s
+    gyro_bias_walk_deg_s_sqrt_s: float = 0.001
+    accel_bias_walk_g_sqrt_s: float = 0.0001
+    #: scale-factor error of each gyro axis, drawn per run as N(0, σ) (1 % is typical for
+    #: consumer MEMS; the real AR.Drone flight's gyro yaw runs ~1.3 % off OptiTrack's)
+    gyro_scale_error: float = 0.01
     #: earth field: total intensity, inclination (downward), declination (from +x)
     mag_field_uT: float = 48.0
     mag_inclination_deg: float = 60.0
@@ -152,7 +158,9 @@ class SimConfig:
             camera=replace(d.camera, depth_noise_m=0.0, depth_noise_rel=0.0, flying_pixel_prob=0.0,
                            dropout_prob=0.0, amplitude_noise=0.0, amplitude_noise_rel=0.0),
             imu=replace(d.imu, accel_noise_g=zero, accel_bias_g=zero, gyro_noise_deg_s=zero,
-                        gyro_bias_deg_s=zero, mag_hard_iron_uT=zero, mag_noise_uT=zero),
+                        gyro_bias_deg_s=zero, gyro_bias_walk_deg_s_sqrt_s=0.0, accel_bias_walk_g_sqrt_s=0.0,
+                        gyro_scale_error=0.0,
+                        mag_hard_iron_uT=zero, mag_noise_uT=zero),
             attitude=replace(d.attitude, noise_deg=zero, slow_error_deg=0.0,
                              yaw_walk_deg_sqrt_s=0.0, takeoff_yaw_jump_deg=0.0, takeoff_tilt_jump_deg=0.0),
             odometry=replace(d.odometry, noise_mm_s=0.0, bias_mm_s=0.0, burst_rate_hz=0.0),

@@ -119,6 +119,24 @@ def workspace(still_s: float) -> Motion:
     return _fit("workspace", duration, tau, pos, euler, [], [FLYING], {"turn_start": start, "turn_end": stop + ramp})
 
 
+def yaw_holds(still_s: float) -> Motion:
+    """The study's static attitude test: the rig on a chair at (0.8, 0.3, 1.0) m holds
+    yaw 0° for the still period (at least 30 s), then is turned by +90° three times
+    (10 °/s, 4 s rate ramps) and held 30 s at 90°, 180° and 270°. State 3 throughout."""
+    rate, ramp, hold = np.radians(10.0), 4.0, 30.0
+    turn = np.radians(90.0) / rate                       # plateau length of one turn
+    first = max(still_s, 30.0)
+    starts = [first + k * (turn + ramp + hold) for k in range(3)]
+    duration = starts[-1] + turn + ramp + hold
+    tau = _grid(duration)
+    yaw = sum(rate * plateau_integral(tau, s0, s0 + turn, ramp) for s0 in starts)
+    pos = np.tile([0.8, 0.3, 1.0], (len(tau), 1))
+    euler = np.column_stack([yaw, np.zeros_like(tau), np.zeros_like(tau)])
+    holds = [(0.0, first)] + [(s0 + turn + ramp, s0 + turn + ramp + hold) for s0 in starts]
+    events = {f"hold{k}_{a}": v for k, h in enumerate(holds) for a, v in zip(("start", "end"), h)}
+    return _fit("yaw-holds", duration, tau, pos, euler, [], [FLYING], events)
+
+
 def hallway(still_s: float) -> Motion:
     """Rig pushed along +x at 0.35 m/s for 49 m (5 s ramps) from x = 4 m, 1 m up,
     with lateral sway, yaw and tilt wobble; still before and 5 s after. State 3."""
@@ -171,7 +189,7 @@ def flight(still_s: float) -> Motion:
                                                                  "touchdown": landed})
 
 
-SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight}
+SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight, "yaw-holds": yaw_holds}
 
 
 def build_motion(scenario: str, still_s: float) -> Motion:

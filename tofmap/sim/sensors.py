@@ -90,10 +90,17 @@ def synthesize(motion: Motion, scene: Scene, cfg: SimConfig, rng: np.random.Gene
     accel_bias = rng.standard_normal(3) * np.asarray(imu.accel_bias_g) * G
     gyro_bias = rng.standard_normal(3) * np.asarray(imu.gyro_bias_deg_s) * DEG
     hard_iron = rng.standard_normal(3) * np.asarray(imu.mag_hard_iron_uT) * 1e-6
-    acc = motion.specific_force(tau) + accel_bias + noise(imu.accel_noise_g) * G
-    gyro = motion.body_rate(tau) + gyro_bias + noise(imu.gyro_noise_deg_s) * DEG
+    def walk(sigma_per_sqrt_s: float) -> np.ndarray:
+        return np.cumsum(rng.standard_normal((n, 3)), axis=0) * sigma_per_sqrt_s * np.sqrt(dt)
+
+    acc = motion.specific_force(tau) + accel_bias + walk(imu.accel_bias_walk_g_sqrt_s) * G \
+        + noise(imu.accel_noise_g) * G
+    gyro_scale = 1.0 + rng.standard_normal(3) * imu.gyro_scale_error
+    gyro = motion.body_rate(tau) * gyro_scale + gyro_bias + walk(imu.gyro_bias_walk_deg_s_sqrt_s) * DEG \
+        + noise(imu.gyro_noise_deg_s) * DEG
     mag = Rinv.apply(earth_field(cfg)) + hard_iron + noise(imu.mag_noise_uT) * 1e-6
     inj.update(accel_bias_g=(accel_bias / G).tolist(), gyro_bias_deg_s=(gyro_bias / DEG).tolist(),
+               gyro_scale=gyro_scale.tolist(),
                mag_hard_iron_uT=(hard_iron * 1e6).tolist(), earth_field_uT=(earth_field(cfg) * 1e6).tolist())
 
     # firmware attitude: slow sinusoidal roll/pitch error, yaw random walk, take-off jump

@@ -1,0 +1,1 @@
+"""Accuracy against ground truth: attitude, trajectories (and later maps)."""
