@@ -10,6 +10,7 @@ import click
 from tofmap import __version__
 from tofmap.errors import TofmapError
 from tofmap.read.recording import FORMATS
+from tofmap.sim.record import SCENARIOS
 
 REC = click.Path(path_type=Path)
 
@@ -44,8 +45,81 @@ def info(rec: Path, fmt: str | None, lenient: bool, as_json: bool):
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
+def _calibration_option(f):
+    return click.option("--calibration", "calibration_path", type=REC, default=None,
+                        help="calib.toml from `tofmap calibrate` (default: calibrate on the still start).")(f)
+
+
 @cli.command()
-@click.argument("scenario", type=click.Choice(["workspace", "hallway", "flight", "yaw-holds"]))
+@click.argument("rec", type=REC)
+@click.option("-o", "--out", type=REC, required=True, help="Output folder.")
+@click.option("--method", type=click.Choice(["complementary", "ekf"]), default="complementary", show_default=True)
+@_calibration_option
+@click.option("--states", "states_name", default="nav_states.csv", show_default=True,
+              help="File name of the states table (.csv, or .parquet with pyarrow installed).")
+@_format_option
+@_lenient_option
+def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, fmt: str | None,
+        lenient: bool):
+    """Fuse REC's navdata into attitude, velocity and position; write them to OUT."""
+    from tofmap.nav.calibration import Calibration
+    from tofmap.nav.config import NavConfig
+    from tofmap.nav.estimate import estimate_navigation
+    from tofmap.nav.outputs import format_navigation_summary, write_navigation
+    from tofmap.read.recording import open_recording
+
+    recording = open_recording(rec, format=fmt, lenient=lenient)
+    if recording.navdata is None:
+        raise TofmapError("the recording has no navdata", path=rec)
+    calibration = Calibration.load(calibration_path) if calibration_path else None
+    cfg = NavConfig(method=method)
+    if calibration is not None:
+        cfg = calibration.apply_to(cfg)
+    result = estimate_navigation(recording.navdata, cfg, calibration)
+    summary = write_navigation(out, result, recording, cfg, states_name)
+    for line in format_navigation_summary(summary):
+        click.echo(line)
+    click.echo(f"wrote {out}/: {states_name}, nav_trajectory.tum, nav_summary.json")
+
+
+@cli.command()
+@click.argument("rec", type=REC)
+@click.option("-o", "--out", type=REC, required=True, help="Calibration file to write (calib.toml).")
+@click.option("--still", "still", default=None, metavar="START:END",
+              help="The still period, seconds from the first sample (default: detected).")
+@click.option("--hold", "holds", multiple=True, metavar="START:END:YAW | START:END:ROLL:PITCH:YAW",
+              help="A stretch of known attitude (s, degrees; yaw may be relative); repeat for each. "
+                   "With holds, the weights x, w_tilt, w_yaw and the hard-iron offset are fitted.")
+@_format_option
+@_lenient_option
+def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], fmt: str | None, lenient: bool):
+    """Compute sensor biases, noise and Allan statistics from still recording REC."""
+    from tofmap.nav.calibration import calibrate_still, format_calibration
+    from tofmap.nav.fit import Hold, fit_to_holds
+    from tofmap.read.recording import open_recording
+
+    recording = open_recording(rec, format=fmt, lenient=lenient)
+    nav_data = recording.navdata
+    if nav_data is None:
+        raise TofmapError("the recording has no navdata", path=rec)
+    span = None
+    if still:
+        try:
+            a, b = (float(v) for v in still.split(":"))
+        except ValueError:
+            raise TofmapError(f"--still '{still}': expected START:END in seconds") from None
+        span = (nav_data.t[0] + a, nav_data.t[0] + b)
+    cal = calibrate_still(nav_data.table, nav_data.rate_hz(), span)
+    if holds:
+        cal = fit_to_holds(nav_data, [Hold.parse(h) for h in holds], cal)
+    cal.save(out)
+    for line in format_calibration(cal, nav_data.t[0]):
+        click.echo(line)
+    click.echo(f"wrote {out}")
+
+
+@cli.command()
+@click.argument("scenario", type=click.Choice(SCENARIOS))
 @click.argument("out", type=REC)
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same recording).")
 @click.option("--frames", type=click.IntRange(min=1), default=None,

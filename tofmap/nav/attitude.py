@@ -95,32 +95,32 @@ def complementary(gyro_att: Rotation, meas_att: Rotation, x: float, zero_phase: 
     measurement (the study's x; α = 1 − x). ``meas_weight`` (N,) in [0, 1] scales
     the measurement's trust per sample (e.g. 0 while accelerating hard): where it is 0
     the error is held, not pulled toward the measurement."""
-    err = (meas_att * gyro_att.inv()).as_rotvec()
-    # keep the error continuous where it crosses ±π (yaw drift of half a turn)
-    err = _unwrap_rotvec(err)
-    if meas_weight is not None:
-        err = _hold_where_untrusted(err, meas_weight)
-    smooth = single_pole(err, 1.0 - x, zero_phase)
+    err = _unwrap_rotvec((meas_att * gyro_att.inv()).as_rotvec())
+    if meas_weight is None:
+        smooth = single_pole(err, 1.0 - x, zero_phase)
+    else:  # normalised weighted low-pass: untrusted samples neither pull nor count
+        w = np.asarray(meas_weight, dtype=float)[:, None]
+        den = single_pole(np.repeat(w, 1, axis=1), 1.0 - x, zero_phase)
+        num = single_pole(err * w, 1.0 - x, zero_phase)
+        smooth = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0)
     return Rotation.from_rotvec(smooth) * gyro_att
 
 
 def _unwrap_rotvec(v: np.ndarray) -> np.ndarray:
-    """Make successive rotation vectors continuous (v and v − 2π·v/|v| are the same rotation)."""
+    """Make successive rotation vectors continuous where they cross |v| = π (v and
+    v − 2π·v/|v| are the same rotation): flip a sample when the flipped form lies
+    closer to its predecessor."""
+    n = np.linalg.norm(v, axis=1)
+    cand = np.flatnonzero(n > np.pi / 2)
+    if not len(cand):
+        return v
     out = v.copy()
-    for k in range(1, len(out)):
-        n = np.linalg.norm(out[k])
-        if n > np.pi / 2:
-            alt = out[k] - 2 * np.pi * out[k] / n
-            if np.linalg.norm(alt - out[k - 1]) < np.linalg.norm(out[k] - out[k - 1]):
-                out[k] = alt
-    return out
-
-
-def _hold_where_untrusted(err: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Blend each error sample toward the last trusted one by (1 − weight)."""
-    out = err.copy()
-    for k in range(1, len(out)):
-        out[k] = weight[k] * err[k] + (1.0 - weight[k]) * out[k - 1]
+    for k in cand:  # only the samples near half a turn, usually none
+        if k == 0:
+            continue
+        alt = out[k] - 2 * np.pi * out[k] / n[k]
+        if np.linalg.norm(alt - out[k - 1]) < np.linalg.norm(out[k] - out[k - 1]):
+            out[k] = alt
     return out
 
 

@@ -20,13 +20,18 @@ from scipy.spatial.transform import Rotation
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.nav.noise import noise_stats
+from tofmap.nav.outliers import replace_outliers
 from tofmap.units import STANDARD_GRAVITY
 
 SENSORS = {"accel": ("ax", "ay", "az"), "gyro": ("gx", "gy", "gz"), "mag": ("mx", "my", "mz"),
            "odometry": ("vx", "vy", "vz"), "firmware": ("roll", "pitch", "yaw")}
-#: still-detection floors: a window moves when its std exceeds max(5 × the first
-#: window's std, this floor) or its mean leaves the first window's by as much
-STILL_FLOOR = {"gyro": math.radians(0.5), "accel": 0.02 * STANDARD_GRAVITY}
+#: still detection: a 1 s window moves when its spread exceeds max(5 × the first
+#: window's, STILL_STD_FLOOR) or its mean leaves the first window's by more than
+#: max(6 standard errors, STILL_MEAN_FLOOR); the still period ends STILL_MARGIN_S
+#: before the first moving window
+STILL_STD_FLOOR = {"gyro": math.radians(0.5), "accel": 0.02 * STANDARD_GRAVITY}
+STILL_MEAN_FLOOR = {"gyro": math.radians(0.02), "accel": 0.005 * STANDARD_GRAVITY}
+STILL_MARGIN_S = 0.5
 STILL_WINDOW_S = 1.0
 
 
@@ -55,9 +60,26 @@ class Calibration:
     #: "velocity" (accelerometer vs odometry); see ``crossover_hz``
     suggested_cutoffs_hz: dict[str, float] = field(default_factory=dict)
     mag_hard_iron: list[float] | None = None          # T, body axes (from yaw holds)
-    complementary_x: float | None = None              # fitted weights, see tofmap.nav.attitude
-    firmware_w: float | None = None
+    complementary_x: float | None = None              # weights fitted to holds (tofmap.nav.fit)
+    w_tilt: float | None = None
+    w_yaw: float | None = None
     fit_rmse_deg: float | None = None
+
+    def with_biases_from(self, other: "Calibration") -> "Calibration":
+        """This calibration with the still period and per-sensor statistics of ``other``
+        (a fresh still calibration of the recording at hand: biases change from run to
+        run), keeping this one's hard-iron offset and fitted weights."""
+        from dataclasses import replace
+
+        return replace(self, still_start_s=other.still_start_s, still_end_s=other.still_end_s,
+                       rate_hz=other.rate_hz, sensors=other.sensors, suggested_cutoffs_hz=other.suggested_cutoffs_hz)
+
+    def apply_to(self, config):
+        """``config`` (a NavConfig) with the weights this calibration fitted, if any."""
+        from dataclasses import replace
+
+        fitted = {k: getattr(self, k) for k in ("complementary_x", "w_tilt", "w_yaw") if getattr(self, k) is not None}
+        return replace(config, **fitted)
 
     def bias(self, sensor: str) -> np.ndarray:
         s = self.sensors.get(sensor)
@@ -94,36 +116,45 @@ def _rolling(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def detect_still(table: pd.DataFrame, rate_hz: float) -> tuple[float, float]:
     """The still period at the start, (t_start, t_end) in s: the first run of 1 s
-    windows whose gyro and accelerometer mean and spread stay near the first window's."""
+    windows whose gyro and accelerometer mean and spread (outliers replaced) stay near
+    the first window's."""
+    return _detect_still(replace_outliers(table)[0], rate_hz)
+
+
+def _detect_still(table: pd.DataFrame, rate_hz: float) -> tuple[float, float]:
     t = table["t"].to_numpy()
     n = max(int(round(STILL_WINDOW_S * rate_hz)), 2)
     if len(t) < 2 * n:
         raise TofmapError(f"too short to find a still period: {len(t)} samples, need at least {2 * n}")
     moving = np.zeros(len(t) // n, dtype=bool)
     used = False
-    for sensor, floor in STILL_FLOOR.items():
+    for sensor, std_floor in STILL_STD_FLOOR.items():
         cols = [c for c in SENSORS[sensor] if c in table]
         if not cols:
             continue
         used = True
         mean, std = _rolling(table[cols].to_numpy(dtype=float), n)
-        ref_std = std[0]
-        lim = np.maximum(5 * ref_std, floor)
-        moving |= (std > lim).any(axis=1) | (np.abs(mean - mean[0]) > lim).any(axis=1)
+        std_lim = np.maximum(5 * std[0], std_floor)
+        mean_lim = np.maximum(6 * std[0] / math.sqrt(n), STILL_MEAN_FLOOR[sensor])
+        moving |= (std > std_lim).any(axis=1) | (np.abs(mean - mean[0]) > mean_lim).any(axis=1)
     if not used:
         raise TofmapError("no gyroscope or accelerometer columns to find a still period in")
     first_moving = int(np.argmax(moving)) if moving.any() else len(moving)
     if first_moving == 0:
         raise TofmapError("the recording does not start still (first second already moving)")
     end = min(first_moving * n, len(t)) - 1
+    if first_moving < len(moving):
+        end = max(int(np.searchsorted(t, t[end] - STILL_MARGIN_S)), min(n, len(t)) - 1)
     return float(t[0]), float(t[end])
 
 
 def calibrate_still(table: pd.DataFrame, rate_hz: float, still: tuple[float, float] | None = None) -> Calibration:
     """Bias, noise and Allan statistics of every sensor over the still period
-    (detected when ``still`` is None). Accelerometer bias assumes a level still."""
+    (detected when ``still`` is None), after outlier replacement. Accelerometer bias
+    assumes a level still."""
+    table, _ = replace_outliers(table)
     t = table["t"].to_numpy()
-    t0, t1 = still if still is not None else detect_still(table, rate_hz)
+    t0, t1 = still if still is not None else _detect_still(table, rate_hz)
     sel = (t >= t0) & (t <= t1)
     if sel.sum() < 10:
         raise TofmapError(f"the still period {t0:.3f}–{t1:.3f} s holds only {int(sel.sum())} samples")
@@ -166,24 +197,55 @@ def crossover_hz(fast_density: float, fast_instability: float, slow_density: flo
     return float(np.clip(1.0 / (2 * math.pi * taus[k]), 0.005, 5.0))
 
 
-def fit_hard_iron(mag: np.ndarray, attitude: Rotation, min_span_deg: float = 60.0) -> np.ndarray | None:
-    """The magnetometer's horizontal hard-iron offset (T, body axes; z left 0) from a
-    stretch where the attitude (e.g. the integrated gyro, good over short times but
-    with an unknown yaw offset) turns through at least ``min_span_deg`` of yaw.
+def fit_hard_iron(mag: np.ndarray | list[np.ndarray], attitude: Rotation | list[Rotation],
+                  min_span_deg: float = 60.0) -> np.ndarray | None:
+    """The magnetometer's horizontal hard-iron offset (T, body axes; z left 0) from
+    stretches where the attitude (e.g. the integrated gyro, good over short times but
+    with an unknown yaw offset per stretch) turns through at least ``min_span_deg`` of
+    yaw in all.
 
-    Levelled by the attitude's roll and pitch, the field is m_h,k = Rz(ψ_k)ᵀ·u + c with
-    u the (unknown) horizontal earth field and c the offset: linear least squares in
-    (u, c). None when the heading range is too small to separate u from c."""
-    eul = attitude.as_euler("ZYX")
-    yaw = np.unwrap(eul[:, 0])
-    if np.degrees(yaw.max() - yaw.min()) < min_span_deg:
+    Levelled by the attitude's roll and pitch, the field is m_h,k = Rz(ψ_k)ᵀ·u_s + c,
+    with u_s the horizontal earth field as stretch s sees it and c the offset: linear
+    least squares in (u_1 … u_S, c). None when the heading range is too small."""
+    mags = mag if isinstance(mag, list) else [mag]
+    atts = attitude if isinstance(attitude, list) else [attitude]
+    rows, rhs, span = [], [], 0.0
+    for s, (m, r) in enumerate(zip(mags, atts)):
+        eul = r.as_euler("ZYX")
+        yaw = np.unwrap(eul[:, 0])
+        span += float(np.degrees(yaw.max() - yaw.min()))
+        mh = Rotation.from_euler("YX", eul[:, 1:3]).apply(m)[:, :2]
+        c, sn = np.cos(yaw), np.sin(yaw)
+        block = np.zeros((2 * len(yaw), 2 * len(mags) + 2))
+        block[: len(yaw), 2 * s], block[: len(yaw), 2 * s + 1] = c, sn
+        block[len(yaw):, 2 * s], block[len(yaw):, 2 * s + 1] = -sn, c
+        block[: len(yaw), -2], block[len(yaw):, -1] = 1.0, 1.0
+        rows.append(block)
+        rhs.append(np.concatenate([mh[:, 0], mh[:, 1]]))
+    if span < min_span_deg:
         return None
-    tilt = Rotation.from_euler("YX", eul[:, 1:3])
-    mh = tilt.apply(mag)[:, :2]
-    c, s = np.cos(yaw), np.sin(yaw)
-    ones, zeros = np.ones_like(c), np.zeros_like(c)
-    a = np.concatenate([np.column_stack([c, s, ones, zeros]), np.column_stack([-s, c, zeros, ones])])
-    b = np.concatenate([mh[:, 0], mh[:, 1]])
+    a, b = np.concatenate(rows), np.concatenate(rhs)
     ok = np.isfinite(b)
     sol, *_ = np.linalg.lstsq(a[ok], b[ok], rcond=None)
-    return np.array([sol[2], sol[3], 0.0])
+    return np.array([sol[-2], sol[-1], 0.0])
+
+
+def format_calibration(cal: Calibration, t0: float) -> list[str]:
+    """The calibration as lines for people (biases and noise in readable units)."""
+    units = {"accel": ("mg", 1e3 / STANDARD_GRAVITY), "gyro": ("°/s", 180 / math.pi), "mag": ("µT", 1e6),
+             "odometry": ("mm/s", 1e3), "firmware": ("°", 180 / math.pi)}
+    lines = [f"still period {cal.still_start_s - t0:.2f}–{cal.still_end_s - t0:.2f} s at {cal.rate_hz:.1f} Hz"]
+    for name, s in cal.sensors.items():
+        unit, k = units[name]
+        fmt = lambda v: ", ".join(f"{x * k:.4g}" for x in v)  # noqa: E731
+        lines.append(f"  {name:9s} bias ({fmt(s.bias)}) {unit}   noise σ ({fmt(s.noise_std)}) {unit}   "
+                     f"bias instability ({fmt(s.bias_instability)}) {unit}")
+    for what, fc in cal.suggested_cutoffs_hz.items():
+        lines.append(f"  noise-only {what} crossover {fc:.3f} Hz (an upper bound: motion adds error that still "
+                     "data cannot show)")
+    if cal.mag_hard_iron is not None:
+        lines.append(f"  magnetometer hard-iron offset ({', '.join(f'{v * 1e6:.2f}' for v in cal.mag_hard_iron)}) µT")
+    if cal.complementary_x is not None:
+        lines.append(f"  fitted to the holds: x = {cal.complementary_x:g}, w_tilt = {cal.w_tilt:g}, "
+                     f"w_yaw = {cal.w_yaw:g}; hold RMS error {cal.fit_rmse_deg:.3f}°")
+    return lines

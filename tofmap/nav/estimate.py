@@ -29,6 +29,9 @@ GRAVITY_W = np.array([0.0, 0.0, -STANDARD_GRAVITY])
 #: AR.Drone control states in which it sits on the ground (default, init, landed);
 #: its firmware attitude jumps when it leaves or enters them
 LANDED_STATES = (0, 1, 2)
+#: after a gap shorter than this (s) the attitude carries on from before it; after a
+#: longer one, tilt restarts from the accelerometer
+CARRY_ATTITUDE_GAP_S = 5.0
 #: low-pass (Hz) on the odometry velocity before it is differentiated into an acceleration
 ODOMETRY_ACCEL_CUTOFF_HZ = 1.0
 
@@ -93,8 +96,9 @@ def segments_between_gaps(t: np.ndarray, gap_s: float) -> list[slice]:
 
 
 def prepare(nav: NavData, cfg: NavConfig, calibration: Calibration | None = None) -> NavInputs:
-    """Replace outliers, find gaps, calibrate on the still period (unless given a
-    calibration), subtract biases."""
+    """Replace outliers, find gaps, calibrate on the recording's still period (biases
+    change from run to run: a given calibration contributes its hard-iron offset, and
+    its biases only where the recording does not start still), subtract biases."""
     table = nav.table
     if nav.axes != "body":
         raise TofmapError(f"navigation needs body-axis navdata; this is in {nav.axes} axes", path=nav.path)
@@ -109,11 +113,15 @@ def prepare(nav: NavData, cfg: NavConfig, calibration: Calibration | None = None
     t = clean["t"].to_numpy(dtype=float).copy()
     rate = nav.rate_hz()
     still = None
-    if calibration is None and cfg.calibrate_from_still:
+    if cfg.calibrate_from_still:
         try:
-            calibration = calibrate_still(clean, rate)
+            own = calibrate_still(table, rate)
+            calibration = own if calibration is None else calibration.with_biases_from(own)
         except TofmapError as exc:
-            notes.append(f"no still calibration ({exc.message}); biases not removed")
+            if calibration is None:
+                notes.append(f"no still calibration ({exc.message}); biases not removed")
+            else:
+                notes.append(f"no still period ({exc.message}): biases taken from the calibration file")
     if calibration is not None:
         still = (calibration.still_start_s, calibration.still_end_s)
     gyro = _columns(clean, ("gx", "gy", "gz"))
@@ -186,56 +194,83 @@ def _odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarr
     return aw
 
 
+def _hard_iron_from_turns(inp: NavInputs) -> np.ndarray | None:
+    """Hard-iron offset (T) fitted over every gap-free stretch against its gyro
+    attitude (good over such times, up to a yaw offset per stretch); noted either way."""
+    mags, atts = [], []
+    for seg in inp.segments:
+        f = inp.accel[seg]
+        roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[:50].mean(axis=0, keepdims=True)))
+        atts.append(att.integrate_gyro(inp.t[seg], inp.gyro[seg], Rotation.from_euler("ZYX", [0.0, pitch0, roll0])))
+        mags.append(inp.mag[seg])
+    offset = fit_hard_iron(mags, atts)
+    if offset is None:
+        inp.notes.append("heading range too small to estimate the magnetometer's hard-iron offset")
+    else:
+        inp.notes.append(f"magnetometer hard-iron offset estimated from the turns: "
+                         f"{np.round(offset[:2] * 1e6, 2).tolist()} µT (x, y)")
+    return offset
+
+
 def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
     """Attitude by complementary filtering on SO(3) (``tofmap.nav.attitude``), fused
     with the firmware estimate; velocity and position by ``velocity_position``."""
     n = len(inp.t)
-    q = {k: np.full((n, 4), np.nan) for k in ("gyro", "accel_mag", "firmware", "fused")}
+    q = {k: np.full((n, 4), np.nan) for k in ("gyro", "accel_mag", "imu")}
     x = cfg.complementary_x
-    hard_iron_done = inp.calibration is not None and inp.calibration.mag_hard_iron is not None
-    yaw0 = None
+    hard_iron = None
+    if inp.mag is not None and not (inp.calibration is not None and inp.calibration.mag_hard_iron is not None):
+        hard_iron = _hard_iron_from_turns(inp)
+    yaw0 = float(inp.firmware[0, 2]) if inp.firmware is not None else None
+    yaw_offset = None  # magnetic heading → world yaw, fixed for the whole recording
     prev_end: Rotation | None = None
+    yaw_fw_offset = 0.0
     for seg in inp.segments:
         ts, f, w = inp.t[seg], inp.accel[seg], inp.gyro[seg]
         head = slice(0, max(2, min(len(ts), int(0.5 * inp.rate_hz))))
-        roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[head].mean(axis=0, keepdims=True)))
         fw = inp.firmware[seg] if inp.firmware is not None else None
-        if yaw0 is None:
-            yaw0 = float(fw[0, 2]) if fw is not None else 0.0
-        start_yaw = prev_end.as_euler("ZYX")[0] if prev_end is not None else yaw0
-        r_gyro = att.integrate_gyro(ts, w, Rotation.from_euler("ZYX", [start_yaw, pitch0, roll0]))
-        m = None if inp.mag is None else inp.mag[seg]
-        if m is not None and not hard_iron_done:
-            offset = fit_hard_iron(m, r_gyro)
-            if offset is not None:
-                m = m - offset
-                inp.notes.append(f"magnetometer hard-iron offset estimated from the turns: "
-                                 f"{np.round(offset * 1e6, 2).tolist()} µT (x, y)")
+        m = None if inp.mag is None else inp.mag[seg] - (0.0 if hard_iron is None else hard_iron)
+        if prev_end is None:
+            roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[head].mean(axis=0, keepdims=True)))
+            initial = Rotation.from_euler("ZYX", [yaw0 or 0.0, pitch0, roll0])
+        else:  # after a gap: tilt carries on (or restarts from gravity after a long one) ...
+            _, pitch0, roll0 = prev_end.as_euler("ZYX")
+            if ts[0] - inp.t[seg.start - 1] >= CARRY_ATTITUDE_GAP_S:
+                roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[head].mean(axis=0, keepdims=True)))
+            # ... and heading restarts from the absolute references, which saw the gap's turning
+            if m is not None and yaw_offset is not None:
+                heading = att.heading_from_mag(m[head], np.full(len(m[head]), roll0), np.full(len(m[head]), pitch0))
+                start_yaw = float(np.angle(np.mean(np.exp(1j * (heading + yaw_offset)))))
+            elif fw is not None:
+                start_yaw = float(fw[0, 2]) + yaw_fw_offset
             else:
-                inp.notes.append("heading range too small to estimate the magnetometer's hard-iron offset")
+                start_yaw = prev_end.as_euler("ZYX")[0]
+            initial = Rotation.from_euler("ZYX", [start_yaw, pitch0, roll0])
+        r_gyro = att.integrate_gyro(ts, w, initial)
         if inp.odometry is not None and cfg.velocity_aided_tilt:
             f = f - r_gyro.inv().apply(_odometry_accel_world(inp, r_gyro, seg))
         yaw_fallback = fw[:, 2] if fw is not None else r_gyro.as_euler("ZYX")[:, 0]
-        yaw_offset = 0.0
-        if m is not None:
-            r_tilt = att.attitude_from_accel_mag(f, None)
-            eul = r_tilt.as_euler("ZYX")
-            heading = att.heading_from_mag(m, eul[:, 2], eul[:, 1])
-            # align the magnetic heading to the estimate's yaw over the segment's start
-            ref_yaw = r_gyro.as_euler("ZYX")[head, 0]
-            yaw_offset = float(np.angle(np.mean(np.exp(1j * (ref_yaw - heading[head])))))
-        r_meas = att.attitude_from_accel_mag(f, m, yaw_offset, yaw_fallback=yaw_fallback)
+        if m is not None and yaw_offset is None:
+            eul = att.attitude_from_accel_mag(f[head], None).as_euler("ZYX")
+            heading = att.heading_from_mag(m[head], eul[:, 2], eul[:, 1])
+            ref_yaw = r_gyro.as_euler("ZYX")[head, 0]  # the world yaw: first firmware yaw, else 0
+            if yaw0 is None:
+                ref_yaw = heading  # without firmware, world yaw zero is magnetic north
+            yaw_offset = float(np.angle(np.mean(np.exp(1j * (ref_yaw - heading)))))
+        r_meas = att.attitude_from_accel_mag(f, m, yaw_offset or 0.0, yaw_fallback=yaw_fallback)
         trust = att.accel_trust(f, cfg.accel_trust_width_g)
         r_imu = att.complementary(r_gyro, r_meas, x, cfg.zero_phase, trust)
-        fused = r_imu
-        if fw is not None:
-            state = inp.state[seg] if inp.state is not None else None
-            r_fw = firmware_attitude(fw, state, r_imu, cfg.firmware_window)
-            q["firmware"][seg] = r_fw.as_quat()
-            if cfg.w_tilt < 1.0 or cfg.w_yaw < 1.0:
-                fused = att.blend_tilt_yaw(r_fw, r_imu, cfg.w_tilt, cfg.w_yaw)
-        q["gyro"][seg], q["accel_mag"][seg], q["fused"][seg] = r_gyro.as_quat(), r_meas.as_quat(), fused.as_quat()
-        prev_end = fused[-1]
+        q["gyro"][seg], q["accel_mag"][seg], q["imu"][seg] = r_gyro.as_quat(), r_meas.as_quat(), r_imu.as_quat()
+        prev_end = r_imu[-1]
+        if fw is not None:  # the firmware's yaw against ours at the end, for a restart after a gap
+            yaw_fw_offset = float(np.angle(np.exp(1j * (r_imu[-1].as_euler("ZYX")[0] - fw[-1, 2]))))
+    q["fused"] = q.pop("imu")
+    if inp.firmware is not None:  # over the whole recording, so that its jumps are removed once
+        r_imu = Rotation.from_quat(_fill(q["fused"]))
+        r_fw = firmware_attitude(inp.firmware, inp.state, r_imu, cfg.firmware_window)
+        q["firmware"] = r_fw.as_quat()
+        if cfg.w_tilt < 1.0 or cfg.w_yaw < 1.0:
+            q["fused"] = att.blend_tilt_yaw(r_fw, r_imu, cfg.w_tilt, cfg.w_yaw).as_quat()
     return _result(inp, cfg, q, "complementary")
 
 
@@ -306,8 +341,11 @@ def estimate_navigation(nav: NavData, config: NavConfig | None = None,
                         calibration: Calibration | None = None) -> NavResult:
     """Fuse a recording's navdata into attitude, velocity and position:
     complementary filters (default) or, with ``config.method = "ekf"``, the
-    error-state Kalman filter."""
+    error-state Kalman filter. A given ``calibration`` replaces the still calibration
+    and brings its fitted weights."""
     cfg = config or NavConfig()
+    if calibration is not None:
+        cfg = calibration.apply_to(cfg)
     inp = prepare(nav, cfg, calibration)
     if cfg.method == "complementary":
         return complementary_estimate(inp, cfg)

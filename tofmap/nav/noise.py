@@ -16,7 +16,7 @@ class NoiseStats:
     """Statistics of one sensor axis over still data, in that axis' SI unit."""
 
     mean: float
-    std: float
+    std: float                    # white-noise σ per sample (from first differences)
     noise_density: float          # white-noise density, unit/√Hz (= std / √rate)
     bias_instability: float       # unit, from the Allan-deviation minimum
     allan_tau_min_s: float        # averaging time of the minimum (s)
@@ -49,7 +49,8 @@ def noise_stats(x: np.ndarray, rate_hz: float) -> NoiseStats:
     x = x[np.isfinite(x)]
     taus, adev = allan_deviation(x - x.mean(), rate_hz)
     k = int(np.argmin(adev)) if len(adev) else 0
-    std = float(x.std(ddof=1)) if len(x) > 1 else float("nan")
+    # white-noise σ from first differences (σ·√2 for white noise), blind to slow bias drift
+    std = float(np.diff(x).std(ddof=1) / math.sqrt(2)) if len(x) > 2 else float("nan")
     return NoiseStats(
         mean=float(x.mean()), std=std, noise_density=std / math.sqrt(rate_hz),
         bias_instability=float(adev[k] / BIAS_INSTABILITY_FACTOR) if len(adev) else float("nan"),
