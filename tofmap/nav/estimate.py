@@ -34,6 +34,8 @@ LANDED_STATES = (0, 1, 2)
 CARRY_ATTITUDE_GAP_S = 5.0
 #: low-pass (Hz) on the odometry velocity before it is differentiated into an acceleration
 ODOMETRY_ACCEL_CUTOFF_HZ = 1.0
+#: low-pass (Hz) on the ultrasonic altitude before it is differentiated into a vertical velocity
+ALTITUDE_RATE_CUTOFF_HZ = 2.0
 
 
 @dataclass
@@ -324,15 +326,21 @@ def velocity_position(inp: NavInputs, rot: Rotation, cfg: NavConfig) -> tuple[np
             err = odo_w[seg][:, :2] - v[:, :2]
             err[still] = -v[still, :2]
             v[:, :2] += single_pole(err, alpha, cfg.zero_phase)
+        z_meas = None
+        if base is not None and np.isfinite(alt[seg]).sum() >= 4:
+            a_seg = alt[seg]
+            ok = np.isfinite(a_seg)
+            z_meas = np.interp(ts, ts[ok], a_seg[ok]) - base
+            # the altitude's rate (low-passed) steadies the vertical velocity, as odometry does the horizontal
+            vz_meas = np.gradient(iir_lowpass(z_meas, ALTITUDE_RATE_CUTOFF_HZ, inp.rate_hz), ts)
+            err = vz_meas - v[:, 2]
+            err[still] = -v[still, 2]
+            v[:, 2] += single_pole(err, alpha, cfg.zero_phase)
         v[still] = 0.0
         p0 = pos[seg.start - 1] if seg.start > 0 else np.zeros(3)
         p = p0 + cumulative_trapezoid(v, ts, axis=0, initial=0.0)
-        if base is not None:
-            a_seg = alt[seg]
-            ok = np.isfinite(a_seg)
-            if ok.sum() >= 2:
-                z_meas = np.interp(ts, ts[ok], a_seg[ok]) - base
-                p[:, 2] += single_pole(z_meas - p[:, 2], alpha, cfg.zero_phase)
+        if z_meas is not None:
+            p[:, 2] += single_pole(z_meas - p[:, 2], alpha, cfg.zero_phase)
         vel[seg], pos[seg] = v, p
     return vel, pos
 

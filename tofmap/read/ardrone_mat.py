@@ -144,7 +144,13 @@ def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory:
     good = np.isfinite(pos).all(axis=0) & np.isfinite(quat).all(axis=1) & (np.abs(norm - 1) < 0.1)
     for k in np.flatnonzero(~good):
         report.add("optitrack", "poses without a finite position and unit quaternion, dropped", f"sample {k}")
-    idx = np.flatnonzero(good)
+    # the exporter holds the last pose while the markers are lost: an exact repeat is no measurement
+    held = np.zeros(len(t), dtype=bool)
+    held[1:] = np.all(pos[:, 1:] == pos[:, :-1], axis=0) & np.all(quat[1:] == quat[:-1], axis=1)
+    for k in np.flatnonzero(held & good):
+        report.add("optitrack", "poses repeating the previous one exactly (marker dropout held), dropped",
+                   f"sample {k}")
+    idx = np.flatnonzero(good & ~held)
     idx = idx[_increasing(t[idx], "optitrack", report)]
     if len(idx) == 0:
         raise TofmapError("no valid OptiTrack poses", path=ot.path, field=f"{ot.name}.orient")

@@ -1,0 +1,1 @@
+"""Frames: from a raw ToF frame to a cloud ready for registration."""

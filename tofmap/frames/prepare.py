@@ -1,0 +1,138 @@
+"""Frame preparation for registration: range and confidence filtering, KNN denoising,
+normals, voxel downsampling. Everything in the camera frame C, metres.
+
+KNN denoising is the study's: a point is removed when it has fewer than k neighbours
+within T metres. On organised frames the neighbours are searched in the pixel window
+around each point (vectorised over the image; a ToF pixel's 3-D neighbours within
+T are its image neighbours: at 4 m a Pico Flexx pixel spans 2 cm, so T = 0.1 m is
+within ±5 pixels), on unorganised clouds with a KD-tree (scipy cKDTree, k-th
+neighbour distance ≤ T).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from tofmap.read.frames import Frame
+
+
+@dataclass
+class FramePrepConfig:
+    """Settings of ``prepare_frame`` (metres; confidence in [0, 1])."""
+
+    min_range_m: float = 0.1
+    max_range_m: float = 4.0
+    min_confidence: float = 0.05
+    knn_k: int = 3                 # neighbours needed within knn_radius_m to keep a point
+    knn_radius_m: float = 0.1
+    knn_window_px: int = 5         # half-width of the pixel window searched on organised frames
+    voxel_m: float = 0.05          # downsampling for registration
+    normal_radius_m: float = 0.15
+    normal_max_nn: int = 20
+
+
+@dataclass
+class PreparedFrame:
+    """A frame ready for registration: ``points`` (M, 3) all kept points and ``cloud``
+    the voxel-downsampled open3d cloud with normals (camera frame); counts of removed
+    points per reason."""
+
+    index: int
+    t: float
+    points: np.ndarray
+    cloud: o3d.geometry.PointCloud
+    removed: dict[str, int]
+
+
+def range_confidence_mask(frame: Frame, cfg: FramePrepConfig) -> tuple[np.ndarray, dict[str, int]]:
+    """Valid pixels inside the range limits and above the confidence threshold."""
+    valid = frame.valid
+    rng = np.linalg.norm(np.nan_to_num(frame.xyz), axis=-1)
+    in_range = (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m)
+    keep = valid & in_range
+    removed = {"invalid": int((~valid).sum()), "range": int((valid & ~in_range).sum())}
+    if frame.confidence is not None and cfg.min_confidence > 0:
+        conf_ok = frame.confidence >= cfg.min_confidence
+        removed["confidence"] = int((keep & ~conf_ok).sum())
+        keep &= conf_ok
+    return keep, removed
+
+
+def knn_denoise_organised(xyz: np.ndarray, keep: np.ndarray, k: int, radius: float, window: int) -> np.ndarray:
+    """Pixels of ``keep`` that have at least ``k`` kept neighbours within ``radius`` (m)
+    inside the (2·window + 1)² pixel window. Rings of pixels are searched outward, and
+    a ring only for the pixels still short of k neighbours (usually few after the first)."""
+    h, w = keep.shape
+    pad = np.full((h + 2 * window, w + 2 * window, 3), np.nan, dtype=np.float32)
+    pad[window:window + h, window:window + w] = np.where(keep[..., None], xyz, np.nan)
+    rows, cols = np.nonzero(keep)
+    centre = pad[rows + window, cols + window]
+    count = np.zeros(len(rows), dtype=np.int32)
+    r2 = np.float32(radius * radius)
+    todo = np.arange(len(rows))
+    for ring in range(1, window + 1):
+        offsets = [(dy, dx) for dy in range(-ring, ring + 1) for dx in range(-ring, ring + 1)
+                   if max(abs(dy), abs(dx)) == ring]
+        r, c, p = rows[todo] + window, cols[todo] + window, centre[todo]
+        for dy, dx in offsets:
+            d2 = ((pad[r + dy, c + dx] - p) ** 2).sum(axis=-1)
+            count[todo] += d2 <= r2  # NaN compares False
+        todo = todo[count[todo] < k]
+        if not len(todo):
+            break
+    out = np.zeros_like(keep)
+    out[rows, cols] = count >= k
+    return out
+
+
+def knn_denoise_points(points: np.ndarray, k: int, radius: float) -> np.ndarray:
+    """Mask of points with at least ``k`` other points within ``radius`` (m): KD-tree."""
+    if len(points) <= k:
+        return np.zeros(len(points), dtype=bool)
+    d, _ = cKDTree(points).query(points, k=k + 1, distance_upper_bound=radius, workers=-1)
+    return np.isfinite(d[:, k])
+
+
+def organised_normals(xyz: np.ndarray) -> np.ndarray:
+    """Per-pixel unit normals (H, W, 3) from central differences on the image grid,
+    oriented toward the camera (NaN where a neighbour is missing)."""
+    dx = np.full_like(xyz, np.nan)
+    dy = np.full_like(xyz, np.nan)
+    dx[:, 1:-1] = xyz[:, 2:] - xyz[:, :-2]
+    dy[1:-1] = xyz[2:] - xyz[:-2]
+    n = np.cross(dx, dy)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    flip = (n * xyz).sum(axis=-1) > 0  # the camera is at the origin: normals face it
+    n[flip] *= -1
+    return n
+
+
+def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
+    """Filter, denoise, downsample and attach normals."""
+    if frame.organised:
+        keep, removed = range_confidence_mask(frame, cfg)
+        kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
+        removed["knn"] = int((keep & ~kept).sum())
+        normals = organised_normals(frame.xyz)
+        good_n = kept & np.isfinite(normals).all(axis=-1)
+        pts = frame.xyz[kept].astype(np.float64)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.xyz[good_n].astype(np.float64)))
+        cloud.normals = o3d.utility.Vector3dVector(normals[good_n].astype(np.float64))
+        cloud = cloud.voxel_down_sample(cfg.voxel_m)
+        cloud.normalize_normals()
+    else:
+        pts = frame.points()
+        rng = np.linalg.norm(pts, axis=1)
+        in_range = (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m)
+        removed = {"range": int((~in_range).sum())}
+        pts = pts[in_range]
+        ok = knn_denoise_points(pts, cfg.knn_k, cfg.knn_radius_m)
+        removed["knn"] = int((~ok).sum())
+        pts = pts[ok]
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.voxel_m)
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
+        cloud.orient_normals_towards_camera_location(np.zeros(3))
+    return PreparedFrame(frame.index, frame.t, pts, cloud, removed)
