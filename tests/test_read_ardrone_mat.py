@@ -130,7 +130,10 @@ def test_real_flight():
     assert 8.8 < still["az"].mean() < 10.3 and abs(still["ax"].mean()) < 0.5 and abs(still["ay"].mean()) < 0.5
     assert nav.table[["gx", "gy", "gz"]].notna().all().all()  # the gyro shares the navdata stamps
     assert nav.table["altitude"].max() == pytest.approx(0.809)
-    assert len(traj) == 4320
+    # 617 of the 4320 OptiTrack samples repeat the previous pose exactly (marker dropouts held by the
+    # exporter, up to 0.3 s): they are dropped and counted, never used as measurements
+    held = nav.report.count("optitrack", "poses repeating the previous one exactly (marker dropout held), dropped")
+    assert held == 617 and len(traj) == 4320 - held
     # OptiTrack yaw follows the firmware yaw through a full turn, up to a constant offset
     t = nav.t[(nav.t > traj.t[0]) & (nav.t < traj.t[-1])]
     ot_yaw = Slerp(traj.t, traj.rotations)(t).as_euler("ZYX")[:, 0]

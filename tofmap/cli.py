@@ -84,6 +84,94 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 
 @cli.command()
 @click.argument("rec", type=REC)
+@click.option("-o", "--out", type=REC, required=True, help="Output folder for the model.")
+@click.option("--method", type=click.IntRange(1, 4), default=4, show_default=True,
+              help="1 navigation only, 2 weighted navigation + ICP, 3 ICP only, 4 navigation then ICP.")
+@click.option("--nav-weight", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+              help="Method 2: weight W_n of the navigation (W_ICP = 1 − W_n).")
+@click.option("--segment", type=click.IntRange(min=2), default=100, show_default=True,
+              help="Frames per segment; consecutive segments are aligned by ICP.")
+@click.option("--no-stitch", is_flag=True, help="Do not align segments to each other.")
+@click.option("--time-offset", type=float, default=None,
+              help="Camera clock − navdata clock, s (default: the recording's known offset).")
+@click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
+              help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")
+@click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
+              help="KNN denoising radius T, m.")
+@click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
+              help="Map voxel size, m.")
+@click.option("--mesh", type=click.Choice(["tsdf", "none"]), default="tsdf", show_default=True)
+@click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
+              show_default=True, help="Navigation fusion for methods 1, 2 and 4.")
+@_calibration_option
+@_format_option
+@_lenient_option
+def register(rec: Path, out: Path, method: int, nav_weight: float, segment: int, no_stitch: bool,
+             time_offset: float | None, knn_k: int, knn_radius: float, voxel: float, mesh: str, nav_method: str,
+             calibration_path: Path | None, fmt: str | None, lenient: bool):
+    """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
+    import time
+    from dataclasses import replace
+
+    from tofmap.nav.calibration import Calibration
+    from tofmap.nav.config import NavConfig
+    from tofmap.read.recording import open_recording
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.pipeline import MapConfig, format_run_summary, register_recording, write_run
+
+    started = time.perf_counter()
+    recording = open_recording(rec, format=fmt, lenient=lenient)
+    cfg = RegistrationConfig(method=method, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
+                             time_offset_s=time_offset)
+    cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
+    map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
+    calibration = Calibration.load(calibration_path) if calibration_path else None
+    run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
+    summary = write_run(out, run, recording, cfg, map_cfg, started)
+    for line in format_run_summary(summary, out):
+        click.echo(line)
+
+
+@cli.command()
+@click.argument("out", type=REC)
+@click.option("--ground-truth", "gt_path", type=REC, required=True, help="Ground-truth trajectory (TUM).")
+@click.option("--gt-frame", type=click.Choice(["auto", "body", "camera"]), default="auto", show_default=True,
+              help="What the ground truth tracks; auto: 'world <- body' in its header means body.")
+@click.option("--time-offset", type=float, default=None,
+              help="Camera clock − ground-truth clock, s (default: the recording's known offset).")
+@click.option("--no-plot", is_flag=True, help="Do not write trajectory_top.png.")
+def evaluate(out: Path, gt_path: Path, gt_frame: str, time_offset: float | None, no_plot: bool):
+    """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift."""
+    from tofmap.evaluation.run import evaluate_run, format_evaluation
+    from tofmap.read.recording import open_recording
+
+    if not (out / "trajectory.tum").exists():
+        raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
+    if gt_frame == "auto":
+        try:
+            head = "".join(line for line in gt_path.read_text().splitlines()[:5] if line.startswith("#"))
+        except OSError as exc:
+            raise TofmapError(f"cannot read the ground truth: {exc.strerror}", path=gt_path) from None
+        gt_frame = "body" if "world <- body" in head else "camera"
+    T_body_camera = None
+    offset = 0.0
+    summary_path = out / "summary.json"
+    if summary_path.exists():
+        rec_path = Path(json.loads(summary_path.read_text())["recording"])
+        if rec_path.exists():
+            rec = open_recording(rec_path)
+            T_body_camera, offset = rec.camera.T_body_camera, rec.camera_offset_s
+    if time_offset is not None:
+        offset = time_offset
+    result = evaluate_run(out, gt_path, gt_frame=gt_frame, T_body_camera=T_body_camera, time_offset=offset,
+                          plot=not no_plot)
+    for line in format_evaluation(result):
+        click.echo(line)
+    click.echo(f"wrote {out}/evaluation.json" + ("" if no_plot else f", {out}/trajectory_top.png"))
+
+
+@cli.command()
+@click.argument("rec", type=REC)
 @click.option("-o", "--out", type=REC, required=True, help="Calibration file to write (calib.toml).")
 @click.option("--still", "still", default=None, metavar="START:END",
               help="The still period, seconds from the first sample (default: detected).")

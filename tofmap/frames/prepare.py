@@ -29,6 +29,10 @@ class FramePrepConfig:
     knn_k: int = 3                 # neighbours needed within knn_radius_m to keep a point
     knn_radius_m: float = 0.1
     knn_window_px: int = 5         # half-width of the pixel window searched on organised frames
+    #: flying pixels (organised frames): a pixel whose range differs from a 4-neighbour's by
+    #: more than edge_jump_m + edge_jump_rel · range sits on a depth edge and is removed (0: off)
+    edge_jump_m: float = 0.03
+    edge_jump_rel: float = 0.03
     voxel_m: float = 0.05          # downsampling for registration
     normal_radius_m: float = 0.15
     normal_max_nn: int = 20
@@ -36,15 +40,23 @@ class FramePrepConfig:
 
 @dataclass
 class PreparedFrame:
-    """A frame ready for registration: ``points`` (M, 3) all kept points and ``cloud``
-    the voxel-downsampled open3d cloud with normals (camera frame); counts of removed
-    points per reason."""
+    """A frame ready for registration and mapping (camera frame, metres): ``xyz`` the
+    kept points — organised (H, W, 3) with NaN where removed, or (N, 1, 3) — and
+    ``cloud`` the voxel-downsampled open3d cloud with normals; counts of removed points
+    per reason."""
 
     index: int
     t: float
-    points: np.ndarray
+    xyz: np.ndarray
     cloud: o3d.geometry.PointCloud
     removed: dict[str, int]
+    organised: bool = True
+
+    @property
+    def points(self) -> np.ndarray:
+        """(M, 3) kept points."""
+        flat = self.xyz.reshape(-1, 3)
+        return flat[np.isfinite(flat[:, 2])]
 
 
 def range_confidence_mask(frame: Frame, cfg: FramePrepConfig) -> tuple[np.ndarray, dict[str, int]]:
@@ -59,6 +71,19 @@ def range_confidence_mask(frame: Frame, cfg: FramePrepConfig) -> tuple[np.ndarra
         removed["confidence"] = int((keep & ~conf_ok).sum())
         keep &= conf_ok
     return keep, removed
+
+
+def depth_edge_mask(xyz: np.ndarray, jump_m: float, jump_rel: float) -> np.ndarray:
+    """(H, W) True where a pixel's range differs from one of its 4-neighbours' by more
+    than jump_m + jump_rel · range: mixed foreground/background returns (flying pixels)."""
+    r = np.linalg.norm(xyz, axis=-1)
+    jump = np.zeros(r.shape, dtype=np.float32)
+    for a, b in ((np.s_[:, 1:], np.s_[:, :-1]), (np.s_[1:, :], np.s_[:-1, :])):
+        d = np.abs(r[a] - r[b])
+        d = np.where(np.isfinite(d), d, 0.0)
+        jump[a] = np.maximum(jump[a], d)
+        jump[b] = np.maximum(jump[b], d)
+    return jump > jump_m + jump_rel * np.nan_to_num(r)
 
 
 def knn_denoise_organised(xyz: np.ndarray, keep: np.ndarray, k: int, radius: float, window: int) -> np.ndarray:
@@ -114,11 +139,15 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
     """Filter, denoise, downsample and attach normals."""
     if frame.organised:
         keep, removed = range_confidence_mask(frame, cfg)
+        if cfg.edge_jump_m > 0:
+            edge = keep & depth_edge_mask(frame.xyz, cfg.edge_jump_m, cfg.edge_jump_rel)
+            removed["depth edge"] = int(edge.sum())
+            keep &= ~edge
         kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
         removed["knn"] = int((keep & ~kept).sum())
         normals = organised_normals(frame.xyz)
         good_n = kept & np.isfinite(normals).all(axis=-1)
-        pts = frame.xyz[kept].astype(np.float64)
+        xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.xyz[good_n].astype(np.float64)))
         cloud.normals = o3d.utility.Vector3dVector(normals[good_n].astype(np.float64))
         cloud = cloud.voxel_down_sample(cfg.voxel_m)
@@ -135,4 +164,5 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.voxel_m)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
         cloud.orient_normals_towards_camera_location(np.zeros(3))
-    return PreparedFrame(frame.index, frame.t, pts, cloud, removed)
+        xyz = pts.astype(np.float32)[:, None, :]
+    return PreparedFrame(frame.index, frame.t, xyz, cloud, removed, frame.organised)

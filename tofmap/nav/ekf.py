@@ -17,16 +17,19 @@ midpoint). Measurements, each averaged over the interval:
 - gravity: f̄ = R̂ᵀ(a_odo − g_W) + b_a, where a_odo is the world acceleration from
   differentiated odometry (``NavConfig.velocity_aided_tilt``); noise σ² = white/m +
   ``accel_model_std``² / trust², trust = ``accel_trust`` (skipped at trust 0);
-- heading: tilt-compensated magnetometer heading, or the firmware yaw (jumps at
-  take-off removed, ``firmware_attitude``) when there is no magnetometer, both aligned
-  to the carried yaw at each segment's start;
+- heading: tilt-compensated magnetometer heading (levelled by the current R̂; hard
+  iron from ``_hard_iron_from_turns``, offset to the world yaw fixed at the start) and
+  the firmware yaw (the complementary pipeline's jump-free ``firmware_attitude``;
+  generous noise), each where present;
 - odometry: (R̂ᵀ v)_xy = body vx, vy; altitude: p_z = altitude − first altitude;
 - zero velocity over the still period.
 
 Odometry, altitude and heading updates are gated (χ² test). Offline (``smooth``), an
 RTS pass over the update epochs smooths the states; samples between epochs take the
-linearly interpolated correction. Each gap-free segment restarts with tilt from the
-accelerometer, yaw, velocity, position and biases carried over, covariance inflated.
+linearly interpolated correction. Each gap-free segment restarts as the complementary
+path does: tilt carried over a gap shorter than ``CARRY_ATTITUDE_GAP_S``, else from
+gravity; yaw from the magnetometer or firmware, else carried; velocity, position and
+biases carried with their covariance inflated by the gap.
 """
 from __future__ import annotations
 
@@ -38,10 +41,9 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from tofmap.nav import attitude as att
-from tofmap.nav.calibration import fit_hard_iron
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import (GRAVITY_W, NavInputs, NavResult, _odometry_accel_world, complementary_estimate,
-                                 firmware_attitude)
+from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, _hard_iron_from_turns,
+                                 _odometry_accel_world, complementary_estimate)
 from tofmap.units import STANDARD_GRAVITY
 
 DEG = math.pi / 180.0
@@ -53,13 +55,14 @@ G_UP = -GRAVITY_W  # (0, 0, +g): the specific force at rest, world axes
 @dataclass
 class EkfConfig:
     """ESKF settings (SI). Noise densities and bias walks come from the still
-    calibration when there is one; the ``default_*`` values apply otherwise."""
+    calibration where it resolves them (see ``_noise``); the ``default_*`` values apply
+    otherwise."""
 
     update_hz: float = 40.0
     #: without calibration: white-noise densities (rad/s/√Hz, m/s²/√Hz) …
     default_gyro_noise_density: float = 2e-4
     default_accel_noise_density: float = 2e-3
-    #: … and bias random walks (rad/s/√s, m/s²/√s)
+    #: … and bias random walks (rad/s/√s, m/s²/√s; sim: 1.7e-5, 1e-3)
     default_gyro_bias_walk: float = 5e-5
     default_accel_bias_walk: float = 1e-3
     #: gyro scale-factor error (fraction), modelled as extra rate noise σ = s·|ω| with a
@@ -97,18 +100,22 @@ class _Noise:
 
 
 def _noise(inp: NavInputs, ek: EkfConfig) -> _Noise:
-    """From the calibration: density as measured; bias walk K = 0.664·B·√(3/τ_min),
-    the rate random walk whose Allan deviation (K·√(τ/3)) reaches the measured
-    bias-instability floor (0.664·B) at its averaging time τ_min."""
+    """White-noise densities from the calibration. Bias walks: K = 0.664·B·√(3/τ_min),
+    the rate random walk whose Allan deviation K·√(τ/3) reaches the measured bias floor
+    0.664·B at its averaging time τ_min, but only where that minimum is resolved:
+    above two samples and below half the longest averaging time (a ninth of the still
+    period); otherwise the default applies."""
+    cal = inp.calibration
+
     def pick(sensor: str, default_nd: float, default_walk: float) -> tuple[np.ndarray, np.ndarray]:
-        s = inp.calibration.sensors.get(sensor) if inp.calibration is not None else None
-        nd = np.full(3, default_nd)
-        walk = np.full(3, default_walk)
+        s = cal.sensors.get(sensor) if cal is not None else None
+        nd, walk = np.full(3, default_nd), np.full(3, default_walk)
         if s is not None:
             d, b, tau = (np.asarray(x, dtype=float) for x in (s.noise_density, s.bias_instability, s.allan_tau_min_s))
             ok = np.isfinite(d) & (d > 0)
             nd[ok] = d[ok]
-            ok = np.isfinite(b) & (b > 0) & np.isfinite(tau) & (tau > 0)
+            tau_max = (cal.still_end_s - cal.still_start_s) / 9.0
+            ok = np.isfinite(b) & (b > 0) & np.isfinite(tau) & (tau > 2.0 / cal.rate_hz) & (tau < 0.5 * tau_max)
             walk[ok] = 0.664 * b[ok] * np.sqrt(3.0 / tau[ok])
         return nd, walk
 
@@ -128,6 +135,14 @@ def _exp(phi: np.ndarray) -> np.ndarray:
     if a < 1e-9:
         return np.eye(3) + k
     return np.eye(3) + (math.sin(a) / a) * k + ((1.0 - math.cos(a)) / (a * a)) * (k @ k)
+
+
+def _log(r: np.ndarray) -> np.ndarray:
+    """The rotation vector (rad) of rotation matrix ``r`` (angle below π)."""
+    c = max(-1.0, min(1.0, 0.5 * (r[0, 0] + r[1, 1] + r[2, 2] - 1.0)))
+    a = math.acos(c)
+    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return v if a < 1e-9 else v * (a / math.sin(a))
 
 
 def _orthonormal(r: np.ndarray) -> np.ndarray:
@@ -162,8 +177,9 @@ class _Segment:
 class _Filter:
     """The ESKF over the whole recording, one segment at a time."""
 
-    def __init__(self, inp: NavInputs, cfg: NavConfig, ek: EkfConfig):
+    def __init__(self, inp: NavInputs, cfg: NavConfig, ek: EkfConfig, firmware_yaw: np.ndarray | None):
         self.inp, self.cfg, self.ek = inp, cfg, ek
+        self.fw_yaw = firmware_yaw
         self.noise = _noise(inp, ek)
         calibrated = inp.calibration is not None
         self.bg0_std = ek.init_gyro_bias_std[0 if calibrated else 1]
@@ -178,31 +194,12 @@ class _Filter:
         self.yaw_var = (ek.init_yaw_std_deg * DEG) ** 2
         self.v, self.p = np.zeros(3), np.zeros(3)
         self.t_end: float | None = None
-
-    # -- per-segment inputs -------------------------------------------------------------
-    def _heading(self, seg: slice, r_gyro: Rotation) -> tuple[np.ndarray | None, np.ndarray | None, float]:
-        """(magnetometer (n, 3) or None, firmware yaw (n,) or None, heading std rad)."""
-        inp = self.inp
-        head = slice(0, max(2, min(seg.stop - seg.start, int(0.5 * inp.rate_hz))))
-        gyro_yaw = r_gyro.as_euler("ZYX")[:, 0]
-        if inp.mag is not None:
-            m = inp.mag[seg]
-            if inp.calibration is None or inp.calibration.mag_hard_iron is None:
-                offset = fit_hard_iron(m, r_gyro)
-                if offset is not None:
-                    m = m - offset
-                    inp.notes.append(f"EKF: magnetometer hard-iron offset estimated from the turns: "
-                                     f"{np.round(offset * 1e6, 2).tolist()} µT (x, y)")
-            eul = r_gyro.as_euler("ZYX")
-            heading = att.heading_from_mag(m[head], eul[head, 2], eul[head, 1])
-            self.mag_offset = float(np.angle(np.mean(np.exp(1j * (gyro_yaw[head] - heading)))))
-            return m, None, self.ek.mag_heading_std_deg * DEG
-        if inp.firmware is not None:
-            state = inp.state[seg] if inp.state is not None else None
-            fw_yaw = firmware_attitude(inp.firmware[seg], state, r_gyro, self.cfg.firmware_window).as_euler("ZYX")[:, 0]
-            fw_yaw = fw_yaw + float(np.angle(np.mean(np.exp(1j * (gyro_yaw[head] - fw_yaw[head])))))
-            return None, fw_yaw, self.ek.firmware_yaw_std_deg * DEG
-        return None, None, 0.0
+        self.mag_offset: float | None = None   # world yaw − magnetic heading (rad), whole recording
+        self.hard_iron = np.zeros(3)
+        if inp.mag is not None and (inp.calibration is None or inp.calibration.mag_hard_iron is None):
+            fit = _hard_iron_from_turns(inp)
+            if fit is not None:
+                self.hard_iron = fit
 
     # -- one segment ----------------------------------------------------------------------
     def run(self, seg: slice) -> _Segment:
@@ -210,22 +207,40 @@ class _Filter:
         ts, w_all, f_all = inp.t[seg], inp.gyro[seg], inp.accel[seg]
         n = len(ts)
         head = slice(0, max(2, min(n, int(0.5 * inp.rate_hz))))
-        roll0, pitch0 = (float(a[0]) for a in att.tilt_from_accel(f_all[head].mean(axis=0, keepdims=True)))
+        gap = ts[0] - self.t_end if self.t_end is not None else math.inf
+        mag = inp.mag[seg] - self.hard_iron if inp.mag is not None else None
+        fw_yaw = self.fw_yaw[seg] if self.fw_yaw is not None else None
+        # tilt: carried over a short gap, else from gravity; yaw: from the absolute
+        # references (which saw any turning in the gap), else carried
+        if gap < CARRY_ATTITUDE_GAP_S:
+            pitch0, roll0 = self.tilt
+        else:
+            roll0, pitch0 = (float(a[0]) for a in att.tilt_from_accel(f_all[head].mean(axis=0, keepdims=True)))
+        yaw_var = self.yaw_var
+        if mag is not None:
+            heading = att.heading_from_mag(mag[head], np.full(len(mag[head]), roll0), np.full(len(mag[head]), pitch0))
+            if self.mag_offset is None:  # world yaw zero: the first firmware yaw, else magnetic north
+                self.mag_offset = self.yaw if self.fw_yaw is not None else 0.0
+                self.mag_offset -= float(np.angle(np.mean(np.exp(1j * heading))))
+            self.yaw = float(np.angle(np.mean(np.exp(1j * (heading + self.mag_offset)))))
+            yaw_var = min(yaw_var, (ek.mag_heading_std_deg * DEG) ** 2)
+        elif fw_yaw is not None:
+            self.yaw = float(fw_yaw[0])
+            yaw_var = min(yaw_var, (ek.firmware_yaw_std_deg * DEG) ** 2)
         r0 = Rotation.from_euler("ZYX", [self.yaw, pitch0, roll0])
         r_gyro = att.integrate_gyro(ts, w_all - self.bg, r0)
-        mag, fw_yaw, head_std = self._heading(seg, r_gyro)
         a_odo = (_odometry_accel_world(inp, r_gyro, seg) if inp.odometry is not None and self.cfg.velocity_aided_tilt
                  else np.zeros((n, 3)))
         odo = inp.odometry[seg] if inp.odometry is not None else None
         alt = inp.altitude[seg] - self.alt_base if self.alt_base is not None else None
-        gap = ts[0] - self.t_end if self.t_end is not None else 0.0
+        gap = 0.0 if self.t_end is None else gap
 
         # initial state and covariance (a restart carries yaw, velocity, position, biases)
         R = r0.as_matrix()
         v, p, bg, ba = self.v.copy(), self.p.copy(), self.bg.copy(), self.ba.copy()
         P = np.zeros((N_ERR, N_ERR))
         tilt_var = (ek.init_tilt_std_deg * DEG) ** 2
-        P[TH, TH] = np.diag([tilt_var, tilt_var, self.yaw_var + (gap * math.sqrt(self.p_bias[2, 2])) ** 2])
+        P[TH, TH] = np.diag([tilt_var, tilt_var, yaw_var])
         v_std = ek.init_velocity_std if self.t_end is None else 0.5
         P[VEL, VEL] = np.eye(3) * v_std ** 2
         P[POS, POS] = np.eye(3) * (ek.init_position_std ** 2 + (gap * v_std) ** 2)
@@ -281,13 +296,13 @@ class _Filter:
             def update(H: np.ndarray, r: np.ndarray, var: np.ndarray, gate: bool) -> None:
                 nonlocal P, dx
                 r = r - H @ dx
-                S = H @ P @ H.T + np.diag(var)
-                if gate and r @ np.linalg.solve(S, r) > ek.gate_chi2 * len(r):
+                PHt = P @ H.T
+                S_inv = np.linalg.inv(H @ PHt + np.diag(var))
+                if gate and r @ S_inv @ r > ek.gate_chi2 * len(r):
                     return
-                K = np.linalg.solve(S, H @ P).T
+                K = PHt @ S_inv
                 dx = dx + K @ r
-                IKH = np.eye(N_ERR) - K @ H
-                P = IKH @ P @ IKH.T + (K * var) @ K.T
+                P = P - K @ PHt.T
 
             if ts[b] <= self.still_end:
                 H = np.zeros((3, N_ERR))
@@ -302,21 +317,19 @@ class _Filter:
                 H[:, BA] = np.eye(3)
                 var = nz.accel ** 2 * rate / (b - win.start + 1) + (ek.accel_model_std / trust) ** 2
                 update(H, f_mean - R.T @ u - ba, var, False)
-            h_yaw = np.array([math.cos(yaw) * math.tan(pitch), math.sin(yaw) * math.tan(pitch), 1.0])
-            z_yaw = None
+            h_yaw = np.zeros((1, N_ERR))
+            h_yaw[0, TH] = [math.cos(yaw) * math.tan(pitch), math.sin(yaw) * math.tan(pitch), 1.0]
             if mag is not None:
                 m = mag[win].mean(axis=0)
-                if np.isfinite(m).all():
-                    roll = math.atan2(R[2, 1], R[2, 2])
-                    z_yaw = float(att.heading_from_mag(m[None], np.array([roll]), np.array([pitch]))[0]) + self.mag_offset
-            elif fw_yaw is not None:
+                if np.isfinite(m).all():  # tilt-compensated: R̂·m_B is the field turned by ψ̂ − ψ
+                    mw = R @ m
+                    z = yaw - math.atan2(mw[1], mw[0]) + self.mag_offset
+                    update(h_yaw, np.array([_wrap(z - yaw)]), np.array([(ek.mag_heading_std_deg * DEG) ** 2]), True)
+            if fw_yaw is not None:
                 zy = fw_yaw[win]
                 if np.isfinite(zy).all():
-                    z_yaw = float(np.angle(np.mean(np.exp(1j * zy))))
-            if z_yaw is not None:
-                H = np.zeros((1, N_ERR))
-                H[0, TH] = h_yaw
-                update(H, np.array([_wrap(z_yaw - yaw)]), np.array([head_std ** 2]), True)
+                    z = float(np.angle(np.mean(np.exp(1j * zy))))
+                    update(h_yaw, np.array([_wrap(z - yaw)]), np.array([(ek.firmware_yaw_std_deg * DEG) ** 2]), True)
             if odo is not None:
                 vb = odo[win].mean(axis=0)
                 if np.isfinite(vb).all():
@@ -338,6 +351,7 @@ class _Filter:
             post.append((R, v, p, bg, ba))
             p_post[j] = P
         self.yaw, self.yaw_var = _yaw_pitch(R)[0], P[2, 2]
+        self.tilt = (_yaw_pitch(R)[1], math.atan2(R[2, 1], R[2, 2]))
         self.v, self.p, self.bg, self.ba, self.p_bias = v, p, bg, ba, P[9:, 9:]
         self.t_end = float(ts[-1])
         return _Segment(rot, vel, pos, epochs, post, p_post, phi, p_prior)
@@ -345,7 +359,7 @@ class _Filter:
 
 def _difference(a: tuple, b: tuple) -> np.ndarray:
     """a ⊖ b: the 15-vector error that takes nominal state b to a."""
-    th = Rotation.from_matrix(a[0] @ b[0].T).as_rotvec()
+    th = _log(a[0] @ b[0].T)
     return np.concatenate([th] + [x - y for x, y in zip(a[1:], b[1:])])
 
 
@@ -388,7 +402,9 @@ def ekf_estimate(inp: NavInputs, cfg: NavConfig, ekf: EkfConfig | None = None) -
     smooth = cfg.zero_phase if ek.smooth is None else ek.smooth
     n = len(inp.t)
     quat, vel, pos = np.full((n, 4), np.nan), np.zeros((n, 3)), np.zeros((n, 3))
-    filt = _Filter(inp, cfg, ek)
+    single = complementary_estimate(replace(inp, notes=[]), cfg).sources
+    fw_yaw = single["firmware"].as_euler("ZYX")[:, 0] if "firmware" in single else None
+    filt = _Filter(inp, cfg, ek, fw_yaw)
     for seg in inp.segments:
         r, vel[seg], pos[seg] = _outputs(filt.run(seg), smooth)
         quat[seg] = Rotation.from_matrix(r).as_quat()
@@ -411,6 +427,5 @@ def ekf_estimate(inp: NavInputs, cfg: NavConfig, ekf: EkfConfig | None = None) -
     for k, seg in enumerate(inp.segments):
         seg_id[seg] = k
     states["segment"] = seg_id
-    single = complementary_estimate(replace(inp, notes=[]), cfg).sources
     sources = {k: v for k, v in single.items() if k != "fused"} | {"fused": rot}
     return NavResult(states, sources, inp, "ekf")

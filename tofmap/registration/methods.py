@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Callable, Iterable
 
 import numpy as np
 import open3d as o3d
@@ -54,79 +54,141 @@ def blend_se3(a: np.ndarray, b: np.ndarray, weight_a: float) -> np.ndarray:
 
 
 class LocalMap:
-    """The last few registered frames in world coordinates, merged and voxelised."""
+    """The last few registered frames (camera-frame clouds with their poses), merged
+    in world coordinates and voxelised on demand."""
 
     def __init__(self, frames: int, voxel: float):
-        self.clouds: deque[o3d.geometry.PointCloud] = deque(maxlen=frames)
+        self.items: deque[list] = deque(maxlen=frames)
         self.voxel = voxel
         self._merged: o3d.geometry.PointCloud | None = None
 
-    def add(self, cloud_camera: o3d.geometry.PointCloud, T_WC: np.ndarray) -> None:
-        self.clouds.append(o3d.geometry.PointCloud(cloud_camera).transform(T_WC))
+    def add(self, frame_index: int, cloud_camera: o3d.geometry.PointCloud, T_WC: np.ndarray) -> None:
+        self.items.append([frame_index, cloud_camera, T_WC])
+        self._merged = None
+
+    def correct(self, correction: np.ndarray, from_frame: int) -> None:
+        """Apply a world-frame correction to the entries from ``from_frame`` on."""
+        for item in self.items:
+            if item[0] >= from_frame:
+                item[2] = correction @ item[2]
         self._merged = None
 
     def cloud(self) -> o3d.geometry.PointCloud:
         if self._merged is None:
             merged = o3d.geometry.PointCloud()
-            for c in self.clouds:
-                merged += c
+            for _, c, T in self.items:
+                merged += o3d.geometry.PointCloud(c).transform(T)
             self._merged = merged.voxel_down_sample(self.voxel)
         return self._merged
-
-    def __len__(self) -> int:
-        return len(self.clouds)
 
 
 def _row(k: int, frame: PreparedFrame, source: str, res: IcpResult | None, covered: bool) -> dict:
     row = {"frame": k, "t": frame.t, "source": source, "nav_covered": bool(covered),
-           "points": len(frame.points), "registration_points": len(frame.cloud.points)}
+           "points": int(np.isfinite(frame.xyz[..., 2]).sum()), "registration_points": len(frame.cloud.points),
+           "fitness": np.nan, "rmse_m": np.nan, "icp_accepted": None, "degenerate_directions": 0,
+           "min_eigen": np.nan, "segment": 0}
     if res is not None:
         row.update(fitness=res.fitness, rmse_m=res.rmse, icp_accepted=res.accepted,
                    degenerate_directions=res.degenerate, min_eigen=float(res.eigenvalues[0]))
     return row
 
 
-def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
-                    cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
-    """Poses (N, 4, 4) T_WC and one diagnostics row per frame. ``nav_T_WC`` are the
-    navigation's camera poses at the frames (with ``covered``), or None (method 3)."""
-    if cfg.method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}")
-    uses_nav = cfg.method in (1, 2, 4)
-    if uses_nav and nav_T_WC is None:
-        raise ValueError(f"method {cfg.method} needs navigation poses")
-    local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
-    poses: list[np.ndarray] = []
-    rows: list[dict] = []
-    for k, frame in enumerate(frames):
+class Registrar:
+    """Registers frames one at a time (``add``) by ``cfg.method``; every ``cfg.segment``
+    frames the finished segment is stitched to the one before (methods 2–4) and handed,
+    with its final poses, to ``on_final(frames, poses)``; ``finish()`` ends the last.
+    Memory holds two segments of prepared frames at most."""
+
+    def __init__(self, cfg: RegistrationConfig, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
+                 on_final: Callable[[list[PreparedFrame], np.ndarray], None]):
+        if cfg.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}")
+        self.cfg = cfg
+        self.uses_nav = cfg.method in (1, 2, 4)
+        if self.uses_nav and nav_T_WC is None:
+            raise ValueError(f"method {cfg.method} needs navigation poses")
+        self.nav, self.covered, self.on_final = nav_T_WC, covered, on_final
+        self.local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
+        self.poses: list[np.ndarray] = []
+        self.rows: list[dict] = []
+        self.stitches: list[dict] = []
+        self.previous: tuple[list[PreparedFrame], list[int]] | None = None  # last finished segment
+        self.current: list[PreparedFrame] = []
+        self.current_idx: list[int] = []
+
+    def add(self, frame: PreparedFrame) -> None:
+        k = len(self.poses)
+        if k and k % self.cfg.segment == 0:
+            self._close_segment()
+        T, row = self._register(k, frame)
+        row["segment"] = k // self.cfg.segment
+        self.poses.append(T)
+        self.rows.append(row)
+        self.local.add(k, frame.cloud, T)
+        self.current.append(frame)
+        self.current_idx.append(k)
+
+    def finish(self) -> np.ndarray:
+        """Close the last segment; the final poses (N, 4, 4)."""
+        if self.current:
+            self._close_segment()
+        if self.previous is not None:
+            self.on_final(self.previous[0], np.stack([self.poses[i] for i in self.previous[1]]))
+            self.previous = None
+        return np.stack(self.poses) if self.poses else np.empty((0, 4, 4))
+
+    def _close_segment(self) -> None:
+        if self.previous is not None:
+            if self.cfg.stitch and self.cfg.method != 1:
+                self._stitch()
+            self.on_final(self.previous[0], np.stack([self.poses[i] for i in self.previous[1]]))
+        self.previous = (self.current, self.current_idx)
+        self.current, self.current_idx = [], []
+
+    def _stitch(self) -> None:
+        """Align the current segment's merged cloud to the previous segment's."""
+        from tofmap.registration.segments import stitch_correction
+
+        prev_frames, prev_idx = self.previous
+        weight = (1.0 - self.cfg.nav_weight) if self.cfg.method == 2 else 1.0
+        corr, report = stitch_correction(
+            [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
+            [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
+            self.cfg.icp, self.cfg.local_map_voxel_m, weight)
+        report["segment_start_frame"] = self.current_idx[0]
+        self.stitches.append(report)
+        if report["accepted"]:
+            first = self.current_idx[0]
+            for i in range(first, len(self.poses)):
+                self.poses[i] = corr @ self.poses[i]
+            self.local.correct(corr, first)
+
+    def _register(self, k: int, frame: PreparedFrame) -> tuple[np.ndarray, dict]:
+        cfg, nav, covered = self.cfg, self.nav, self.covered
         cov = bool(covered[k]) if covered is not None else False
-        nav_ok = uses_nav and cov and (k == 0 or covered[k - 1])
         if k == 0:
-            T = nav_T_WC[0].copy() if (uses_nav and cov) else np.eye(4)
-            poses.append(T)
-            local.add(frame.cloud, T)
-            rows.append(_row(k, frame, "nav" if uses_nav and cov else "origin", None, cov))
-            continue
-        prev = poses[-1]
-        cv = prev @ (np.linalg.inv(poses[-2]) @ prev) if k >= 2 else prev.copy()
-        nav_rel = np.linalg.inv(nav_T_WC[k - 1]) @ nav_T_WC[k] if nav_ok else None
+            use = self.uses_nav and cov
+            T = nav[0].copy() if use else np.eye(4)
+            return T, _row(k, frame, "nav" if use else "origin", None, cov)
+        nav_ok = self.uses_nav and cov and bool(covered[k - 1])
+        prev = self.poses[-1]
+        cv = prev @ (np.linalg.inv(self.poses[-2]) @ prev) if k >= 2 else prev.copy()
+        nav_rel = np.linalg.inv(nav[k - 1]) @ nav[k] if nav_ok else None
         res = None
         if cfg.method == 1:
-            T, source = (nav_T_WC[k].copy(), "nav") if cov else (cv, "constant velocity (no navigation)")
-        elif cfg.method == 3 or (cfg.method in (2, 4) and not nav_ok):
-            res = icp(frame.cloud, local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            T, source = (nav[k].copy(), "nav") if cov else (cv, "constant velocity (no navigation)")
+        elif cfg.method == 3 or not nav_ok:
+            res = icp(frame.cloud, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = res.T
             source = "icp" if res.accepted else "constant velocity (icp rejected)"
             if cfg.method != 3:
                 source += " (no navigation)"
         elif cfg.method == 2:
-            res = icp(frame.cloud, local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
-            icp_rel = np.linalg.inv(prev) @ res.T
-            T = prev @ blend_se3(nav_rel, icp_rel, cfg.nav_weight)
+            res = icp(frame.cloud, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
         else:  # method 4
-            prior = prev @ nav_rel
-            res = icp(frame.cloud, local.cloud(), prior, cfg.icp, keep_prior_where_degenerate=True)
+            res = icp(frame.cloud, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True)
             T = res.T
             if not res.accepted:
                 source = "nav (icp rejected)"
@@ -134,7 +196,13 @@ def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None
                 source = f"nav+icp ({res.degenerate} directions from nav)"
             else:
                 source = "nav+icp"
-        poses.append(T)
-        local.add(frame.cloud, T)
-        rows.append(_row(k, frame, source, res, cov))
-    return np.stack(poses), rows
+        return T, _row(k, frame, source, res, cov)
+
+
+def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
+                    cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
+    """Poses (N, 4, 4) T_WC and one diagnostics row per frame, for frames in memory."""
+    reg = Registrar(cfg, nav_T_WC, covered, lambda frames, poses: None)
+    for f in frames:
+        reg.add(f)
+    return reg.finish(), reg.rows

@@ -20,25 +20,20 @@ def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel
     return merged.voxel_down_sample(voxel)
 
 
-def stitch_segments(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, segment: int, icp_cfg: IcpConfig,
-                    voxel: float, weight: float = 1.0) -> tuple[np.ndarray, list[dict]]:
-    """Poses after aligning each segment to the previous one (``weight`` scales each
-    correction on SE(3): method 2 uses W_ICP); one report row per segment boundary."""
-    poses = poses.copy()
-    reports = []
-    for start in range(segment, len(poses), segment):
-        prev = merged_cloud(clouds[start - segment:start], poses[start - segment:start], voxel)
-        stop = min(start + segment, len(poses))
-        cur = merged_cloud(clouds[start:stop], poses[start:stop], voxel)
-        if len(prev.points) < 50 or len(cur.points) < 50:
-            continue
-        res: IcpResult = icp(cur, prev, np.eye(4), icp_cfg, keep_prior_where_degenerate=True)
-        corr = blend_se3(res.T, np.eye(4), weight) if weight != 1.0 else res.T
-        if res.accepted:
-            poses[start:] = corr @ poses[start:]
-        shift = float(np.linalg.norm(corr[:3, 3])) if res.accepted else 0.0
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1)))) if res.accepted else 0.0
-        reports.append({"segment_start_frame": start, "accepted": res.accepted, "fitness": res.fitness,
-                        "rmse_m": res.rmse, "degenerate_directions": res.degenerate,
-                        "correction_m": shift, "correction_deg": angle})
-    return poses, reports
+def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np.ndarray,
+                      cur_clouds: list[o3d.geometry.PointCloud], cur_poses: np.ndarray, icp_cfg: IcpConfig,
+                      voxel: float, weight: float = 1.0) -> tuple[np.ndarray, dict]:
+    """The world-frame correction (4 × 4) that aligns the current segment's merged cloud
+    to the previous one's (``weight`` scales it on SE(3): method 2 uses W_ICP), and a
+    report: accepted, fitness, RMSE, degenerate directions, size of the correction."""
+    prev = merged_cloud(prev_clouds, prev_poses, voxel)
+    cur = merged_cloud(cur_clouds, cur_poses, voxel)
+    if len(prev.points) < 50 or len(cur.points) < 50:
+        return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": float("nan"), "degenerate_directions": 6,
+                           "correction_m": 0.0, "correction_deg": 0.0}
+    res: IcpResult = icp(cur, prev, np.eye(4), icp_cfg, keep_prior_where_degenerate=True)
+    corr = blend_se3(res.T, np.eye(4), weight) if res.accepted else np.eye(4)
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
+    return corr, {"accepted": res.accepted, "fitness": res.fitness, "rmse_m": res.rmse,
+                  "degenerate_directions": res.degenerate, "correction_m": float(np.linalg.norm(corr[:3, 3])),
+                  "correction_deg": angle}

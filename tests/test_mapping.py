@@ -1,0 +1,259 @@
+"""The voxel map, TSDF / Poisson meshes and model export, on analytic scenes and a
+simulated recording."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from tofmap.demo import camera_trajectory
+from tofmap.errors import TofmapError
+from tofmap.export import write_mesh, write_point_cloud
+from tofmap.mapping import TsdfMesher, VoxelMap, poisson_mesh
+from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, CameraModel, open_recording
+from tofmap.sim import simulate
+
+W, H = 224, 171
+FX, FY, CX, CY = 186.4, 206.4, 111.5, 85.0
+ROOM_LO, ROOM_HI = np.array([-2.0, -1.8, 0.0]), np.array([2.2, 2.0, 2.5])
+
+
+def camera_pose(position, yaw, pitch=0.0) -> np.ndarray:
+    """T_WC of a camera on a body at ``position`` with yaw / pitch (rad)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("ZYX", [yaw, pitch, 0.0]).as_matrix()
+    T[:3, 3] = position
+    return T @ np.array(DEFAULT_T_BODY_CAMERA)
+
+
+def render(T_WC: np.ndarray, planes: list[tuple[np.ndarray, float]], depth_max: float = 4.0) -> np.ndarray:
+    """Organised (H, W, 3) camera-frame XYZ of the nearest plane n·x = d hit by each pixel ray."""
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    rays = np.stack([(u - CX) / FX, (v - CY) / FY, np.ones_like(u)], axis=-1)
+    R, t = T_WC[:3, :3], T_WC[:3, 3]
+    lam = np.full((H, W), np.inf)
+    for n, d in planes:
+        denom = (rays @ R.T) @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hit = (d - n @ t) / denom
+        lam = np.where((hit > 1e-6) & (hit < lam), hit, lam)
+    xyz = rays * lam[..., None]
+    xyz[~(lam <= depth_max)] = np.nan
+    return xyz.astype(np.float32)
+
+
+def room_planes():
+    eye = np.eye(3)
+    return [(eye[i], ROOM_LO[i]) for i in range(3)] + [(eye[i], ROOM_HI[i]) for i in range(3)]
+
+
+def room_distance(p: np.ndarray) -> np.ndarray:
+    """Distance (m) from points inside the room to its nearest wall, floor or ceiling."""
+    return np.minimum(np.abs(p - ROOM_LO), np.abs(p - ROOM_HI)).min(axis=1)
+
+
+def to_world(xyz: np.ndarray, T_WC: np.ndarray) -> np.ndarray:
+    p = xyz.reshape(-1, 3).astype(np.float64)
+    return p @ T_WC[:3, :3].T + T_WC[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def room_views():
+    poses = [camera_pose([0.1, 0.2, 1.2], yaw, pitch) for yaw in np.radians(np.arange(0, 360, 45))
+             for pitch in (0.0, 0.35)]
+    return [(render(T, room_planes()), T) for T in poses]
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    out = simulate("workspace", tmp_path_factory.mktemp("sim") / "ws", seed=1, frames=20, still_s=2.0)
+    rec = open_recording(out)
+    traj, indices = camera_trajectory(rec)
+    return rec, [(rec.frames[int(i)].xyz, T) for i, T in zip(indices, traj.matrices())]
+
+
+# ---------------------------------------------------------------- voxel map
+def test_voxel_map_points_lie_on_the_surface_and_are_voxel_means(room_views):
+    vm = VoxelMap(0.02)
+    world = [to_world(xyz, T) for xyz, T in room_views]
+    for p in world:
+        vm.integrate(p)                               # NaN rows (no return) are skipped
+    pts = np.vstack(world)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    assert len(vm) > 10_000 and vm.counts().sum() == len(pts)
+    assert room_distance(vm.points()).max() < vm.voxel_size
+    # the hash table agrees with a brute-force grouping of all points by voxel
+    idx, inverse = np.unique(np.floor(pts / 0.02).astype(np.int64), axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    means = np.stack([np.bincount(inverse, pts[:, j]) for j in range(3)], axis=1) / np.bincount(inverse)[:, None]
+    assert len(vm) == len(idx)
+    ours = vm.points()
+    order = np.lexsort(np.floor(ours / 0.02).astype(np.int64).T[::-1])
+    np.testing.assert_allclose(ours[order], means, atol=1e-12)
+    assert len(vm.to_open3d().points) == len(vm)
+
+
+def test_voxel_map_memory_is_flat_in_the_number_of_frames(room_views):
+    frames = [to_world(xyz[::3, ::3], T) for xyz, T in room_views[:4]]
+
+    def mapped(n):
+        vm = VoxelMap(0.03)
+        for k in range(n):
+            vm.integrate(frames[k % len(frames)])
+        return vm
+
+    few, many = mapped(300), mapped(3000)
+    assert len(few) == len(many) > 1000
+    assert few.nbytes == many.nbytes
+    assert many.counts().sum() == 10 * few.counts().sum()
+    np.testing.assert_allclose(few.points(), many.points(), atol=1e-9)
+
+
+def test_voxel_map_colours_are_averaged():
+    vm = VoxelMap(0.1)
+    p = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.05, 0.0, 0.0]])
+    vm.integrate(p, colors=np.array([[1.0, 0, 0], [0, 0, 1.0], [0, 1.0, 0]]))
+    cloud = vm.to_open3d()
+    got = {tuple(np.round(q, 3)): tuple(c) for q, c in zip(np.asarray(cloud.points), np.asarray(cloud.colors))}
+    assert got[(0.015, 0.015, 0.015)] == (0.5, 0.0, 0.5) and got[(1.05, 0.0, 0.0)] == (0.0, 1.0, 0.0)
+    with pytest.raises(ValueError):
+        vm.integrate(p)
+
+
+def test_denoise_counts_other_voxels_within_the_radius():
+    vm = VoxelMap(0.01)
+    vm.integrate(np.array([[0.0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [1, 1, 1]]))
+    assert len(vm.denoise(min_count=1, knn_k=2, radius=0.1)) == 3
+    assert len(vm.denoise(min_count=1, knn_k=3, radius=0.1)) == 0
+    assert len(vm.denoise(min_count=2, knn_k=0)) == 0
+
+
+def test_voxel_map_rejects_points_it_cannot_index():
+    vm = VoxelMap(0.02)
+    with pytest.raises(TofmapError, match="beyond"):
+        vm.integrate(np.array([[1e5, 0.0, 0.0]]))
+    vm.integrate(np.full((5, 3), np.nan))
+    assert len(vm) == 0 and vm.points().shape == (0, 3)
+
+
+def test_denoise_removes_isolated_points_and_keeps_the_surface(room_views):
+    vm = VoxelMap(0.02)
+    for xyz, T in room_views:
+        for _ in range(2):                           # every surface voxel seen at least twice
+            vm.integrate(to_world(xyz, T))
+    rng = np.random.default_rng(3)
+    stray = rng.uniform(ROOM_LO + 0.5, ROOM_HI - 0.5, (40, 3))  # ≥ 0.5 m from every surface
+    vm.integrate(stray)
+    surface = len(vm) - 40
+
+    by_count = vm.denoise(min_count=2, knn_k=0)
+    by_isolation = vm.denoise(min_count=1, knn_k=3, radius=0.1)
+    for clean in (by_count, by_isolation):
+        assert room_distance(clean.points()).max() < 0.02
+        assert len(clean) >= 0.99 * surface
+    assert len(by_count) == surface
+    assert len(vm) == surface + 40                   # denoise returns a copy
+    both = vm.denoise()
+    assert room_distance(both.points()).max() < 0.02 and len(both) >= 0.99 * surface
+    both.integrate(stray)                            # the copy is a working map
+    assert len(both) == len(vm.denoise()) + 40
+
+
+# ---------------------------------------------------------------- meshes
+def test_tsdf_mesh_of_a_plane_lies_on_the_plane():
+    n = np.array([1.0, 0.0, 0.0])                     # the wall x = 2 m
+    mesher = TsdfMesher(FX, FY, CX, CY, W, H, voxel_length=0.02, sdf_trunc=0.08)
+    for k, (dy, yaw) in enumerate([(0.0, 0.0), (0.3, 0.15), (-0.3, -0.15), (0.0, 0.3)]):
+        mesher.integrate(render(camera_pose([0.0, dy, 1.0 + 0.05 * k], yaw), [(n, 2.0)]), camera_pose(
+            [0.0, dy, 1.0 + 0.05 * k], yaw))
+    mesh = mesher.mesh()
+    v = np.asarray(mesh.vertices)
+    assert len(mesh.triangles) > 1000 and mesh.has_vertex_normals()
+    err = np.abs(v @ n - 2.0)
+    assert np.median(err) < 0.005 and err.max() < 0.02
+    # normals face the camera (−x)
+    assert np.median(np.asarray(mesh.vertex_normals)[:, 0]) < -0.9
+
+
+def test_tsdf_mesh_of_the_simulated_workspace_lies_on_the_scene(workspace):
+    rec, views = workspace
+    mesher = TsdfMesher.for_camera(rec.camera)
+    for xyz, T in views:
+        mesher.integrate(xyz, T)
+    mesh = mesher.mesh()
+    assert len(mesh.triangles) > 10_000
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(rec.path / "scene.ply"))))
+    d = scene.compute_distance(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32))).numpy()
+    assert np.median(d) < 0.015 and np.percentile(d, 90) < 0.03
+
+    vm = VoxelMap(0.02)
+    for xyz, T in views:
+        vm.integrate(to_world(xyz, T))
+    d = scene.compute_distance(o3d.core.Tensor(vm.points().astype(np.float32))).numpy()
+    assert np.median(d) < 0.015                      # the simulated points' own median is 8 mm
+
+
+def test_tsdf_mesher_defaults_and_shape_check():
+    mesher = TsdfMesher.for_camera(CameraModel())  # no intrinsics: Pico Flexx defaults
+    assert mesher.intrinsic.numpy()[0, 0] == pytest.approx(112 / np.tan(np.radians(31)))
+    assert len(mesher.mesh().triangles) == 0
+    with pytest.raises(ValueError):
+        mesher.integrate(np.zeros((10, 10, 3), np.float32), np.eye(4))
+
+
+def test_poisson_mesh_of_a_sphere():
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=0.5, resolution=60)
+    cloud = sphere.sample_points_uniformly(20_000, use_triangle_normal=True)
+    mesh = poisson_mesh(cloud, depth=7)
+    r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
+    assert len(mesh.triangles) > 1000 and np.abs(r - 0.5).max() < 0.02
+    cloud.normals = o3d.utility.Vector3dVector()   # normals estimated and oriented when missing
+    r = np.linalg.norm(np.asarray(poisson_mesh(cloud, depth=7).vertices), axis=1)
+    assert np.median(np.abs(r - 0.5)) < 0.01
+
+
+# ---------------------------------------------------------------- export
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_point_cloud_export_round_trips(tmp_path, room_views, suffix):
+    vm = VoxelMap(0.05)
+    for xyz, T in room_views:
+        vm.integrate(to_world(xyz, T))
+    path = tmp_path / f"map{suffix}"
+    write_point_cloud(path, vm.to_open3d())
+    back = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+    np.testing.assert_allclose(back, vm.points(), atol=1e-9)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+@pytest.fixture(scope="module")
+def plane_mesh():
+    mesher = TsdfMesher(FX, FY, CX, CY, W, H, voxel_length=0.04, sdf_trunc=0.12)
+    T = camera_pose([0.0, 0.0, 1.0], 0.0)
+    mesher.integrate(render(T, [(np.array([1.0, 0, 0]), 2.0)]), T)
+    return mesher.mesh()
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_mesh_export_round_trips(tmp_path, plane_mesh, suffix):
+    path = tmp_path / f"model{suffix}"
+    write_mesh(path, plane_mesh)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+    n_faces = len(plane_mesh.triangles)
+    lo, hi = plane_mesh.get_min_bound(), plane_mesh.get_max_bound()
+    tm = trimesh.load(path, force="mesh")
+    assert len(tm.faces) == n_faces
+    np.testing.assert_allclose(tm.bounds, [lo, hi], atol=1e-5)
+    back = o3d.io.read_triangle_mesh(str(path))
+    assert len(back.triangles) == n_faces
+    np.testing.assert_allclose(back.get_min_bound(), lo, atol=1e-5)
+
+
+def test_write_mesh_refuses_empty_meshes_and_unknown_formats(tmp_path, plane_mesh):
+    with pytest.raises(TofmapError, match="empty"):
+        write_mesh(tmp_path / "empty.ply", o3d.geometry.TriangleMesh())
+    with pytest.raises(TofmapError, match="'.stl'"):
+        write_mesh(tmp_path / "model.stl", plane_mesh)
+    assert list(tmp_path.iterdir()) == []

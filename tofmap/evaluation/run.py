@@ -1,0 +1,126 @@
+"""Evaluate a registration output folder against ground truth (``tofmap evaluate``).
+
+Compares camera poses T_WC: the estimate ``OUT/trajectory.tum`` (world ← camera, camera
+clock) against a ground-truth TUM file of camera poses, or of body poses T_WB
+(simulated recordings' ``groundtruth.tum``, navdata clock) turned into camera poses
+T_WC = T_WB · T_BC. Writes ``OUT/evaluation.json`` and ``OUT/trajectory_top.png``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from tofmap.atomic import atomic_write_text
+from tofmap.errors import TofmapError
+from tofmap.evaluation.plots import plot_trajectory_top
+from tofmap.evaluation.trajectory import align_trajectory, associate, ate, drift_percent, end_point_error, rpe
+from tofmap.read.recording import DEFAULT_T_BODY_CAMERA
+from tofmap.trajectory import Trajectory, read_tum
+
+EVALUATION_FILE = "evaluation.json"
+PLOT_FILE = "trajectory_top.png"
+
+
+def _body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
+    T = np.asarray(T_body_camera, float)
+    if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
+            or not np.allclose(T[3], [0, 0, 0, 1]) or np.linalg.det(T[:3, :3]) < 0:
+        raise TofmapError("T_body_camera must be a 4×4 rigid transform (camera → body)")
+    return Trajectory.from_matrices(gt.t, gt.matrices() @ T)
+
+
+def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_name: str = "trajectory.tum",
+                 gt_frame: str = "camera", T_body_camera=None, time_offset: float = 0.0, plot: bool = True,
+                 mode: str = "interpolate", max_dt: float = 0.02) -> dict:
+    """ATE (SE(3)-aligned), RPE (1 frame) and drift (first-pose aligned) of
+    ``out/est_name`` against ``ground_truth``; writes ``out/evaluation.json`` (and
+    ``out/trajectory_top.png`` if ``plot``) and returns the same dict.
+
+    ``gt_frame``: "camera" (ground truth is world ← camera) or "body" (world ← body,
+    converted with ``T_body_camera``, 4×4 camera → body; default: the conventions'
+    default mounting). ``time_offset`` (s) is subtracted from the estimate's times to put
+    them on the ground truth's clock (the camera clock offset, camera − navdata).
+    ``mode``, ``max_dt`` (s): the association, see ``associate``."""
+    out = Path(out)
+    est_path = out / est_name
+    est = read_tum(est_path)
+    if isinstance(ground_truth, Trajectory):
+        gt, gt_source = ground_truth, "(trajectory given in memory)"
+    else:
+        gt, gt_source = read_tum(ground_truth), str(ground_truth)
+    if gt_frame not in ("camera", "body"):
+        raise TofmapError(f"gt_frame must be 'camera' or 'body', got {gt_frame!r}")
+    if gt_frame == "body":
+        T_body_camera = DEFAULT_T_BODY_CAMERA if T_body_camera is None else T_body_camera
+        gt = _body_to_camera(gt, T_body_camera)
+
+    est_m, gt_m = associate(est, gt, max_dt=max_dt, offset=-time_offset, mode=mode)
+    span = (f"estimate {est.t[0]:.3f}–{est.t[-1]:.3f} s minus time offset {time_offset:g} s, "
+            f"ground truth {gt_source} {gt.t[0]:.3f}–{gt.t[-1]:.3f} s")
+    if len(est_m) == 0:
+        raise TofmapError(f"no estimated pose matches the ground truth in time ({span}, max_dt {max_dt:g} s)",
+                          path=est_path)
+    if len(est_m) < 2:
+        raise TofmapError(f"only {len(est_m)} estimated pose matches the ground truth in time, need 2 ({span})",
+                          path=est_path)
+    try:
+        ate_d = ate(est_m, gt_m, align="se3")
+    except ValueError as exc:
+        raise TofmapError(f"cannot align the estimate to the ground truth: {exc}", path=est_path) from exc
+    rpe_d = rpe(est_m, gt_m, delta=1, unit="frames")
+    drift = drift_percent(est_m, gt_m, align="first")
+    path_length = gt_m.path_length()
+
+    d = {
+        "ate_rmse_m": ate_d["rmse"],
+        "rpe_trans_rmse_m": rpe_d["translation"]["rmse"],
+        "rpe_rot_rmse_deg": rpe_d["rotation"]["rmse"],
+        "drift_percent": drift,
+        "frames_evaluated": len(est_m),
+        "frames_estimated": len(est),
+        "compared": {
+            "estimate": str(est_path), "ground_truth": gt_source,
+            "poses": "world <- camera (T_WC)",
+            "ground_truth_frame": gt_frame,
+            "T_body_camera": None if gt_frame == "camera" else np.asarray(T_body_camera, float).tolist(),
+            "time_offset_s": time_offset,
+            "association": {"mode": mode, "max_dt_s": max_dt},
+            "time_span_s": [float(gt_m.t[0]), float(gt_m.t[-1])],
+        },
+        "ate": ate_d,
+        "rpe": rpe_d,
+        "drift": {"alignment": "first", "end_error_m": end_point_error(est_m, gt_m, align="first"),
+                  "path_length_m": path_length, "drift_percent": drift},
+        "plot": None,
+    }
+    if plot:
+        aligned, _ = align_trajectory(est_m, gt_m, "se3")
+        plot_trajectory_top(aligned.positions, gt_m.positions, out / PLOT_FILE,
+                            f"{est_name}: ATE RMSE {ate_d['rmse']:.3f} m (SE(3)-aligned), {len(est_m)} poses",
+                            est_label="estimate (SE(3)-aligned)")
+        d["plot"] = PLOT_FILE
+    atomic_write_text(out / EVALUATION_FILE, json.dumps(d, indent=2) + "\n")
+    return d
+
+
+def format_evaluation(d: dict) -> list[str]:
+    """Human-readable summary lines of an ``evaluate_run`` result."""
+    a, r, dr = d["ate"], d["rpe"], d["drift"]
+    assoc = d["compared"]["association"]
+    how = ("ground truth interpolated at the estimate's times" if assoc["mode"] == "interpolate"
+           else "nearest-timestamp association")
+    drift = ("n/a (path too short)" if dr["drift_percent"] is None
+             else f"{dr['drift_percent']:.2f} % of {dr['path_length_m']:.2f} m path")
+    delta_unit = r["delta_unit"].rstrip("s") if r["delta"] == 1 else r["delta_unit"]
+    lines = [
+        f"frames evaluated: {d['frames_evaluated']} of {d['frames_estimated']} ({how}, max_dt {assoc['max_dt_s']:g} s)",
+        f"ATE (SE(3)-aligned): RMSE {a['rmse']:.4f} m, mean {a['mean']:.4f} m, median {a['median']:.4f} m, "
+        f"max {a['max']:.4f} m",
+        f"RPE (delta {r['delta']} {delta_unit}): translation RMSE {r['translation']['rmse']:.4f} m, "
+        f"rotation RMSE {r['rotation']['rmse']:.3f} deg",
+        f"drift (first-pose aligned): {drift}, end-point error {dr['end_error_m']:.4f} m",
+        f"wrote {EVALUATION_FILE}" + (f", {d['plot']}" if d["plot"] else ""),
+    ]
+    return lines

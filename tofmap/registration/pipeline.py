@@ -1,0 +1,193 @@
+"""``tofmap register``: navigation → sync → frame preparation → registration in
+stitched segments → voxel map and mesh → files. Memory stays bounded by two segments
+of frames and the mapped volume, whatever the recording's length."""
+from __future__ import annotations
+
+import json
+import resource
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from tofmap.atomic import atomic_path, atomic_write_text
+from tofmap.errors import TofmapError
+from tofmap.export import write_mesh, write_point_cloud
+from tofmap.frames.prepare import PreparedFrame, prepare_frame
+from tofmap.mapping.mesh import TsdfMesher
+from tofmap.mapping.voxel_map import VoxelMap
+from tofmap.nav.calibration import Calibration
+from tofmap.nav.config import NavConfig
+from tofmap.nav.estimate import NavResult, estimate_navigation
+from tofmap.read.recording import Recording
+from tofmap.registration.methods import Registrar, RegistrationConfig
+from tofmap.sync import nav_poses_at
+from tofmap.trajectory import Trajectory, write_tum
+
+
+@dataclass
+class MapConfig:
+    """The model: voxel map (m) and mesh ("tsdf", or "none")."""
+
+    voxel_m: float = 0.02
+    min_voxel_count: int = 1
+    mesh: str = "tsdf"
+    tsdf_voxel_m: float = 0.02
+    tsdf_trunc_m: float = 0.08
+
+
+@dataclass
+class RegistrationRun:
+    """What a registration produced: camera poses, per-frame diagnostics, stitching
+    reports, the navigation used, the map and mesh, and timings."""
+
+    trajectory: Trajectory
+    frames: pd.DataFrame
+    stitches: list[dict]
+    nav: NavResult | None
+    voxel_map: VoxelMap
+    mesher: TsdfMesher | None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def navigation_camera_poses(rec: Recording, nav: NavResult, time_offset_s: float, max_gap_s: float):
+    """Navigation camera poses T_WC = T_WB · T_BC at the frame times, and the covered mask."""
+    T_WB, covered = nav_poses_at(nav.states, rec.frames.timestamps, time_offset_s, max_gap_s)
+    return T_WB @ rec.camera.T_body_camera, covered
+
+
+def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
+                       nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
+                       progress: bool = True) -> RegistrationRun:
+    """Register every frame of ``rec`` by ``cfg.method`` and build the map."""
+    cfg = cfg or RegistrationConfig()
+    map_cfg = map_cfg or MapConfig()
+    if rec.frames is None or len(rec.frames) == 0:
+        raise TofmapError("the recording has no ToF frames to register", path=rec.path)
+    notes: list[str] = []
+    timings: dict[str, float] = {}
+    nav = None
+    nav_T_WC = covered = None
+    t0 = time.perf_counter()
+    offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
+    if cfg.method in (1, 2, 4):
+        if rec.navdata is None or not all(c in rec.navdata.table for c in ("gx", "gy", "gz", "ax", "ay", "az")) \
+                or rec.navdata.axes != "body":
+            raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
+                              "body axes; this recording has none (use --method 3, ICP only)", path=rec.path)
+        nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
+        nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
+        if not covered.any():
+            raise TofmapError(f"no frame lies within the navigation's time span (time offset {offset:+.3f} s): "
+                              "check the clocks or --time-offset", path=rec.path)
+        if not covered.all():
+            notes.append(f"{int((~covered).sum())} frames outside the navigation's coverage: registered by ICP")
+    timings["navigation"] = time.perf_counter() - t0
+
+    vmap = VoxelMap(map_cfg.voxel_m)
+    mesher = None
+    if map_cfg.mesh == "tsdf":
+        if rec.frames[0].organised:
+            mesher = TsdfMesher.for_camera(rec.camera, voxel_length=map_cfg.tsdf_voxel_m,
+                                           sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
+        else:
+            notes.append("unorganised frames: no TSDF mesh")
+
+    def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
+        for f, T in zip(frames, poses):
+            pts = f.points
+            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
+            if mesher is not None:
+                mesher.integrate(f.xyz, T)
+
+    reg = Registrar(cfg, nav_T_WC, covered, integrate)
+    t1 = time.perf_counter()
+    removed: dict[str, int] = {}
+    for frame in tqdm(rec.frames, total=len(rec.frames), desc=f"registering (method {cfg.method})", unit="frame",
+                      disable=not progress):
+        prepared = prepare_frame(frame, cfg.frames)
+        for k, v in prepared.removed.items():
+            removed[k] = removed.get(k, 0) + v
+        reg.add(prepared)
+    poses = reg.finish()
+    timings["registration_and_mapping"] = time.perf_counter() - t1
+    frames = pd.DataFrame(reg.rows)
+    traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
+    notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
+    return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes)
+
+
+def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig,
+              started: float) -> dict:
+    """Write the model, the trajectory, the per-frame table and the summary into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    vmap = run.voxel_map
+    if map_cfg.min_voxel_count > 1:
+        vmap = vmap.denoise(min_count=map_cfg.min_voxel_count)
+    cloud = vmap.to_open3d()
+    write_point_cloud(out / "map.ply", cloud)
+    write_point_cloud(out / "map.pcd", cloud)
+    written = ["map.ply", "map.pcd"]
+    if run.mesher is not None:
+        mesh = run.mesher.mesh()
+        if len(mesh.triangles):
+            for ext in ("ply", "obj", "glb"):
+                write_mesh(out / f"mesh.{ext}", mesh)
+            written += ["mesh.ply", "mesh.obj", "mesh.glb"]
+        else:
+            run.notes.append("the TSDF mesh is empty")
+    write_tum(out / "trajectory.tum", run.trajectory,
+              comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
+    with atomic_path(out / "frames.csv") as tmp:
+        run.frames.to_csv(tmp, index=False, float_format="%.6g")
+    written += ["trajectory.tum", "frames.csv"]
+    if run.nav is not None:
+        st = run.nav.states
+        write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
+                                                        run.nav.rotations()),
+                  comment="tofmap navigation: world <- body, navdata clock")
+        written.append("nav_trajectory.tum")
+    run.timings_s["export"] = time.perf_counter() - t0
+    total = time.perf_counter() - started
+    fr = run.frames
+    summary = {
+        "recording": str(rec.path), "method": cfg.method, "frames": int(len(fr)),
+        "frames_per_second": round(len(fr) / total, 2) if total > 0 else None,
+        "registration_frames_per_second": round(len(fr) / run.timings_s["registration_and_mapping"], 2),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "wall_time_s": round(total, 2), "timings_s": {k: round(v, 3) for k, v in run.timings_s.items()},
+        "map_points": len(cloud.points), "map_voxel_m": map_cfg.voxel_m,
+        "sources": fr["source"].value_counts().to_dict(),
+        "icp_rejected": int((fr["icp_accepted"] == False).sum()),  # noqa: E712 (None = no ICP)
+        "frames_with_degenerate_directions": int((fr["degenerate_directions"] > 0).sum()),
+        "segments": int(fr["segment"].max()) + 1, "stitches": run.stitches,
+        "path_length_m": round(run.trajectory.path_length(), 3),
+        "config": asdict(cfg), "map_config": asdict(map_cfg), "files": written, "notes": run.notes,
+    }
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+    return summary
+
+
+def format_run_summary(s: dict, out: Path) -> list[str]:
+    """Lines for people at the end of ``tofmap register``."""
+    lines = [f"registered {s['frames']} frames by method {s['method']} in {s['wall_time_s']:.1f} s "
+             f"({s['frames_per_second']:.1f} frames/s end to end, peak memory {s['peak_rss_mb']:.0f} MB)",
+             "  frame sources: " + ", ".join(f"{k} {v}" for k, v in s["sources"].items()),
+             f"  ICP rejected: {s['icp_rejected']}; frames with a direction kept from navigation: "
+             f"{s['frames_with_degenerate_directions']}",
+             f"  {s['segments']} segments; stitches accepted: {sum(st['accepted'] for st in s['stitches'])}"
+             f"/{len(s['stitches'])}",
+             f"  camera path {s['path_length_m']:.2f} m; map {s['map_points']} points ({s['map_voxel_m'] * 100:.0f} cm voxels)"]
+    lines += [f"  note: {n}" for n in s["notes"]]
+    lines.append(f"wrote {out}/: " + ", ".join(s["files"]) + ", summary.json")
+    return lines
