@@ -65,10 +65,13 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
     if len(est_m) < 2:
         raise TofmapError(f"only {len(est_m)} estimated pose matches the ground truth in time, need 2 ({span})",
                           path=est_path)
+    alignment = "se3"
     try:
         ate_d = ate(est_m, gt_m, align="se3")
-    except ValueError as exc:
-        raise TofmapError(f"cannot align the estimate to the ground truth: {exc}", path=est_path) from exc
+    except ValueError:
+        # a straight-line path (e.g. a vertical take-off) does not determine a rotation: align the first poses
+        alignment = "first"
+        ate_d = ate(est_m, gt_m, align="first")
     rpe_d = rpe(est_m, gt_m, delta=1, unit="frames")
     drift = drift_percent(est_m, gt_m, align="first")
     path_length = gt_m.path_length()
@@ -96,10 +99,11 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         "plot": None,
     }
     if plot:
-        aligned, _ = align_trajectory(est_m, gt_m, "se3")
+        aligned, _ = align_trajectory(est_m, gt_m, alignment)
+        how = "SE(3)-aligned" if alignment == "se3" else "first-pose aligned"
         plot_trajectory_top(aligned.positions, gt_m.positions, out / PLOT_FILE,
-                            f"{est_name}: ATE RMSE {ate_d['rmse']:.3f} m (SE(3)-aligned), {len(est_m)} poses",
-                            est_label="estimate (SE(3)-aligned)")
+                            f"{est_name}: ATE RMSE {ate_d['rmse']:.3f} m ({how}), {len(est_m)} poses",
+                            est_label=f"estimate ({how})")
         d["plot"] = PLOT_FILE
     atomic_write_text(out / EVALUATION_FILE, json.dumps(d, indent=2) + "\n")
     return d
@@ -116,7 +120,7 @@ def format_evaluation(d: dict) -> list[str]:
     delta_unit = r["delta_unit"].rstrip("s") if r["delta"] == 1 else r["delta_unit"]
     lines = [
         f"frames evaluated: {d['frames_evaluated']} of {d['frames_estimated']} ({how}, max_dt {assoc['max_dt_s']:g} s)",
-        f"ATE (SE(3)-aligned): RMSE {a['rmse']:.4f} m, mean {a['mean']:.4f} m, median {a['median']:.4f} m, "
+        f"ATE ({'SE(3)' if a['alignment']['method'] == 'se3' else 'first-pose'}-aligned): RMSE {a['rmse']:.4f} m, mean {a['mean']:.4f} m, median {a['median']:.4f} m, "
         f"max {a['max']:.4f} m",
         f"RPE (delta {r['delta']} {delta_unit}): translation RMSE {r['translation']['rmse']:.4f} m, "
         f"rotation RMSE {r['rotation']['rmse']:.3f} deg",

@@ -33,7 +33,10 @@ class FramePrepConfig:
     #: more than edge_jump_m + edge_jump_rel · range sits on a depth edge and is removed (0: off)
     edge_jump_m: float = 0.03
     edge_jump_rel: float = 0.03
-    voxel_m: float = 0.05          # downsampling for registration
+    voxel_m: float = 0.05          # voxel downsampling of the cloud that maps are built from
+    #: ICP's source points: a random subsample of the kept raw points (voxel centroids would
+    #: bias the fit by several mm: they do not sit on the same surface spot from frame to frame)
+    source_points: int = 5000
     normal_radius_m: float = 0.15
     normal_max_nn: int = 20
 
@@ -41,14 +44,15 @@ class FramePrepConfig:
 @dataclass
 class PreparedFrame:
     """A frame ready for registration and mapping (camera frame, metres): ``xyz`` the
-    kept points — organised (H, W, 3) with NaN where removed, or (N, 1, 3) — and
-    ``cloud`` the voxel-downsampled open3d cloud with normals; counts of removed points
-    per reason."""
+    kept points — organised (H, W, 3) with NaN where removed, or (N, 1, 3) —,
+    ``cloud`` the voxel-downsampled open3d cloud with normals (for local maps) and
+    ``source`` the subsample ICP registers; counts of removed points per reason."""
 
     index: int
     t: float
     xyz: np.ndarray
     cloud: o3d.geometry.PointCloud
+    source: o3d.geometry.PointCloud
     removed: dict[str, int]
     organised: bool = True
 
@@ -165,4 +169,10 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
         cloud.orient_normals_towards_camera_location(np.zeros(3))
         xyz = pts.astype(np.float32)[:, None, :]
-    return PreparedFrame(frame.index, frame.t, xyz, cloud, removed, frame.organised)
+    flat = xyz.reshape(-1, 3)
+    kept_pts = flat[np.isfinite(flat[:, 2])].astype(np.float64)
+    if len(kept_pts) > cfg.source_points:
+        pick = np.random.default_rng(frame.index).choice(len(kept_pts), cfg.source_points, replace=False)
+        kept_pts = kept_pts[np.sort(pick)]
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kept_pts))
+    return PreparedFrame(frame.index, frame.t, xyz, cloud, source, removed, frame.organised)

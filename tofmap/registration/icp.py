@@ -29,7 +29,9 @@ class IcpConfig:
     huber_m: float = 0.03              # robust kernel width
     min_fitness: float = 0.3           # fraction of source points with a correspondence
     max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected
-    degenerate_eigen: float = 0.02     # λ / N below this: the direction is not constrained
+    #: λ / N below this: the direction counts as unconstrained (on the simulated workspace, 0.02
+    #: let weakly constrained directions add ~9 mm a frame of ICP noise; 0.05 removed it)
+    degenerate_eigen: float = 0.05
 
 
 @dataclass
@@ -74,10 +76,13 @@ def _from_twist(xi: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
 
 
 def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior: np.ndarray,
-        cfg: IcpConfig, keep_prior_where_degenerate: bool = True) -> IcpResult:
+        cfg: IcpConfig, keep_prior_where_degenerate: bool = True, keep_prior_rotation: bool = False) -> IcpResult:
     """Register ``source`` to ``target`` (which needs normals) from ``prior`` (4 × 4,
     source → target). Directions the geometry cannot constrain keep the prior when
-    ``keep_prior_where_degenerate``; a result failing fitness or RMSE is the prior."""
+    ``keep_prior_where_degenerate``; with ``keep_prior_rotation`` the result keeps the
+    prior's rotation and takes from ICP only the translation that best fits it (the
+    linearised constrained optimum v = v_ICP + H_vv⁻¹·H_vω·ω_ICP). A result failing
+    fitness or RMSE is the prior."""
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
     result = reg.registration_icp(source, target, cfg.max_correspondence_m, prior, estimation,
                                   reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations))
@@ -95,6 +100,19 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
     if not accepted:
         return IcpResult(prior.copy(), float(result.fitness), float(result.inlier_rmse), lam_n, int(weak.sum()),
                          False, vec[:, weak].T)
+    if keep_prior_rotation:
+        xi = _twist(T @ np.linalg.inv(prior), c, length)
+        h_vv, h_vw = H[3:, 3:], H[3:, :3]
+        lam_t, vec_t = np.linalg.eigh(h_vv)
+        weak_t = lam_t / len(corr) < cfg.degenerate_eigen
+        good_t = vec_t[:, ~weak_t]
+        # constrained optimum, solved in the well-constrained translation directions only
+        rhs = good_t.T @ (h_vv @ xi[3:] + h_vw @ xi[:3])
+        v = good_t @ (rhs / lam_t[~weak_t]) if good_t.shape[1] else np.zeros(3)
+        T = _from_twist(np.concatenate([np.zeros(3), v]), c, length) @ prior
+        directions = np.hstack([np.zeros((int(weak_t.sum()), 3)), vec_t[:, weak_t].T])
+        return IcpResult(T, float(result.fitness), float(result.inlier_rmse), lam_n, int(weak_t.sum()), True,
+                         directions)
     if keep_prior_where_degenerate and weak.any():
         xi = _twist(T @ np.linalg.inv(prior), c, length)
         good = vec[:, ~weak]

@@ -6,7 +6,8 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
   N_k−1⁻¹·N_k and the ICP's T_k−1⁻¹·T_k^ICP with weight W_n — rotation by slerp,
   translation linearly (not the study's element-wise sum of matrices); the ICP runs
   from the constant-velocity guess, as in method 3.
-- Method 3, ICP only: ICP from the constant-velocity guess T_k−1·(T_k−2⁻¹·T_k−1).
+- Method 3, ICP only: ICP from the constant-velocity guess T_k−1·(T_k−2⁻¹·T_k−1)
+  (the first frame is placed by the navigation where there is one, else at the origin).
 - Method 4, navigation then ICP: ICP from T_k−1·(N_k−1⁻¹·N_k); where the geometry
   cannot constrain a direction the navigation's motion is kept there, and a result
   failing the fitness/RMSE checks is replaced by the navigation's (flagged).
@@ -38,6 +39,11 @@ class RegistrationConfig:
     stitch: bool = True
     local_map_frames: int = 10
     local_map_voxel_m: float = 0.05
+    stitch_voxel_m: float = 0.1        # segment clouds are voxelised this coarsely for stitching
+    #: method 4: keep the navigation's rotation and let ICP correct the translation (the
+    #: navigation's attitude is far better than its position, and than frame-to-map ICP's
+    #: rotation on noisy ToF frames: see docs/registration.md); False lets ICP refine both
+    nav_rotation: bool = True
     time_offset_s: float | None = None  # camera − navdata clock; None: the recording's known offset
     max_sync_gap_s: float = 0.05
     frames: FramePrepConfig = field(default_factory=FramePrepConfig)
@@ -79,6 +85,7 @@ class LocalMap:
             for _, c, T in self.items:
                 merged += o3d.geometry.PointCloud(c).transform(T)
             self._merged = merged.voxel_down_sample(self.voxel)
+            self._merged.normalize_normals()  # voxel averaging shortens them
         return self._merged
 
 
@@ -154,7 +161,7 @@ class Registrar:
         corr, report = stitch_correction(
             [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
             [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
-            self.cfg.icp, self.cfg.local_map_voxel_m, weight)
+            self.cfg.icp, self.cfg.stitch_voxel_m, weight)
         report["segment_start_frame"] = self.current_idx[0]
         self.stitches.append(report)
         if report["accepted"]:
@@ -166,8 +173,8 @@ class Registrar:
     def _register(self, k: int, frame: PreparedFrame) -> tuple[np.ndarray, dict]:
         cfg, nav, covered = self.cfg, self.nav, self.covered
         cov = bool(covered[k]) if covered is not None else False
-        if k == 0:
-            use = self.uses_nav and cov
+        if k == 0:  # every method starts in the navigation's world where there is one
+            use = nav is not None and cov
             T = nav[0].copy() if use else np.eye(4)
             return T, _row(k, frame, "nav" if use else "origin", None, cov)
         nav_ok = self.uses_nav and cov and bool(covered[k - 1])
@@ -178,17 +185,18 @@ class Registrar:
         if cfg.method == 1:
             T, source = (nav[k].copy(), "nav") if cov else (cv, "constant velocity (no navigation)")
         elif cfg.method == 3 or not nav_ok:
-            res = icp(frame.cloud, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = res.T
             source = "icp" if res.accepted else "constant velocity (icp rejected)"
             if cfg.method != 3:
                 source += " (no navigation)"
         elif cfg.method == 2:
-            res = icp(frame.cloud, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
         else:  # method 4
-            res = icp(frame.cloud, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True)
+            res = icp(frame.source, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True,
+                      keep_prior_rotation=cfg.nav_rotation)
             T = res.T
             if not res.accepted:
                 source = "nav (icp rejected)"

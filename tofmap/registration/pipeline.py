@@ -79,11 +79,12 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     nav_T_WC = covered = None
     t0 = time.perf_counter()
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
-    if cfg.method in (1, 2, 4):
-        if rec.navdata is None or not all(c in rec.navdata.table for c in ("gx", "gy", "gz", "ax", "ay", "az")) \
-                or rec.navdata.axes != "body":
-            raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
-                              "body axes; this recording has none (use --method 3, ICP only)", path=rec.path)
+    has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
+        all(c in rec.navdata.table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
+    if cfg.method in (1, 2, 4) and not has_nav:
+        raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
+                          "body axes; this recording has none (use --method 3, ICP only)", path=rec.path)
+    if has_nav:  # method 3 uses it only to place the first frame
         nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
         if not covered.any():
@@ -96,9 +97,14 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     vmap = VoxelMap(map_cfg.voxel_m)
     mesher = None
     if map_cfg.mesh == "tsdf":
-        if rec.frames[0].organised:
-            mesher = TsdfMesher.for_camera(rec.camera, voxel_length=map_cfg.tsdf_voxel_m,
-                                           sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
+        first = rec.frames[0]
+        kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
+        if first.organised and hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
+            intr = rec.frames.intrinsics()
+            h, w = first.shape
+            mesher = TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
+        elif first.organised:
+            mesher = TsdfMesher.for_camera(rec.camera, **kw)
         else:
             notes.append("unorganised frames: no TSDF mesh")
 

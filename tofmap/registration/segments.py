@@ -17,7 +17,9 @@ def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel
     merged = o3d.geometry.PointCloud()
     for c, T in zip(clouds, poses):
         merged += o3d.geometry.PointCloud(c).transform(T)
-    return merged.voxel_down_sample(voxel)
+    merged = merged.voxel_down_sample(voxel)
+    merged.normalize_normals()  # voxel averaging shortens them
+    return merged
 
 
 def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np.ndarray,

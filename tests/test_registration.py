@@ -1,0 +1,194 @@
+"""Registration: sync, ICP with degeneracy handling, methods 1–4, the CLI outputs."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tofmap.demo import camera_trajectory
+from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_organised, knn_denoise_points, \
+    prepare_frame
+from tofmap.read.recording import open_recording
+from tofmap.registration.icp import IcpConfig, icp
+from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
+from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
+from tofmap.sim import SimConfig, simulate
+from tofmap.sync import nav_poses_at
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pose(rotvec, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def rel_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two poses."""
+    d = np.linalg.inv(a) @ b
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(Rotation.from_matrix(d[:3, :3]).magnitude()))
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    return open_recording(simulate("flight", tmp_path_factory.mktemp("reg") / "flight", seed=5, still_s=3.0,
+                                   frames=40))
+
+
+@pytest.fixture(scope="module")
+def still_room(tmp_path_factory):
+    return open_recording(simulate("workspace", tmp_path_factory.mktemp("reg") / "ws", seed=6, still_s=2.0,
+                                   frames=30, config=SimConfig.noiseless()))
+
+
+def test_blend_se3_slerps_rotation_and_interpolates_translation():
+    a, b = pose([0, 0, 0.4], [1, 0, 0]), pose([0, 0, 0.0], [0, 2, 0])
+    m = blend_se3(a, b, 0.25)
+    np.testing.assert_allclose(m[:3, 3], [0.25, 1.5, 0])
+    assert Rotation.from_matrix(m[:3, :3]).as_rotvec() == pytest.approx([0, 0, 0.1])
+    assert np.allclose(blend_se3(a, b, 1.0), a) and np.allclose(blend_se3(a, b, 0.0), b)
+    np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-12)  # a rotation, not a mix
+
+
+def test_sync_interpolates_and_marks_uncovered_frames():
+    t = np.array([0.0, 1.0, 2.0, 5.0, 6.0])
+    states = pd.DataFrame({"t": t, "x": t, "y": 0.0, "z": 0.0})
+    q = Rotation.from_euler("z", t[:, None] * 10, degrees=True).as_quat()
+    states[["qx", "qy", "qz", "qw"]] = q
+    poses, covered = nav_poses_at(states, np.array([0.5, 1.5, 3.0, 5.5, 7.0]), time_offset_s=0.0, max_gap_s=1.5)
+    assert covered.tolist() == [True, True, False, True, False]
+    assert poses[0][0, 3] == pytest.approx(0.5)
+    assert Rotation.from_matrix(poses[1][:3, :3]).as_euler("ZYX", degrees=True)[0] == pytest.approx(15)
+    shifted, _ = nav_poses_at(states, np.array([1.0]), time_offset_s=0.5, max_gap_s=1.5)
+    assert shifted[0][0, 3] == pytest.approx(0.5)  # camera clock 0.5 s ahead of the navdata clock
+
+
+def test_knn_denoising_grid_matches_the_kd_tree_and_edges_are_found():
+    rng = np.random.default_rng(0)
+    h, w = 40, 50
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    xyz = np.stack([(u - 25) * 0.01, (v - 20) * 0.01, np.full((h, w), 1.0)], axis=-1).astype(np.float32)
+    xyz[10, 10] = [0.5, 0.5, 3.0]               # a lone point far behind
+    xyz[30:, :, 2] = 2.0                         # a step: the lower rows are a wall behind
+    keep = np.ones((h, w), bool)
+    grid = knn_denoise_organised(xyz, keep, 3, 0.1, 5)
+    tree = knn_denoise_points(xyz.reshape(-1, 3).astype(float), 3, 0.1).reshape(h, w)
+    assert not grid[10, 10] and (grid == tree).mean() > 0.999
+    edges = depth_edge_mask(xyz + rng.normal(0, 1e-4, xyz.shape).astype(np.float32), 0.03, 0.03)
+    assert edges[29:31].all() and edges[10, 10] and edges.sum() < 2 * w + 10
+
+
+def test_icp_recovers_a_known_motion(still_room):
+    cfg = FramePrepConfig()
+    f = prepare_frame(still_room.frames[10], cfg)
+    target = o3d.geometry.PointCloud(f.cloud)
+    truth = pose([0.01, -0.02, 0.05], [0.04, -0.03, 0.02])  # 3° and 5 cm
+    moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(truth))
+    res = icp(moved, target, np.eye(4), IcpConfig(), keep_prior_where_degenerate=False)
+    dt, dr = rel_error(truth, res.T)
+    assert res.accepted and dt < 0.01 and dr < 0.5
+
+
+def corridor(length=6.0, width=2.2, height=2.5, step=0.03) -> o3d.geometry.PointCloud:
+    """Two walls and a floor along x, with normals: nothing constrains x."""
+    xs = np.arange(0, length, step)
+    zs = np.arange(0, height, step)
+    ys = np.arange(-width / 2, width / 2, step)
+    wall = np.array([[x, y, z] for x in xs for z in zs for y in (-width / 2, width / 2)])
+    floor = np.array([[x, y, 0.0] for x in xs for y in ys])
+    pts = np.vstack([wall, floor])
+    n = np.vstack([np.tile([0, 1, 0], (len(wall), 1)) * np.sign(-wall[:, 1:2]), np.tile([0, 0, 1], (len(floor), 1))])
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    cloud.normals = o3d.utility.Vector3dVector(n.astype(float))
+    return cloud
+
+
+def test_icp_keeps_the_prior_along_a_corridor():
+    target = corridor()
+    source = o3d.geometry.PointCloud(target).transform(pose([0, 0, 0], [-0.2, 0.05, 0.0]))  # truth: +0.2, −0.05
+    prior = pose([0, 0, 0], [0.3, 0.0, 0.0])  # the navigation says 0.3 m along the corridor
+    res = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=True)
+    assert res.accepted and res.degenerate >= 1
+    along = res.degenerate_directions[:, 3:]
+    assert np.abs(along[:, 0]).max() > 0.9  # the unconstrained direction is the corridor's axis
+    assert res.T[0, 3] == pytest.approx(0.3, abs=1e-6)  # kept from the prior
+    assert res.T[1, 3] == pytest.approx(-0.05, abs=0.01)  # across the corridor ICP decides
+    plain = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=False)
+    assert plain.degenerate >= 1  # flagged either way
+
+
+def test_method_2_spans_methods_1_and_3(flight):
+    nav_cfg = RegistrationConfig(method=1)
+    run1 = register_recording(flight, nav_cfg, MapConfig(mesh="none"), progress=False)
+    run3 = register_recording(flight, RegistrationConfig(method=3), MapConfig(mesh="none"), progress=False)
+    for w, ref in ((1.0, run1), (0.0, run3)):
+        run2 = register_recording(flight, RegistrationConfig(method=2, nav_weight=w), MapConfig(mesh="none"),
+                                  progress=False)
+        np.testing.assert_allclose(run2.trajectory.matrices(), ref.trajectory.matrices(), atol=1e-6)
+
+
+def test_methods_track_the_simulated_flight(flight):
+    gt, _ = camera_trajectory(flight)
+    G = gt.matrices()
+    for method in (1, 3, 4):
+        run = register_recording(flight, RegistrationConfig(method=method), MapConfig(mesh="none"), progress=False)
+        P = run.trajectory.matrices()
+        # relative motion over the recording (8 s; the drone takes off at 3 s)
+        dt, dr = rel_error(np.linalg.inv(G[0]) @ G[-1], np.linalg.inv(P[0]) @ P[-1])
+        assert dt < 0.15 and dr < 2.0, (method, dt, dr)
+        assert len(run.frames) == len(flight.frames) and run.frames["source"].notna().all()
+
+
+def test_navigation_poses_use_the_camera_mounting(flight):
+    from tofmap.nav.estimate import estimate_navigation
+
+    nav = estimate_navigation(flight.navdata)
+    T_WC, covered = navigation_camera_poses(flight, nav, 0.0, 0.05)
+    assert covered.all()
+    # the camera looks along body +x: its optical axis (z) is the body's x axis in the world
+    R_WB = Rotation.from_quat(nav.states[["qx", "qy", "qz", "qw"]].to_numpy()[0])
+    np.testing.assert_allclose(T_WC[0][:3, 2], R_WB.apply([1, 0, 0]), atol=0.02)
+
+
+def test_register_and_evaluate_cli(tmp_path, flight):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), "register", str(flight.path), "-o", str(out),
+                        "--method", "4", "--segment", "15"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for name in ("map.ply", "map.pcd", "mesh.ply", "mesh.obj", "mesh.glb", "trajectory.tum", "frames.csv",
+                 "summary.json"):
+        assert (out / name).stat().st_size > 0, name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 40 and s["method"] == 4 and s["frames_per_second"] > 0 and s["peak_rss_mb"] > 0
+    assert s["segments"] == 3 and len(s["stitches"]) == 2
+    frames = pd.read_csv(out / "frames.csv")
+    assert {"source", "fitness", "rmse_m", "degenerate_directions", "t"} <= set(frames.columns)
+    r = subprocess.run([sys.executable, str(ROOT / "cli.py"), "evaluate", str(out), "--ground-truth",
+                        str(flight.path / "groundtruth.tum")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert {"ate_rmse_m", "rpe_trans_rmse_m", "rpe_rot_rmse_deg", "drift_percent", "frames_evaluated"} <= set(ev)
+    assert ev["frames_evaluated"] == 40 and ev["ate_rmse_m"] < 0.1
+    bad = subprocess.run([sys.executable, str(ROOT / "cli.py"), "register", str(ROOT / "tests"), "-o",
+                          str(tmp_path / "x")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_method_4_needs_navigation(tmp_path, flight):
+    from tofmap.errors import TofmapError
+
+    rec = replace(flight, navdata=None)
+    with pytest.raises(TofmapError, match="method 4 needs navigation"):
+        register_recording(rec, RegistrationConfig(method=4), MapConfig(mesh="none"), progress=False)
+    poses, rows = register_frames([], None, None, RegistrationConfig(method=3))
+    assert len(poses) == 0 and rows == []

@@ -1,0 +1,105 @@
+"""KISS-ICP (Vizzo et al., RA-L 2023; the ``kiss-icp`` package) as a registration
+backend and as a baseline for tofmap's methods.
+
+KISS-ICP is made for LiDAR sweeps of up to ~100 m. Its defaults scale with the
+range: the voxel size is ``max_range / 100`` (1 m for 100 m), the adaptive
+threshold starts at 2 m and counts motions below 0.1 m as "no motion". For ToF
+frames of 0.1–4 m the same ratios are used here: ``voxel_size = max_range / 100``
+(4 cm at 4 m — KISS-ICP keeps frame points on a grid of half that, 2 cm, in its map
+and registers the points of a 1.5 × grid, 6 cm), ``initial_threshold =
+max_range / 50`` (8 cm) and ``min_motion_th = max_range / 1000`` (4 mm). No
+deskewing: ToF frames are global-shutter (``data.deskew = False``; the timestamps
+passed to ``register_frame`` are empty). Everything else is KISS-ICP's default
+(20 points per voxel, up to 500 Gauss-Newton iterations, convergence 1e-4, its own
+range crop to [min_range, max_range] and its voxel downsampling).
+
+Motion prediction. ``KissICP.register_frame`` starts ICP from
+``last_pose @ last_delta``, where ``last_delta`` is the previous frame's relative
+motion (constant velocity); ``last_delta`` is a plain attribute and, with deskew off,
+is used for nothing else. With ``priors`` (the navigation's camera poses T_WC at the
+frame times), ``last_delta`` is set to the navigation's relative motion
+N_k−1⁻¹·N_k before frame k is registered, so ICP starts from
+T_k−1·(N_k−1⁻¹·N_k) — method 4's initial guess — and KISS-ICP's adaptive threshold
+learns from the deviation of its result from that prediction. Where a prior is not
+finite (a frame outside the navigation's coverage), KISS-ICP's own constant-velocity
+prediction is kept for that frame.
+
+Poses: KISS-ICP runs in its own frame (first frame at identity); the returned camera
+poses T_WC (camera → world, metres) are that trajectory put on the first prior
+(``priors[0]``), or on identity without priors.
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+
+def kiss_config(max_range: float = 4.0, min_range: float = 0.1, voxel_size: float | None = None,
+                max_points_per_voxel: int = 20, max_threads: int = 0):
+    """A ``KISSConfig`` scaled to ``max_range`` (m) as described in the module docstring."""
+    from kiss_icp.config import KISSConfig
+
+    cfg = KISSConfig()
+    cfg.data.max_range = float(max_range)
+    cfg.data.min_range = float(min_range)
+    cfg.data.deskew = False
+    cfg.mapping.voxel_size = float(voxel_size) if voxel_size is not None else float(max_range) / 100.0
+    cfg.mapping.max_points_per_voxel = int(max_points_per_voxel)
+    cfg.adaptive_threshold.initial_threshold = float(max_range) / 50.0
+    cfg.adaptive_threshold.min_motion_th = float(max_range) / 1000.0
+    cfg.registration.max_num_threads = int(max_threads)
+    return cfg
+
+
+def _points(frame) -> np.ndarray:
+    """(M, 3) float64 camera-frame points of a ``PreparedFrame`` (``.points`` property),
+    a ``Frame`` (``.points()`` method) or an (M, 3) array."""
+    if isinstance(frame, np.ndarray):
+        pts = frame
+    else:
+        pts = frame.points
+        if callable(pts):
+            pts = pts()
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    return pts[np.isfinite(pts).all(axis=1)]
+
+
+def kiss_register(frames: Iterable, priors: np.ndarray | None = None, voxel_size: float | None = None,
+                  max_range: float = 4.0, min_range: float = 0.1, progress: bool = False,
+                  max_points_per_voxel: int = 20) -> np.ndarray:
+    """Camera poses T_WC (N, 4, 4) of ``frames`` (``PreparedFrame``s, ``Frame``s or
+    (M, 3) arrays, camera frame, metres) registered by KISS-ICP, frame by frame.
+
+    ``priors``: optional (N, 4, 4) navigation camera poses T_WC at the frame times; their
+    relative motions are KISS-ICP's motion prediction (see the module docstring) and
+    the first frame is placed at ``priors[0]``. ``voxel_size`` (m): default
+    ``max_range / 100``."""
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = kiss_config(max_range, min_range, voxel_size, max_points_per_voxel)
+    odom = KissICP(cfg)
+    if priors is not None:
+        priors = np.asarray(priors, dtype=np.float64)
+        if priors.ndim != 3 or priors.shape[1:] != (4, 4):
+            raise ValueError(f"priors must be (N, 4, 4) camera poses, got {priors.shape}")
+    no_time = np.empty(0, dtype=np.float64)
+    poses: list[np.ndarray] = []
+    total = len(frames) if hasattr(frames, "__len__") else None
+    for k, frame in enumerate(tqdm(frames, total=total, desc="KISS-ICP", unit="frame", disable=not progress)):
+        if priors is not None and k >= 1:
+            if k >= len(priors):
+                raise ValueError(f"{len(priors)} priors for more frames")
+            a, b = priors[k - 1], priors[k]
+            if np.isfinite(a).all() and np.isfinite(b).all():
+                odom.last_delta = np.linalg.inv(a) @ b
+        odom.register_frame(_points(frame), no_time)
+        poses.append(np.array(odom.last_pose, dtype=np.float64))
+    if not poses:
+        return np.empty((0, 4, 4))
+    out = np.stack(poses)
+    T0 = np.eye(4)
+    if priors is not None and len(priors) and np.isfinite(priors[0]).all():
+        T0 = priors[0]
+    return T0 @ out
