@@ -31,4 +31,11 @@ def test_demo_end_to_end(tmp_path):
     scene.add_triangles(mesh)
     d = scene.compute_distance(o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32))).numpy()
     assert np.median(d) < 0.025 and np.quantile(d, 0.95) < 0.06
-    assert len(read_tum(out / "groundtruth_camera.tum")) == 80
+    # the registered model and its evaluation against the bundled ground truth
+    for name in ("map.ply", "mesh.glb", "trajectory.tum", "frames.csv", "summary.json", "trajectory_top.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert len(read_tum(out / "trajectory.tum")) == 80
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == 4 and summary["frames"] == 80
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["frames_evaluated"] == 80 and evaluation["rpe_rot_rmse_deg"] < 0.5

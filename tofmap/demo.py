@@ -1,4 +1,5 @@
-"""``tofmap demo``: the pipeline, as far as it exists, on the bundled recording."""
+"""``tofmap demo``: the whole pipeline on the bundled recording — read, navigation,
+registration (method 4), map and mesh, evaluation against the bundled ground truth."""
 from __future__ import annotations
 
 import json
@@ -8,13 +9,15 @@ from typing import Iterator
 
 import numpy as np
 import open3d as o3d
-from tqdm import tqdm
 
 from tofmap.atomic import atomic_write_text
+from tofmap.evaluation.run import evaluate_run, format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
-from tofmap.trajectory import Trajectory, write_tum
+from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.pipeline import MapConfig, format_run_summary, register_recording, write_run
+from tofmap.trajectory import Trajectory
 
 BUNDLED = Path(__file__).resolve().parents[1] / "data" / "demo"
 MAP_VOXEL_M = 0.02
@@ -22,7 +25,7 @@ MAP_VOXEL_M = 0.02
 
 def camera_trajectory(rec: Recording) -> tuple[Trajectory, np.ndarray]:
     """Ground-truth camera poses (world ← camera) at the frame times, using the known
-    clock offset; frames outside the ground truth's span are left out."""
+    clock offset, and the indices of the frames inside the ground truth's span."""
     gt = rec.ground_truth
     t_nav = rec.frames.timestamps - rec.camera_offset_s
     inside = (t_nav >= gt.t[0]) & (t_nav <= gt.t[-1])
@@ -31,39 +34,43 @@ def camera_trajectory(rec: Recording) -> tuple[Trajectory, np.ndarray]:
     return Trajectory.from_matrices(rec.frames.timestamps[inside], poses), np.flatnonzero(inside)
 
 
-def ground_truth_map(rec: Recording, voxel: float = MAP_VOXEL_M) -> tuple[o3d.geometry.PointCloud, Trajectory]:
-    """All frames placed by the ground-truth poses, voxel-downsampled (m)."""
+def ground_truth_map(rec: Recording, voxel: float = MAP_VOXEL_M) -> o3d.geometry.PointCloud:
+    """All frames placed by the ground-truth poses, voxel-downsampled (m): what a
+    perfect registration would give."""
     traj, indices = camera_trajectory(rec)
     merged = o3d.geometry.PointCloud()
-    for k, (i, pose) in enumerate(zip(tqdm(indices, desc="map from ground truth", unit="frame"), traj.matrices())):
-        pts = rec.frames[int(i)].points()
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).transform(pose)
+    for k, (i, pose) in enumerate(zip(indices, traj.matrices())):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rec.frames[int(i)].points())).transform(pose)
         merged += cloud.voxel_down_sample(voxel)
         if k % 20 == 19:
             merged = merged.voxel_down_sample(voxel)
-    return merged.voxel_down_sample(voxel), traj
+    return merged.voxel_down_sample(voxel)
 
 
 def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
     """Run the demo and yield the lines it prints."""
     started = time.perf_counter()
-    rec_path = rec_path or BUNDLED
-    rec = open_recording(rec_path)
+    rec = open_recording(rec_path or BUNDLED)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rec)
     atomic_write_text(out / "info.json", json.dumps(summary, indent=2) + "\n")
     yield format_summary(summary)
     yield ""
-    written = [("info.json", "what the recording holds (tofmap info --json)")]
-    if rec.frames is not None and rec.ground_truth is not None:
-        cloud, traj = ground_truth_map(rec)
-        write_point_cloud(out / "groundtruth_map.ply", cloud)
-        write_tum(out / "groundtruth_camera.tum", traj, comment="ground-truth camera poses, world <- camera, camera clock")
-        written += [("groundtruth_map.ply", f"{len(cloud.points)} points: every frame placed by the ground truth "
-                     f"({MAP_VOXEL_M * 100:.0f} cm voxels); what registration should reproduce"),
-                    ("groundtruth_camera.tum", f"{len(traj)} camera poses (TUM)")]
-    yield f"outputs in {out}/:"
-    for name, what in written:
-        yield f"  {name:24s} {what}"
-    yield "registration (methods 1-4), navigation fusion and evaluation are not built yet."
-    yield f"done in {time.perf_counter() - started:.1f} s"
+    if rec.frames is None or not len(rec.frames):
+        yield "the recording has no frames: nothing to register"
+        return
+    method = 4 if rec.navdata is not None and rec.navdata.axes == "body" else 3
+    cfg, map_cfg = RegistrationConfig(method=method), MapConfig()
+    run = register_recording(rec, cfg, map_cfg)
+    yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), out)
+    if rec.ground_truth is not None:
+        yield ""
+        gt_frame = "body" if (Path(rec.path) / "groundtruth.tum").exists() else "camera"
+        evaluation = evaluate_run(out, rec.ground_truth, gt_frame=gt_frame, T_body_camera=rec.camera.T_body_camera,
+                                  time_offset=rec.camera_offset_s)
+        yield from format_evaluation(evaluation)
+        write_point_cloud(out / "groundtruth_map.ply", ground_truth_map(rec))
+        yield "wrote groundtruth_map.ply: the frames placed by the ground truth, to compare with map.ply"
+    yield ""
+    yield f"demo done in {time.perf_counter() - started:.1f} s; open {out}/map.ply or {out}/mesh.glb in a " \
+          "viewer (MeshLab, CloudCompare, Blender), or load the run in Python"
