@@ -19,10 +19,10 @@ def test_demo_end_to_end(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "cli.py"), "demo", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert f"outputs in {out}/" in r.stdout
+    assert f"wrote {out}/: map.ply" in r.stdout
     info = json.loads((out / "info.json").read_text())
     assert info["frames"]["count"] == 80 and info["navdata"]["rate_hz"] > 199
-    cloud = o3d.io.read_point_cloud(str(out / "groundtruth_map.ply"))
+    cloud = o3d.io.read_point_cloud(str(out / "groundtruth_map.ply"))  # frames placed by the ground truth
     assert len(cloud.points) > 50_000
     # every mapped point lies near the true scene surface (radial noise σ = 1 mm + 0.5 % of range,
     # i.e. about 1.3 cm at 2.5 m; a wrong pose or mounting would put points decimetres off)
