@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.read.frames_mat import V73_ADVICE
-from tofmap.read.navdata_text import GAP_FACTOR, STREAM, NavData
+from tofmap.read.navdata_text import STREAM, NavData, report_time_order
 from tofmap.read.report import ReadReport
 from tofmap.trajectory import Trajectory
 from tofmap.units import si_scale
@@ -165,20 +165,8 @@ def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory:
 
 def _check_navdata(table: pd.DataFrame, report: ReadReport) -> None:
     """Report time order problems, gaps and non-finite values (as navdata_text does)."""
-    dt = np.diff(table["t"].to_numpy())
-    for k in np.flatnonzero(dt < 0):
-        report.add(STREAM, "timestamps going backwards", f"sample {k + 1}")
-    for k in np.flatnonzero(dt == 0):
-        report.add(STREAM, "duplicate timestamps", f"sample {k + 1}")
-    pos = dt[dt > 0]
-    if len(pos):
-        period = float(np.median(pos))
-        gaps = np.flatnonzero(dt > GAP_FACTOR * period)
-        if len(gaps):
-            f = report.finding(STREAM, "gaps", detail=f"longest {dt[gaps].max():.3f} s; a gap is > "
-                               f"{GAP_FACTOR:g}× the median period {period * 1e3:.2f} ms")
-            for k in gaps:
-                f.add(f"sample {k + 1}")
+    t = table["t"].to_numpy()
+    report_time_order(t, [f"sample {k}" for k in range(len(t))], report, STREAM)
     for name in table.columns[1:]:
         bad = np.flatnonzero(~np.isfinite(table[name].to_numpy()))
         for k in bad:

@@ -23,6 +23,17 @@ from tofmap.read.pinhole import pixel_rays
 INDEX_NAME = "frames.txt"
 
 
+def parse_timestamp(text: str, path: Path, lineno: int) -> float:
+    """A frame list's timestamp field (s), or a TofmapError naming the line."""
+    try:
+        t = float(text)
+    except ValueError:
+        raise TofmapError(f"timestamp '{text}' is not a number", path=path, line=lineno) from None
+    if not np.isfinite(t):
+        raise TofmapError("timestamp is not finite", path=path, line=lineno)
+    return t
+
+
 def read_frame_index(index: Path) -> tuple[np.ndarray, list[str]]:
     """Read a ``t name`` list ('#' comments), as TUM's depth.txt and tofmap's frames.txt."""
     times, names = [], []
@@ -37,13 +48,7 @@ def read_frame_index(index: Path) -> tuple[np.ndarray, list[str]]:
         parts = s.split()
         if len(parts) != 2:
             raise TofmapError(f"expected 't file', found {len(parts)} fields", path=index, line=lineno)
-        try:
-            t = float(parts[0])
-        except ValueError:
-            raise TofmapError(f"timestamp '{parts[0]}' is not a number", path=index, line=lineno) from None
-        if not np.isfinite(t):
-            raise TofmapError("timestamp is not finite", path=index, line=lineno)
-        times.append(t)
+        times.append(parse_timestamp(parts[0], index, lineno))
         names.append(parts[1])
     t = np.asarray(times, dtype=np.float64)
     if len(t) > 1 and np.any(np.diff(t) <= 0):

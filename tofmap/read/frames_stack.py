@@ -12,6 +12,7 @@ import numpy as np
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
+from tofmap.read.frames_npz import parse_timestamp
 
 INDEX_NAME = "frames.txt"
 XYZ_NAME = "frames.npy"
@@ -32,12 +33,7 @@ def read_stack_index(index: Path) -> np.ndarray:
             continue
         if len(parts) > 2:
             raise TofmapError(f"expected 't' or 't index', found {len(parts)} fields", path=index, line=lineno)
-        try:
-            t = float(parts[0])
-        except ValueError:
-            raise TofmapError(f"timestamp '{parts[0]}' is not a number", path=index, line=lineno) from None
-        if not np.isfinite(t):
-            raise TofmapError("timestamp is not finite", path=index, line=lineno)
+        t = parse_timestamp(parts[0], index, lineno)
         if len(parts) == 2 and parts[1] != str(len(times)):
             raise TofmapError(f"frame index '{parts[1]}' should be {len(times)} (one line a stack row, in order)",
                               path=index, line=lineno)

@@ -221,21 +221,27 @@ def check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenien
         table = table[~bad].reset_index(drop=True)
         t = table["t"].to_numpy()
         line_numbers = line_numbers[~bad]
+    report_time_order(t, [int(n) for n in line_numbers], report)
+    return table, line_numbers
+
+
+def report_time_order(t: np.ndarray, positions: list, report: ReadReport, stream: str = STREAM) -> None:
+    """Report timestamps going backwards, duplicates and gaps (a step longer than
+    GAP_FACTOR median periods) at ``positions[k]`` (line numbers, or labels) of sample k."""
     dt = np.diff(t)
     for k in np.flatnonzero(dt < 0):
-        report.add(STREAM, "timestamps going backwards", int(line_numbers[k + 1]))
+        report.add(stream, "timestamps going backwards", positions[k + 1])
     for k in np.flatnonzero(dt == 0):
-        report.add(STREAM, "duplicate timestamps", int(line_numbers[k + 1]))
+        report.add(stream, "duplicate timestamps", positions[k + 1])
     pos = dt[dt > 0]
     if len(pos):
         period = float(np.median(pos))
         gaps = np.flatnonzero(dt > GAP_FACTOR * period)
         if len(gaps):
-            f = report.finding(STREAM, "gaps", detail=f"longest {dt[gaps].max():.3f} s; a gap is > "
+            f = report.finding(stream, "gaps", detail=f"longest {dt[gaps].max():.3f} s; a gap is > "
                                f"{GAP_FACTOR:g}× the median period {period * 1e3:.2f} ms")
             for k in gaps:
-                f.add(int(line_numbers[k + 1]))
-    return table, line_numbers
+                f.add(positions[k + 1])
 
 
 def check_values(table: pd.DataFrame, columns: list[Column], line_numbers: np.ndarray,
