@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -234,3 +235,33 @@ def test_real_ardrone_flight_fused_tilt_beats_single_sources():
 def test_real_ardrone_flight_fused_yaw_beats_single_sources():
     _, e = real_flight_errors()
     assert e["fused"].rmse[0] < min(e["gyro"].rmse[0], e["firmware"].rmse[0])
+
+
+def test_nav_and_calibrate_cli(tmp_path, sims):
+    import json
+    import subprocess
+    import sys
+
+    cli = Path(__file__).resolve().parents[1] / "cli.py"
+    holds = sims["yaw-holds"]
+    ev = holds.meta["simulation"]["events_t"]
+    t0 = holds.navdata.t[0]
+    hold_args = sum((["--hold", f"{ev[f'hold{k}_start'] - t0 + 1}:{ev[f'hold{k}_end'] - t0 - 1}:{90 * k}"]
+                     for k in range(4)), [])
+    r = subprocess.run([sys.executable, str(cli), "calibrate", str(holds.path), "-o", str(tmp_path / "calib.toml"),
+                        *hold_args], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "fitted to the holds" in r.stdout and Calibration.load(tmp_path / "calib.toml").w_yaw is not None
+    out = tmp_path / "nav"
+    r = subprocess.run([sys.executable, str(cli), "nav", str(sims["flight"].path), "-o", str(out),
+                        "--calibration", str(tmp_path / "calib.toml")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    states = pd.read_csv(out / "nav_states.csv")
+    assert list(states.columns[:4]) == ["t", "roll", "pitch", "yaw"] and len(states) == len(sims["flight"].navdata.table)
+    summary = json.loads((out / "nav_summary.json").read_text())
+    assert summary["accuracy"]["attitude"]["fused"]["rmse_roll_deg"] < 0.3
+    for png in ("nav_filter.png", "nav_attitude.png", "nav_position.png"):
+        assert (out / png).stat().st_size > 10_000
+    bad = subprocess.run([sys.executable, str(cli), "calibrate", str(holds.path), "-o", str(tmp_path / "x.toml"),
+                          "--hold", "5:1:0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "END > START" in bad.stderr and "Traceback" not in bad.stderr

@@ -79,7 +79,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     summary = write_navigation(out, result, recording, cfg, states_name)
     for line in format_navigation_summary(summary):
         click.echo(line)
-    click.echo(f"wrote {out}/: {states_name}, nav_trajectory.tum, nav_summary.json")
+    click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"]]))
 
 
 @cli.command()

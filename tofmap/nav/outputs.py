@@ -45,8 +45,10 @@ def summarise_navigation(result: NavResult, rec: Recording, cfg: NavConfig) -> d
 def write_states(path: Path, result: NavResult) -> None:
     """States table as CSV, or Parquet for a ``.parquet`` path (needs pyarrow)."""
     if path.suffix == ".parquet":
+        import importlib
+
         try:
-            import pyarrow  # noqa: F401
+            importlib.import_module("pyarrow")
         except ImportError:
             raise TofmapError("writing Parquet needs pyarrow (pip install pyarrow); or use a .csv name",
                               path=path) from None
@@ -57,9 +59,43 @@ def write_states(path: Path, result: NavResult) -> None:
             result.states.to_csv(tmp, index=False, float_format="%.9g")
 
 
+def write_navigation_plots(out: Path, result: NavResult, rec: Recording, max_points: int = 6000) -> list[str]:
+    """PNGs: the firmware roll before/after filtering (if the recording has a firmware
+    attitude) and, with ground truth, attitude and position against it."""
+    from tofmap.evaluation.attitude import align
+    from tofmap.evaluation.navigation import overlap
+    from tofmap.nav import plots
+    from tofmap.nav.filters import iir_lowpass, moving_average
+
+    inp, written = result.inputs, []
+    t = result.states["t"].to_numpy()
+    if inp.firmware is not None:
+        mid = t[len(t) // 2]
+        win = np.flatnonzero((inp.t >= mid - 3.0) & (inp.t <= mid + 3.0))
+        roll = inp.firmware[win, 0]
+        plots.plot_filter_before_after(
+            inp.t[win], roll, {"moving average, 20 samples (zero-phase)": moving_average(roll, 20),
+                               "IIR low-pass 2 Hz (zero-phase)": iir_lowpass(roll, 2.0, inp.rate_hz)},
+            "firmware roll", out / "nav_filter.png")
+        written.append("nav_filter.png")
+    gt = rec.ground_truth
+    if gt is not None:
+        idx = np.flatnonzero(overlap(t, gt))
+        idx = idx[:: max(1, len(idx) // max_points)]
+        truth = gt.interpolate(t[idx])
+        a, b = align(result.sources["fused"][idx], truth.rotations, with_body_offset=rec.format == "ardrone-mat")
+        plots.plot_attitude_vs_truth(t[idx], {k: r[idx] for k, r in result.sources.items()}, truth.rotations,
+                                     out / "nav_attitude.png", align=(a, b))
+        xyz = result.states[["x", "y", "z"]].to_numpy()[idx]
+        plots.plot_position_vs_truth(t[idx], a.apply(xyz - xyz[0]) + truth.positions[0], truth.positions,
+                                     out / "nav_position.png", label=f"{result.method} estimate")
+        written += ["nav_attitude.png", "nav_position.png"]
+    return written
+
+
 def write_navigation(out: Path, result: NavResult, rec: Recording, cfg: NavConfig,
-                     states_name: str = "nav_states.csv") -> dict:
-    """Write states, trajectory and summary into ``out``; return the summary."""
+                     states_name: str = "nav_states.csv", plot: bool = True) -> dict:
+    """Write states, trajectory, summary and (``plot``) PNGs into ``out``; return the summary."""
     out.mkdir(parents=True, exist_ok=True)
     write_states(out / states_name, result)
     st = result.states
@@ -67,6 +103,7 @@ def write_navigation(out: Path, result: NavResult, rec: Recording, cfg: NavConfi
                                                     result.rotations()),
               comment=f"tofmap nav ({result.method}): world <- body, navdata clock")
     summary = summarise_navigation(result, rec, cfg)
+    summary["plots"] = write_navigation_plots(out, result, rec) if plot else []
     atomic_write_text(out / "nav_summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -6,8 +6,11 @@ from __future__ import annotations
 import json
 import resource
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pandas as pd
@@ -65,6 +68,19 @@ def navigation_camera_poses(rec: Recording, nav: NavResult, time_offset_s: float
     return T_WB @ rec.camera.T_body_camera, covered
 
 
+def _prepared_frames(rec: Recording, cfg: RegistrationConfig, ahead: int = 2) -> Iterator[PreparedFrame]:
+    """Frames read and prepared in a worker thread, ``ahead`` frames in advance, while
+    the caller registers (numpy, scipy and open3d release the GIL: two cores work)."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending: deque = deque()
+        for i in range(len(rec.frames)):
+            pending.append(pool.submit(lambda i=i: prepare_frame(rec.frames[i], cfg.frames)))
+            if len(pending) > ahead:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
                        progress: bool = True) -> RegistrationRun:
@@ -118,9 +134,8 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     reg = Registrar(cfg, nav_T_WC, covered, integrate)
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
-    for frame in tqdm(rec.frames, total=len(rec.frames), desc=f"registering (method {cfg.method})", unit="frame",
-                      disable=not progress):
-        prepared = prepare_frame(frame, cfg.frames)
+    for prepared in tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc=f"registering (method {cfg.method})",
+                         unit="frame", disable=not progress, mininterval=0.5):
         for k, v in prepared.removed.items():
             removed[k] = removed.get(k, 0) + v
         reg.add(prepared)
