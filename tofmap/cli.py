@@ -100,7 +100,8 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
               help="KNN denoising radius T, m.")
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
               help="Map voxel size, m.")
-@click.option("--mesh", type=click.Choice(["tsdf", "none"]), default="tsdf", show_default=True)
+@click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
+              help="tsdf: fused from the organised frames; poisson: from the map's points.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
               show_default=True, help="Navigation fusion for methods 1, 2 and 4.")
 @_calibration_option

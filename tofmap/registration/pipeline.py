@@ -20,7 +20,7 @@ from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.export import write_mesh, write_point_cloud
 from tofmap.frames.prepare import PreparedFrame, prepare_frame
-from tofmap.mapping.mesh import TsdfMesher
+from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
@@ -33,7 +33,8 @@ from tofmap.trajectory import Trajectory, write_tum
 
 @dataclass
 class MapConfig:
-    """The model: voxel map (m) and mesh ("tsdf", or "none")."""
+    """The model: voxel map (m) and mesh ("tsdf" from the organised frames, "poisson"
+    from the voxel map, or "none")."""
 
     voxel_m: float = 0.02
     min_voxel_count: int = 1
@@ -159,14 +160,18 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     write_point_cloud(out / "map.ply", cloud)
     write_point_cloud(out / "map.pcd", cloud)
     written = ["map.ply", "map.pcd"]
+    mesh = None
     if run.mesher is not None:
         mesh = run.mesher.mesh()
+    elif map_cfg.mesh == "poisson" and len(cloud.points) >= 100:
+        mesh = poisson_mesh(cloud)
+    if mesh is not None:
         if len(mesh.triangles):
             for ext in ("ply", "obj", "glb"):
                 write_mesh(out / f"mesh.{ext}", mesh)
             written += ["mesh.ply", "mesh.obj", "mesh.glb"]
         else:
-            run.notes.append("the TSDF mesh is empty")
+            run.notes.append(f"the {map_cfg.mesh} mesh is empty")
     write_tum(out / "trajectory.tum", run.trajectory,
               comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
     with atomic_path(out / "frames.csv") as tmp:
