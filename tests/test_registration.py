@@ -192,3 +192,15 @@ def test_method_4_needs_navigation(tmp_path, flight):
         register_recording(rec, RegistrationConfig(method=4), MapConfig(mesh="none"), progress=False)
     poses, rows = register_frames([], None, None, RegistrationConfig(method=3))
     assert len(poses) == 0 and rows == []
+
+
+def test_kiss_icp_backend_with_navigation_prior(flight):
+    run = register_recording(flight, RegistrationConfig(method=4, backend="kiss-icp"), MapConfig(mesh="none"),
+                             progress=False)
+    assert np.isfinite(run.trajectory.matrices()).all() and len(run.frames) == len(flight.frames)
+    assert set(run.frames["source"]) == {"kiss-icp (navigation prior)"} and len(run.voxel_map) > 1000
+    from tofmap.errors import TofmapError
+
+    with pytest.raises(TofmapError, match="serves methods 3 and 4"):
+        register_recording(flight, RegistrationConfig(method=1, backend="kiss-icp"), MapConfig(mesh="none"),
+                           progress=False)

@@ -87,6 +87,9 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @click.option("-o", "--out", type=REC, required=True, help="Output folder for the model.")
 @click.option("--method", type=click.IntRange(1, 4), default=4, show_default=True,
               help="1 navigation only, 2 weighted navigation + ICP, 3 ICP only, 4 navigation then ICP.")
+@click.option("--backend", type=click.Choice(["open3d", "kiss-icp"]), default="open3d", show_default=True,
+              help="ICP engine for methods 3 and 4: tofmap's point-to-plane ICP with degeneracy handling "
+                   "(open3d), or KISS-ICP's odometry (fed the navigation's motion as its prediction in method 4).")
 @click.option("--nav-weight", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Method 2: weight W_n of the navigation (W_ICP = 1 − W_n).")
 @click.option("--segment", type=click.IntRange(min=2), default=100, show_default=True,
@@ -107,7 +110,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @_calibration_option
 @_format_option
 @_lenient_option
-def register(rec: Path, out: Path, method: int, nav_weight: float, segment: int, no_stitch: bool,
+def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
              time_offset: float | None, knn_k: int, knn_radius: float, voxel: float, mesh: str, nav_method: str,
              calibration_path: Path | None, fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
@@ -122,7 +125,7 @@ def register(rec: Path, out: Path, method: int, nav_weight: float, segment: int,
 
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
-    cfg = RegistrationConfig(method=method, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
+    cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
                              time_offset_s=time_offset)
     cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
     map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)

@@ -34,6 +34,7 @@ class RegistrationConfig:
     """Settings of the registration stage (metres, seconds)."""
 
     method: int = 4
+    backend: str = "open3d"            # or "kiss-icp" (methods 3 and 4: KISS-ICP's own odometry)
     nav_weight: float = 0.5            # W_n of method 2 (W_ICP = 1 − W_n)
     segment: int = 100                 # frames per segment; segments are stitched by ICP
     stitch: bool = True

@@ -132,6 +132,10 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             if mesher is not None:
                 mesher.integrate(f.xyz, T)
 
+    if cfg.backend == "kiss-icp":
+        return _register_with_kiss(rec, cfg, nav, nav_T_WC, integrate, vmap, mesher, timings, notes, progress)
+    if cfg.backend != "open3d":
+        raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
     reg = Registrar(cfg, nav_T_WC, covered, integrate)
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
@@ -146,6 +150,35 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
     return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes)
+
+
+def _register_with_kiss(rec, cfg, nav, nav_T_WC, integrate, vmap, mesher, timings, notes, progress):
+    """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
+    navigation's relative motions as its motion prediction). Two passes over the frames:
+    KISS-ICP's odometry, then the map (KISS-ICP does not stitch segments)."""
+    from tofmap.registration.kiss import kiss_register
+
+    if cfg.method not in (3, 4):
+        raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
+    t1 = time.perf_counter()
+    priors = nav_T_WC if cfg.method == 4 else None
+    poses = kiss_register((f.points for f in _prepared_frames(rec, cfg)), priors=priors,
+                          max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, progress=progress)
+    if priors is None and nav_T_WC is not None:  # start in the navigation's world, like the open3d backend
+        poses = nav_T_WC[0] @ poses
+    source = "kiss-icp (navigation prior)" if priors is not None else "kiss-icp"
+    rows = []
+    for k, prepared in enumerate(tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc="mapping",
+                                      unit="frame", disable=not progress, mininterval=0.5)):
+        integrate([prepared], poses[k:k + 1])
+        rows.append({"frame": k, "t": prepared.t, "source": source, "nav_covered": None,
+                     "points": int(np.isfinite(prepared.xyz[..., 2]).sum()), "registration_points": None,
+                     "fitness": np.nan, "rmse_m": np.nan, "icp_accepted": None, "degenerate_directions": 0,
+                     "min_eigen": np.nan, "segment": 0})
+    timings["registration_and_mapping"] = time.perf_counter() - t1
+    notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
+    traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
+    return RegistrationRun(traj, pd.DataFrame(rows), [], nav, vmap, mesher, timings, notes)
 
 
 def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig,

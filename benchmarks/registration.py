@@ -1,0 +1,558 @@
+"""Registration benchmark: tofmap's methods 1–4 against KISS-ICP and a plain open3d
+frame-to-frame ICP, all in one run.
+
+    python benchmarks/registration.py [REC ...] [--quick] [--markdown] [--work DIR]
+
+Default set (simulated into a temporary folder in this run, seeds fixed and printed):
+``workspace`` (555 frames), ``hallway`` (900), ``flight`` (390); the real TUM RGB-D
+frames ``../shared/data/tum_fr1_xyz_a`` (relative to the repository; skipped with a
+reason if absent) at native 640 × 480 and resampled to 224 × 171; and a memory test:
+method 3 on 300 and on 3,000 frames (the same 300 workspace frames listed over and
+over, forward and backward, with increasing timestamps — a memory test only, its
+accuracy is not evaluated). Recordings named on the command line (any layout with a
+ground truth) replace the default set.
+
+Every cell is one subprocess (``python benchmarks/registration.py _run SPEC``), so
+that time and peak RSS are per run. Per recording:
+
+* methods 1–4 (``register_recording`` + ``write_run``, ``MapConfig(mesh="none")``)
+  where the recording has navigation in body axes; otherwise method 3 only (TUM has
+  an accelerometer in camera axes and no gyro; method 4 with the accelerometer's
+  roll/pitch as prior is not built and its cell says so);
+* KISS-ICP alone (``tofmap.registration.kiss.kiss_register`` on the raw frames: KISS-ICP
+  does its own range crop and voxelisation), no navigation;
+* open3d frame-to-frame point-to-plane ICP: ``tofmap.frames.prepare`` (same
+  preprocessing as the methods), each frame registered to the previous one from the
+  constant-velocity guess, chained; no local map, no robust kernel, no degeneracy
+  handling, no rejection.
+
+Metrics: ATE RMSE (m, SE(3)-aligned, ``tofmap.evaluation.run.evaluate_run``; where the
+ground-truth camera positions are degenerate — a camera turning about its own
+centre — translation-only alignment, which for a single ground-truth point is the
+SE(3) optimum, marked ``†``); end-point drift (% of the ground-truth path length,
+first-pose aligned; ``–`` where the path is < 5 cm); end yaw error (deg, the final
+body yaw after first-pose alignment, simulated recordings); wall planarity of the
+workspace map (cm, the worst of the four room walls); frames per second end to end
+(the run's wall time from opening the recording to the files written, including
+reading and preprocessing); peak RSS (MB) of the run's process.
+
+Clocks: every run is evaluated with the recording's *known* camera offset
+(``[clock] camera_offset_s``: 0 for the simulations, whose true +12 ms offset in
+``[simulation] camera_offset_s`` is deliberately not used; 0 for TUM).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TUM_DEFAULT = REPO.parent / "shared" / "data" / "tum_fr1_xyz_a"
+SEEDS = {"workspace": 1, "hallway": 2, "flight": 3}
+QUICK_FRAMES = {"workspace": 60, "hallway": 60, "flight": 60}
+TUM_SIZE = (224, 171)
+TUM_M4_NA = "n/a: needs a navigation prior from a camera-frame accelerometer, not built"
+ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
+RUN_TIMEOUT_S = 1800
+
+
+# --------------------------------------------------------------------------- runner
+def _write_summary(out: Path, rec, kind: str, times: np.ndarray, poses: np.ndarray, started: float,
+                   extra: dict | None = None) -> dict:
+    from tofmap.atomic import atomic_write_text
+    from tofmap.registration.pipeline import peak_rss_mb
+    from tofmap.trajectory import Trajectory, write_tum
+
+    out.mkdir(parents=True, exist_ok=True)
+    traj = Trajectory.from_matrices(times, poses)
+    write_tum(out / "trajectory.tum", traj, comment=f"benchmark baseline {kind}: world <- camera, camera clock")
+    total = time.perf_counter() - started
+    summary = {"recording": str(rec.path), "method": kind, "frames": int(len(poses)),
+               "frames_per_second": round(len(poses) / total, 2), "peak_rss_mb": round(peak_rss_mb(), 1),
+               "wall_time_s": round(total, 2), **(extra or {})}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def open3d_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
+    """The baseline: prepared frames, point-to-plane ICP to the previous frame from the
+    constant-velocity guess, chained. Returns (times, poses T_WC, failed count)."""
+    import open3d as o3d
+
+    from tofmap.frames.prepare import prepare_frame
+
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPlane()
+    crit = reg.ICPConvergenceCriteria(max_iteration=cfg.icp.max_iterations)
+    poses, times = [np.eye(4)], []
+    prev, rel, failed = None, np.eye(4), 0
+    for frame in frames:
+        p = prepare_frame(frame, cfg.frames)
+        times.append(p.t)
+        if prev is not None:
+            if len(p.cloud.points) >= 10 and len(prev.points) >= 10:
+                res = reg.registration_icp(p.cloud, prev, cfg.icp.max_correspondence_m, rel, est, crit)
+                if len(res.correspondence_set) >= 10:
+                    rel = np.asarray(res.transformation).copy()
+                else:
+                    failed += 1  # keep the constant-velocity guess
+            else:
+                failed += 1
+            poses.append(poses[-1] @ rel)
+        prev = p.cloud
+    return np.asarray(times), np.stack(poses), failed
+
+
+def _open(spec: dict):
+    from tofmap.read.recording import open_recording
+
+    rec = open_recording(spec["rec"])
+    if spec.get("resize"):
+        from tofmap.read.tum_rgbd import TumDepthFrames
+
+        rec.frames = TumDepthFrames(spec["rec"], resize_to=tuple(spec["resize"]))
+    return rec
+
+
+def run_one(spec: dict) -> None:
+    """One benchmark cell, in this process (called as ``_run SPEC``)."""
+    started = time.perf_counter()
+    out = Path(spec["out"])
+    kind = spec["kind"]
+    from tofmap.registration.methods import RegistrationConfig
+
+    if kind == "tofmap":
+        from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+
+        rec = _open(spec)
+        cfg = RegistrationConfig(method=int(spec["method"]))
+        map_cfg = MapConfig(mesh="none")
+        run = register_recording(rec, cfg, map_cfg, progress=False)
+        write_run(out, run, rec, cfg, map_cfg, started)
+    elif kind == "kiss":
+        from tofmap.registration.kiss import kiss_register
+
+        rec = _open(spec)
+        lo, hi = RegistrationConfig().frames.min_range_m, RegistrationConfig().frames.max_range_m
+        poses = kiss_register(rec.frames, max_range=hi, min_range=lo)
+        _write_summary(out, rec, "kiss-icp", rec.frames.timestamps, poses, started)
+    elif kind == "gtmap":
+        from tofmap.demo import camera_trajectory
+        from tofmap.export import write_point_cloud
+        from tofmap.frames.prepare import prepare_frame
+        from tofmap.mapping.voxel_map import VoxelMap
+        from tofmap.registration.pipeline import MapConfig
+
+        rec = _open(spec)
+        traj, idx = camera_trajectory(rec)
+        cfg, vmap = RegistrationConfig(), VoxelMap(MapConfig().voxel_m)
+        for i, T in zip(idx, traj.matrices()):
+            pts = prepare_frame(rec.frames[int(i)], cfg.frames).points
+            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
+        out.mkdir(parents=True, exist_ok=True)
+        write_point_cloud(out / "map.ply", vmap.to_open3d())
+        _write_summary(out, rec, "ground truth", traj.t, traj.matrices(), started)
+    elif kind == "open3d":
+        rec = _open(spec)
+        times, poses, failed = open3d_frame_to_frame(rec.frames, RegistrationConfig())
+        _write_summary(out, rec, "open3d f2f", times, poses, started, {"icp_failed": failed})
+    else:
+        raise ValueError(kind)
+
+
+# ------------------------------------------------------------------------ recordings
+def _simulate(name: str, work: Path, quick: bool) -> Path:
+    from tofmap.sim import simulate
+
+    kw = {"frames": QUICK_FRAMES[name], "still_s": 4.0} if quick else {}
+    return simulate(name, work / name, seed=SEEDS[name], **kw)
+
+
+def _tum_subset(src: Path, dst: Path, n: int) -> Path:
+    """A TUM folder with the first n depth images (symlinks), for --quick."""
+    dst.mkdir(parents=True)
+    lines = [ln for ln in (src / "depth.txt").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    (dst / "depth.txt").write_text("\n".join(lines[:n]) + "\n")
+    for name in ("depth", "groundtruth.txt", "accelerometer.txt", "recording.toml"):
+        if (src / name).exists():
+            os.symlink((src / name).resolve(), dst / name)
+    return dst
+
+
+def _memory_recording(ws: Path, dst: Path, distinct: int, total: int) -> Path:
+    """Frames 0..distinct−1 of a simulated recording listed ping-pong (0…n−1, n−2…1, 0…)
+    up to ``total`` lines with timestamps increasing at the original frame period;
+    the .npz files are symlinks."""
+    from tofmap.read.frames_npz import read_frame_index
+
+    times, names = read_frame_index(ws / "frames" / "frames.txt")
+    if distinct > len(names):
+        raise ValueError(f"{ws} has {len(names)} frames, need {distinct}")
+    (dst / "frames").mkdir(parents=True)
+    for name in names[:distinct]:
+        os.symlink((ws / "frames" / name).resolve(), dst / "frames" / name)
+    for name in ("recording.toml", "navdata.txt"):
+        os.symlink((ws / name).resolve(), dst / name)
+    cycle = list(range(distinct)) + list(range(distinct - 2, 0, -1))
+    order = [cycle[k % len(cycle)] for k in range(total)]
+    period = float(np.median(np.diff(times)))
+    lines = ["# t[s] file  (memory test: the same frames, ping-pong)"]
+    lines += [f"{times[0] + k * period:.6f} {names[i]}" for k, i in enumerate(order)]
+    (dst / "frames" / "frames.txt").write_text("\n".join(lines) + "\n")
+    return dst
+
+
+# ------------------------------------------------------------------------ evaluation
+def _ground_truth(rec_path: Path):
+    """(gt path, gt_frame, T_body_camera, known offset) of a recording."""
+    from tofmap.read.recording import open_recording
+
+    rec = open_recording(rec_path)
+    gt_file = next((rec_path / n for n in ("groundtruth.tum", "groundtruth.txt") if (rec_path / n).exists()), None)
+    if gt_file is None:
+        return None
+    head = "".join(ln for ln in gt_file.read_text().splitlines()[:5] if ln.startswith("#"))
+    frame = "body" if "world <- body" in head else "camera"
+    return gt_file, frame, rec.camera.T_body_camera, rec.camera_offset_s
+
+
+def evaluate(out: Path, gt_info) -> dict:
+    """ATE / drift / end yaw error of OUT/trajectory.tum."""
+    from scipy.spatial.transform import Rotation
+
+    from tofmap.errors import TofmapError
+    from tofmap.evaluation.run import _body_to_camera, evaluate_run
+    from tofmap.evaluation.trajectory import align_trajectory, associate, drift_percent
+    from tofmap.trajectory import read_tum
+
+    gt_file, frame, T_bc, offset = gt_info
+    res: dict = {"ate_flag": ""}
+    try:
+        ev = evaluate_run(out, gt_file, gt_frame=frame, T_body_camera=T_bc, time_offset=offset, plot=False)
+        res.update(ate=ev["ate_rmse_m"], drift=ev["drift_percent"], n=ev["frames_evaluated"])
+    except TofmapError as exc:
+        if "cannot align" not in str(exc):
+            raise
+        res["ate_flag"] = "†"
+    est = read_tum(out / "trajectory.tum")
+    gt = read_tum(gt_file)
+    if frame == "body":
+        gt = _body_to_camera(gt, T_bc)
+    est_m, gt_m = associate(est, gt, offset=-offset)
+    if res["ate_flag"]:  # translation-only alignment (the SE(3) optimum for a fixed point)
+        d = gt_m.positions - est_m.positions
+        res.update(ate=float(np.sqrt(((d - d.mean(axis=0)) ** 2).sum(axis=1).mean())),
+                   drift=drift_percent(est_m, gt_m), n=len(est_m))
+    if frame == "body":
+        aligned, _ = align_trajectory(est_m, gt_m, "first")
+        R_cb = Rotation.from_matrix(np.asarray(T_bc)[:3, :3]).inv()
+        yaw_e = (aligned.rotations[-1] * R_cb).as_euler("ZYX")[0]
+        yaw_g = (gt_m.rotations[-1] * R_cb).as_euler("ZYX")[0]
+        res["yaw_err_deg"] = float(abs(np.degrees(math.remainder(yaw_e - yaw_g, 2 * math.pi))))
+        T_align = gt_m.matrices()[0] @ np.linalg.inv(est_m.matrices()[0])
+        res["T_align"] = T_align
+    return res
+
+
+def _wall_masks(p: np.ndarray, band: float = 0.10) -> dict[str, tuple[np.ndarray, int]]:
+    """Map points near each room wall, away from corners, floor, ceiling and the
+    furniture / door / picture against that wall (tofmap/sim/scenes.py)."""
+    x, y, z = p.T
+    (x0, x1), (y0, y1), _ = ROOM["x"], ROOM["y"], ROOM["z"]
+    zs = (z > 0.15) & (z < 2.55)
+    inner_y = (y > y0 + 0.2) & (y < y1 - 0.2)
+    inner_x = (x > x0 + 0.2) & (x < x1 - 0.2)
+    door = (y > -1.8) & (y < -0.5) & (z < 2.3)
+    shelf = (y > -1.0) & (y < 0.4) & (z < 2.1)
+    counter = (x > -2.6) & (x < 0.6) & ((z < 1.0) | ((z > 1.4) & (z < 2.3)))
+    cabinet = (x > 1.7) & (x < 2.7) & (z < 1.3)
+    picture = (x > -0.1) & (x < 1.1) & (z > 1.1) & (z < 2.0)
+    return {
+        "x=-3": ((np.abs(x - x0) < band) & inner_y & zs & ~door, 0),
+        "x=+3": ((np.abs(x - x1) < band) & inner_y & zs & ~shelf, 0),
+        "y=-2.5": ((np.abs(y - y0) < band) & inner_x & zs & ~counter & ~cabinet, 1),
+        "y=+2.5": ((np.abs(y - y1) < band) & inner_x & zs & ~picture, 1),
+    }
+
+
+def wall_planarity(map_ply: Path, T_align: np.ndarray) -> dict[str, float]:
+    """RMS residual (m) of a least-squares plane through the map points near each wall,
+    the map put into the scene frame by the first-pose alignment."""
+    import open3d as o3d
+
+    pts = np.asarray(o3d.io.read_point_cloud(str(map_ply)).points)
+    pts = pts @ T_align[:3, :3].T + T_align[:3, 3]
+    out = {}
+    for name, (mask, _) in _wall_masks(pts).items():
+        q = pts[mask]
+        if len(q) < 100:
+            out[name] = float("nan")
+            continue
+        c = q - q.mean(axis=0)
+        normal = np.linalg.svd(c, full_matrices=False)[2][2]
+        out[name] = float(np.sqrt(np.mean((c @ normal) ** 2)))
+    return out
+
+
+# ---------------------------------------------------------------------------- driver
+def _run_cell(spec: dict) -> dict:
+    spec_json = json.dumps(spec)
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "_run", spec_json], capture_output=True,
+                          text=True, timeout=RUN_TIMEOUT_S, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["?"]
+        return {"error": tail[0][:160]}
+    return json.loads((Path(spec["out"]) / "summary.json").read_text())
+
+
+def _fmt(v, spec: str, dash: str = "–") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return dash
+    return format(v, spec)
+
+
+def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
+    rows = []
+    for r in recs:
+        gt_info = _ground_truth(Path(r["path"])) if r.get("evaluate", True) else None
+        for label, spec in r["cells"]:
+            if isinstance(spec, str):  # not available
+                rows.append({"recording": r["name"], "method": label, "note": spec})
+                log(f"  {r['name']:<18} {label:<12} {spec}")
+                continue
+            out = work / "out" / f"{r['name']}_{label}".replace(" ", "_")
+            spec = {**spec, "rec": str(r["path"]), "out": str(out)}
+            if r.get("resize"):
+                spec["resize"] = r["resize"]
+            t0 = time.perf_counter()
+            s = _run_cell(spec)
+            row = {"recording": r["name"], "method": label, "size": r["size"], "wall_s": time.perf_counter() - t0}
+            if "error" in s:
+                row["note"] = "failed: " + s["error"]
+            else:
+                row.update(frames=s["frames"], fps=s["frames_per_second"], rss=s["peak_rss_mb"], note="")
+                if gt_info is not None:
+                    ev = evaluate(out, gt_info)
+                    row.update(ate=ev["ate"], ate_flag=ev["ate_flag"], drift=ev["drift"],
+                               yaw=ev.get("yaw_err_deg"))
+                    if r.get("walls") and (out / "map.ply").exists() and "T_align" in ev:
+                        walls = wall_planarity(out / "map.ply", ev["T_align"])
+                        row["walls"] = walls
+                        row["walls_max"] = float(np.nanmax(list(walls.values())))
+                if label == "GT poses":
+                    row["note"] = "reference: map from the true poses, same preprocessing and voxels"
+                if s.get("icp_failed"):
+                    row["note"] = f"ICP failed on {s['icp_failed']} frames"
+                if isinstance(s.get("sources"), dict) and s.get("icp_rejected"):
+                    row["note"] = f"{s['icp_rejected']} ICP results rejected"
+            rows.append(row)
+            log(f"  {r['name']:<18} {label:<12} ATE {_fmt(row.get('ate'), '.4f')}{row.get('ate_flag', '')} m  "
+                f"drift {_fmt(row.get('drift'), '.2f')} %  {_fmt(row.get('fps'), '.1f')} frames/s  "
+                f"{_fmt(row.get('rss'), '.0f')} MB  ({row['wall_s']:.0f} s) {row.get('note', '')}")
+    return rows
+
+
+COLUMNS = ["recording", "size", "method", "frames", "ATE RMSE m", "drift %", "end yaw err °", "walls cm (max)",
+           "frames/s", "peak MB", "note"]
+
+
+def table_rows(rows: list[dict]) -> list[list[str]]:
+    out = []
+    for r in rows:
+        out.append([r["recording"], r.get("size", ""), r["method"], _fmt(r.get("frames"), "d", ""),
+                    _fmt(r.get("ate"), ".4f", "") + r.get("ate_flag", ""), _fmt(r.get("drift"), ".2f"),
+                    _fmt(r.get("yaw"), ".2f"), _fmt(100 * r["walls_max"] if "walls_max" in r else None, ".1f"),
+                    _fmt(r.get("fps"), ".1f", ""), _fmt(r.get("rss"), ".0f", ""), r.get("note", "")])
+    return out
+
+
+def format_table(rows: list[dict], markdown: bool) -> str:
+    body = table_rows(rows)
+    if markdown:
+        lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+        lines += ["| " + " | ".join(c.replace("|", "/") for c in row) + " |" for row in body]
+        return "\n".join(lines)
+    widths = [max(len(COLUMNS[i]), *(len(row[i]) for row in body)) for i in range(len(COLUMNS))]
+    fmt = lambda row: "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip()  # noqa: E731
+    return "\n".join([fmt(COLUMNS), fmt(["-" * w for w in widths])] + [fmt(row) for row in body])
+
+
+def _get(rows, rec, method):
+    return next((r for r in rows if r["recording"] == rec and r["method"] == method), None)
+
+
+def targets(rows: list[dict], recs: list[dict]) -> list[str]:
+    """'met' / 'NOT met' lines for the stated targets."""
+    lines = []
+
+    def verdict(ok):
+        return "n/a" if ok is None else ("met" if ok else "NOT met")
+
+    names = {r["name"] for r in recs}
+    if "hallway" in names:
+        r = _get(rows, "hallway", "method 4")
+        d = r.get("drift") if r else None
+        lines.append(f"hallway method 4 drift < 1 % (no manual step): {_fmt(d, '.2f')} % -> "
+                     f"{verdict(None if d is None else d < 1.0)}")
+    if "workspace" in names:
+        r = _get(rows, "workspace", "method 4") or {}
+        y = r.get("yaw")
+        lines.append(f"workspace method 4 yaw error after the full turn < 1°: {_fmt(y, '.2f')}° -> "
+                     f"{verdict(None if y is None else y < 1.0)}")
+        others = ", ".join(f"{x['method']} {_fmt(x.get('yaw'), '.2f')}°" for x in rows
+                           if x["recording"] == "workspace" and x["method"] != "method 4")
+        lines.append(f"    (others: {others})")
+        w = r.get("walls")
+        if w:
+            lines.append("workspace method 4 walls single planes, plane-fit RMS < 2 cm: "
+                         + ", ".join(f"{k} {100 * v:.1f} cm" for k, v in w.items())
+                         + f" -> {verdict(bool(np.nanmax(list(w.values())) < 0.02))}")
+    for rec in [r for r in recs if r["name"].startswith("tum")]:
+        m3 = _get(rows, rec["name"], "method 3")
+        if not m3 or m3.get("ate") is None:
+            lines.append(f"{rec['name']}: method 3 has no result -> n/a")
+            continue
+        base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in ("KISS-ICP", "open3d f2f")
+                and x.get("ate") is not None]
+        below = all(m3["ate"] < b["ate"] for b in base) and len(base) == 2
+        lines.append(f"{rec['name']}: method 3 ATE {m3['ate'] * 100:.2f} cm below every baseline ("
+                     + ", ".join(f"{b['method']} {b['ate'] * 100:.2f} cm" for b in base)
+                     + f") and < 2.5 cm -> {verdict(below and m3['ate'] < 0.025)}")
+    small = [x for x in rows if x.get("size") == "224×171" and x["method"].startswith("method") and "fps" in x
+             and not x["recording"].startswith("memory")]
+    if small:
+        slow = [f"{x['recording']} {x['method']} {x['fps']:.1f}" for x in small if x["fps"] < 20]
+        lines.append(f"≥ 20 frames/s end to end for 224×171 frames (methods, {len(small)} cells): "
+                     f"min {min(x['fps'] for x in small):.1f} -> {verdict(not slow)}"
+                     + (f"; below: {', '.join(slow)}" if slow else ""))
+    for rec in recs:
+        if rec.get("evaluate") is False:
+            continue
+        main = _get(rows, rec["name"], "method 4")
+        if not main or "fps" not in main:  # no navigation (TUM): method 3
+            main = _get(rows, rec["name"], "method 3")
+        kiss = _get(rows, rec["name"], "KISS-ICP")
+        if not main or not kiss or "fps" not in main or "fps" not in kiss or main.get("ate") is None \
+                or kiss.get("ate") is None:
+            continue
+        ok = main["fps"] >= 2 * kiss["fps"] and main["ate"] <= kiss["ate"]
+        lines.append(f"{rec['name']}: {main['method']} ≥ 2× KISS-ICP's frames/s at equal or better ATE: "
+                     f"{main['fps']:.1f} vs {kiss['fps']:.1f} frames/s ({main['fps'] / kiss['fps']:.1f}×), ATE "
+                     f"{main['ate']:.4f} vs {kiss['ate']:.4f} m -> {verdict(ok)}")
+    mem = [x for x in rows if x["recording"].startswith("memory") and "rss" in x]
+    if len(mem) == 2:
+        a, b = sorted(mem, key=lambda x: x["frames"])
+        ok = b["rss"] <= 1.10 * a["rss"]
+        lines.append(f"peak memory flat in recording length (method 3, {a['frames']} vs {b['frames']} frames, "
+                     f"memory test only): {a['rss']:.0f} vs {b['rss']:.0f} MB ({b['rss'] / a['rss']:.2f}×; "
+                     f"flat = within 10 %) -> {verdict(ok)}")
+    return lines
+
+
+def _cells(with_nav: bool, tum: bool = False) -> list[tuple[str, object]]:
+    cells: list[tuple[str, object]] = []
+    if with_nav:
+        cells += [(f"method {m}", {"kind": "tofmap", "method": m}) for m in (1, 2, 3, 4)]
+    else:
+        cells += [("method 3", {"kind": "tofmap", "method": 3})]
+        if tum:
+            cells += [("method 4", TUM_M4_NA)]
+    cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
+    return cells
+
+
+def _has_body_nav(path: Path) -> bool:
+    from tofmap.read.recording import open_recording
+
+    rec = open_recording(path)
+    nav = rec.navdata
+    return nav is not None and nav.axes == "body" and all(c in nav.table for c in ("gx", "gy", "gz"))
+
+
+def build_set(args, work: Path, log=print) -> list[dict]:
+    recs = []
+    if args.recs:
+        for p in args.recs:
+            p = Path(p).resolve()
+            nav = _has_body_nav(p)
+            recs.append({"name": p.name, "path": p, "size": "", "cells": _cells(nav, tum=not nav)})
+        return recs
+    t0 = time.perf_counter()
+    paths = {}
+    for name in ("workspace", "hallway", "flight"):
+        paths[name] = _simulate(name, work, args.quick)
+        log(f"simulated {name} (seed {SEEDS[name]}) -> {paths[name]}")
+    log(f"simulation took {time.perf_counter() - t0:.0f} s")
+    for name in ("workspace", "hallway", "flight"):
+        cells = _cells(True)
+        if name == "workspace":  # the planarity a map from the true poses has (same preprocessing, voxels)
+            cells.append(("GT poses", {"kind": "gtmap"}))
+        recs.append({"name": name, "path": paths[name], "size": "224×171", "cells": cells,
+                     "walls": name == "workspace"})
+    tum = Path(args.tum)
+    if (tum / "depth.txt").exists():
+        if args.quick:
+            tum = _tum_subset(tum, work / "tum_subset", 60)
+        recs.append({"name": "tum fr1_xyz", "path": tum, "size": "640×480", "cells": _cells(False, tum=True)})
+        recs.append({"name": "tum fr1_xyz 224", "path": tum, "size": "224×171", "resize": list(TUM_SIZE),
+                     "cells": _cells(False, tum=True)})
+    else:
+        log(f"skipped TUM: {tum} not found (expected depth.txt there)")
+    distinct, total = (50, 200) if args.quick else (300, 3000)
+    for n in (distinct, total):
+        p = _memory_recording(paths["workspace"], work / f"memory_{n}", min(distinct, n), n)
+        recs.append({"name": f"memory {n}", "path": p, "size": "224×171", "evaluate": False,
+                     "cells": [("method 3", {"kind": "tofmap", "method": 3})]})
+    return recs
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_run"]:
+        run_one(json.loads(argv[1]))
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("recs", nargs="*", help="recordings to use instead of the default set")
+    ap.add_argument("--quick", action="store_true", help="reduced set (60-frame recordings) for smoke testing")
+    ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    ap.add_argument("--work", type=Path, default=None, help="keep recordings and outputs here (default: temp)")
+    ap.add_argument("--tum", default=str(TUM_DEFAULT), help="TUM RGB-D folder (default: %(default)s)")
+    args = ap.parse_args(argv)
+    started = time.perf_counter()
+    print(f"tofmap registration benchmark ({'quick' if args.quick else 'full'}), seeds {SEEDS}, "
+          f"{os.cpu_count()} cores")
+    tmp = None
+    if args.work is None:
+        tmp = tempfile.mkdtemp(prefix="tofmap-regbench-")
+        work = Path(tmp)
+    else:
+        work = args.work
+        work.mkdir(parents=True, exist_ok=True)
+    try:
+        recs = build_set(args, work)
+        rows = benchmark(recs, work)
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+    print()
+    print(format_table(rows, args.markdown))
+    print()
+    print("ATE: SE(3)-aligned († translation-only: the ground-truth camera positions are degenerate); drift: "
+          "first-pose aligned, % of path; clocks: the recording's known offset (0 s).")
+    for line in targets(rows, recs):
+        print(line)
+    print(f"\nbenchmark wall time {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
