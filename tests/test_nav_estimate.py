@@ -71,6 +71,22 @@ def test_gyro_integration_of_a_constant_rate():
     assert (r.inv() * expect).magnitude().max() < 1e-9
 
 
+def test_gyro_integration_order_with_varying_rates():
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.004, 0.006, 300))
+    w = rng.normal(0, 1.0, (300, 3))                      # rad/s, body axes, changing every sample
+    start = Rotation.from_euler("ZYX", [0.7, -0.2, 0.4])
+    r = att.integrate_gyro(t, w, start)
+    step = start
+    for k in range(1, len(t)):                            # R_k = R_k−1 · Exp(ω̄ dt), body rates on the right
+        step = step * Rotation.from_rotvec(0.5 * (w[k] + w[k - 1]) * (t[k] - t[k - 1]))
+    assert (r[-1].inv() * step).magnitude() < 1e-9
+    wrong = start
+    for k in range(1, len(t)):
+        wrong = Rotation.from_rotvec(0.5 * (w[k] + w[k - 1]) * (t[k] - t[k - 1])) * wrong
+    assert (r[-1].inv() * wrong).magnitude() > 1e-3     # the test tells the orders apart
+
+
 def test_complementary_pulls_a_drifting_gyro_to_the_measurement():
     n = 20000
     gyro = Rotation.from_euler("z", np.linspace(0, 0.2, n)[:, None])  # 11° of drift

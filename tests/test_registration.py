@@ -204,3 +204,38 @@ def test_kiss_icp_backend_with_navigation_prior(flight):
     with pytest.raises(TofmapError, match="serves methods 3 and 4"):
         register_recording(flight, RegistrationConfig(method=1, backend="kiss-icp"), MapConfig(mesh="none"),
                            progress=False)
+
+
+def test_keep_prior_rotation_gives_the_best_translation_for_that_rotation():
+    """With the prior's rotation held, ICP's translation must be the least-squares
+    optimum of the point-to-plane residuals at that rotation (checked by brute force)."""
+    rng = np.random.default_rng(4)
+    room = corridor(length=4.0)
+    end = np.array([[x, y, z] for x in (4.0,) for y in np.arange(-1.1, 1.1, 0.03) for z in np.arange(0, 2.5, 0.03)])
+    pts = np.vstack([np.asarray(room.points), end])
+    nrm = np.vstack([np.asarray(room.normals), np.tile([-1.0, 0, 0], (len(end), 1))])
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    target.normals = o3d.utility.Vector3dVector(nrm)
+    truth = pose([0.0, 0.0, 0.02], [0.05, -0.03, 0.01])
+    src_pts = pts[rng.choice(len(pts), 3000, replace=False)]
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        (src_pts - truth[:3, 3]) @ truth[:3, :3]))             # so that truth maps source onto target
+    prior = pose([0.0, 0.0, 0.025], [0.0, 0.0, 0.0])           # a rotation 0.3° off the truth
+    res = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=True, keep_prior_rotation=True)
+    np.testing.assert_allclose(res.T[:3, :3], prior[:3, :3], atol=1e-12)
+    # brute force: with the rotation fixed, minimise Σ (n·(R p + t − q))² over t at ICP's correspondences
+    tree = o3d.geometry.KDTreeFlann(target)
+    moved = np.asarray(source.points) @ prior[:3, :3].T + res.T[:3, 3]
+    idx = np.array([tree.search_knn_vector_3d(p, 1)[1][0] for p in moved])
+    n, q = nrm[idx], pts[idx]
+    rp = np.asarray(source.points) @ prior[:3, :3].T
+    a, b = n, np.einsum("ij,ij->i", n, q - rp)
+    t_best, *_ = np.linalg.lstsq(a, b, rcond=None)
+    assert np.linalg.norm(res.T[:3, 3] - t_best) < 0.003
+
+
+def test_icp_with_nothing_to_register_against_returns_the_prior():
+    empty = o3d.geometry.PointCloud()
+    some = corridor(length=1.0)
+    res = icp(some, empty, pose([0, 0, 0.1], [1, 2, 3]), IcpConfig())
+    assert not res.accepted and np.allclose(res.T, pose([0, 0, 0.1], [1, 2, 3]))

@@ -161,10 +161,20 @@ def evaluate(out: Path, gt_path: Path, gt_frame: str, time_offset: float | None,
     offset = 0.0
     summary_path = out / "summary.json"
     if summary_path.exists():
-        rec_path = Path(json.loads(summary_path.read_text())["recording"])
+        try:
+            summary = json.loads(summary_path.read_text())
+            rec_path = Path(summary["recording"])
+            used_offset = summary["config"]["time_offset_s"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise TofmapError(f"not a tofmap register summary ({exc})", path=summary_path) from None
         if rec_path.exists():
             rec = open_recording(rec_path)
             T_body_camera, offset = rec.camera.T_body_camera, rec.camera_offset_s
+        else:
+            click.echo(f"note: the recording {rec_path} is not there: default camera mounting, clock offset 0 s",
+                       err=True)
+        if used_offset is not None:  # the offset the registration was run with
+            offset = used_offset
     if time_offset is not None:
         offset = time_offset
     result = evaluate_run(out, gt_path, gt_frame=gt_frame, T_body_camera=T_body_camera, time_offset=offset,
@@ -255,6 +265,10 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(exc.exit_code)
     except TofmapError as exc:
         click.echo(f"tofmap: error: {exc}", err=True)
+        sys.exit(2)
+    except OSError as exc:  # an output path that is a file, a folder, or not writable
+        where = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"tofmap: error: {where}{exc.strerror or exc}", err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)

@@ -19,9 +19,14 @@ def nav_poses_at(states: pd.DataFrame, frame_t: np.ndarray, time_offset_s: float
                  max_gap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Body poses T_WB (N, 4, 4) at the frame times and the covered mask (N,).
     Uncovered frames get the identity pose (never used as a pose: check the mask)."""
+    t_all = states["t"].to_numpy()
+    # a sample not later than every earlier one (repeated or backward stamp) is not used
+    increasing = t_all > np.maximum.accumulate(np.r_[-np.inf, t_all[:-1]])
+    states = states[increasing]
     t = states["t"].to_numpy()
     tn = np.asarray(frame_t, dtype=float) - time_offset_s
-    idx = np.searchsorted(t, tn, side="right")
+    idx = np.clip(np.searchsorted(t, tn, side="right"), 0, len(t))
+    idx[tn == t[-1]] = len(t) - 1  # a frame exactly at the last sample is covered, like one at the first
     inside = (idx > 0) & (idx < len(t))
     covered = inside.copy()
     covered[inside] = (t[idx[inside]] - t[idx[inside] - 1]) <= max_gap_s

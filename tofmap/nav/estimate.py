@@ -114,18 +114,17 @@ def prepare(nav: NavData, cfg: NavConfig, calibration: Calibration | None = None
             notes.append(f"{c['unrepaired']} '{col}' samples had no good neighbour and stay NaN")
     t = clean["t"].to_numpy(dtype=float).copy()
     rate = nav.rate_hz()
-    still = None
+    still = None  # only this recording's own still period: a calibration file's is another recording's
     if cfg.calibrate_from_still:
         try:
             own = calibrate_still(table, rate)
             calibration = own if calibration is None else calibration.with_biases_from(own)
+            still = (own.still_start_s, own.still_end_s)
         except TofmapError as exc:
             if calibration is None:
                 notes.append(f"no still calibration ({exc.message}); biases not removed")
             else:
                 notes.append(f"no still period ({exc.message}): biases taken from the calibration file")
-    if calibration is not None:
-        still = (calibration.still_start_s, calibration.still_end_s)
     gyro = _columns(clean, ("gx", "gy", "gz"))
     acc = _columns(clean, ("ax", "ay", "az"))
     odo = _columns(clean, ("vx", "vy")) if _has(clean, ("vx", "vy")) else None
@@ -223,7 +222,9 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
     hard_iron = None
     if inp.mag is not None and not (inp.calibration is not None and inp.calibration.mag_hard_iron is not None):
         hard_iron = _hard_iron_from_turns(inp)
-    yaw0 = float(inp.firmware[0, 2]) if inp.firmware is not None else None
+    yaw0 = None
+    if inp.firmware is not None and np.isfinite(inp.firmware[:, 2]).any():
+        yaw0 = float(inp.firmware[np.isfinite(inp.firmware[:, 2])][0, 2])
     yaw_offset = None  # magnetic heading → world yaw, fixed for the whole recording
     prev_end: Rotation | None = None
     yaw_fw_offset = 0.0
@@ -311,6 +312,7 @@ def velocity_position(inp: NavInputs, rot: Rotation, cfg: NavConfig) -> tuple[np
     still_end = inp.still[1] if inp.still is not None else -math.inf
     alt = inp.altitude
     vel, pos = np.zeros((n, 3)), np.zeros((n, 3))
+    last_v, last_p = np.zeros(3), np.zeros(3)
     alpha = 1.0 - cfg.velocity_y
     base = None
     if alt is not None and np.isfinite(alt).any():
@@ -320,14 +322,14 @@ def velocity_position(inp: NavInputs, rot: Rotation, cfg: NavConfig) -> tuple[np
         a = a_w[seg].copy()
         still = ts <= still_end
         a[still] = 0.0
-        v0 = vel[seg.start - 1] if seg.start > 0 else np.zeros(3)
+        v0 = last_v
         v = v0 + cumulative_trapezoid(a, ts, axis=0, initial=0.0)
         if odo_w is not None:
             err = odo_w[seg][:, :2] - v[:, :2]
             err[still] = -v[still, :2]
             v[:, :2] += single_pole(err, alpha, cfg.zero_phase)
         z_meas = None
-        if base is not None and np.isfinite(alt[seg]).sum() >= 4:
+        if base is not None and np.isfinite(alt[seg]).sum() >= 4 and inp.rate_hz / 2 > ALTITUDE_RATE_CUTOFF_HZ:
             a_seg = alt[seg]
             ok = np.isfinite(a_seg)
             z_meas = np.interp(ts, ts[ok], a_seg[ok]) - base
@@ -337,11 +339,15 @@ def velocity_position(inp: NavInputs, rot: Rotation, cfg: NavConfig) -> tuple[np
             err[still] = -v[still, 2]
             v[:, 2] += single_pole(err, alpha, cfg.zero_phase)
         v[still] = 0.0
-        p0 = pos[seg.start - 1] if seg.start > 0 else np.zeros(3)
+        p0 = last_p
         p = p0 + cumulative_trapezoid(v, ts, axis=0, initial=0.0)
         if z_meas is not None:
             p[:, 2] += single_pole(z_meas - p[:, 2], alpha, cfg.zero_phase)
         vel[seg], pos[seg] = v, p
+        last_v, last_p = v[-1], p[-1]
+        # samples dropped between stretches (a lone sample, a repeated stamp) hold the last state
+        nxt = next((s.start for s in inp.segments if s.start > seg.start), n)
+        vel[seg.stop:nxt], pos[seg.stop:nxt] = last_v, last_p
     return vel, pos
 
 

@@ -75,15 +75,18 @@ def fit_to_holds(nav: NavData, holds: list[Hold], calibration: Calibration | Non
     yaw), then x, and then w_tilt and w_yaw, minimising the RMS attitude error over the
     hold samples. Returns the calibration with those fields set."""
     cfg = replace(config or NavConfig(), method="complementary")
+    # a given calibration (e.g. from --still) is kept as it is, not replaced by an auto-detected one
+    cfg = replace(cfg, calibrate_from_still=calibration is None)
     inp = prepare(nav, replace(cfg, w_tilt=1.0, w_yaw=1.0), calibration)
     cal = inp.calibration
     if cal is None:
         raise TofmapError("fitting needs a still calibration: the recording must start still", path=nav.path)
     mask, truth = _hold_mask_and_truth(inp.t, holds)
     if inp.mag is not None:
-        offset = fit_hard_iron(inp.mag[mask], truth)
+        offset = fit_hard_iron(inp.mag[mask], truth)  # what is left after any offset already removed
         if offset is not None:
-            cal.mag_hard_iron = offset.tolist()
+            before = np.asarray(cal.mag_hard_iron) if cal.mag_hard_iron is not None else np.zeros(3)
+            cal.mag_hard_iron = (before + offset).tolist()
             inp = prepare(nav, cfg, cal)
     best = None
     for x in X_GRID:

@@ -83,6 +83,9 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
     prior's rotation and takes from ICP only the translation that best fits it (the
     linearised constrained optimum v = v_ICP + H_vv⁻¹·H_vω·ω_ICP). A result failing
     fitness or RMSE is the prior."""
+    if len(source.points) < 10 or len(target.points) < 10 or not target.has_normals():
+        # nothing to register against (e.g. a blank or covered frame): the prior, rejected
+        return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
     result = reg.registration_icp(source, target, cfg.max_correspondence_m, prior, estimation,
                                   reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations))

@@ -102,7 +102,14 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
         raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
                           "body axes; this recording has none (use --method 3, ICP only)", path=rec.path)
     if has_nav:  # method 3 uses it only to place the first frame
-        nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
+        try:
+            nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
+        except TofmapError as exc:
+            if cfg.method != 3:
+                raise
+            has_nav = False
+            notes.append(f"navigation failed ({exc.message}): method 3 starts at the origin")
+    if has_nav:
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
         if not covered.any():
             raise TofmapError(f"no frame lies within the navigation's time span (time offset {offset:+.3f} s): "
@@ -133,7 +140,8 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
                 mesher.integrate(f.xyz, T)
 
     if cfg.backend == "kiss-icp":
-        return _register_with_kiss(rec, cfg, nav, nav_T_WC, integrate, vmap, mesher, timings, notes, progress)
+        return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
+                                   progress)
     if cfg.backend != "open3d":
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
     reg = Registrar(cfg, nav_T_WC, covered, integrate)
@@ -152,7 +160,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes)
 
 
-def _register_with_kiss(rec, cfg, nav, nav_T_WC, integrate, vmap, mesher, timings, notes, progress):
+def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress):
     """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
     navigation's relative motions as its motion prediction). Two passes over the frames:
     KISS-ICP's odometry, then the map (KISS-ICP does not stitch segments)."""
@@ -161,10 +169,11 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, integrate, vmap, mesher, timing
     if cfg.method not in (3, 4):
         raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
     t1 = time.perf_counter()
-    priors = nav_T_WC if cfg.method == 4 else None
+    # frames the navigation does not cover get no prior (NaN: KISS-ICP keeps its own prediction there)
+    priors = np.where(covered[:, None, None], nav_T_WC, np.nan) if cfg.method == 4 else None
     poses = kiss_register((f.points for f in _prepared_frames(rec, cfg)), priors=priors,
                           max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, progress=progress)
-    if priors is None and nav_T_WC is not None:  # start in the navigation's world, like the open3d backend
+    if priors is None and nav_T_WC is not None and covered[0]:  # start in the navigation's world
         poses = nav_T_WC[0] @ poses
     source = "kiss-icp (navigation prior)" if priors is not None else "kiss-icp"
     rows = []
@@ -220,7 +229,7 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     total = time.perf_counter() - started
     fr = run.frames
     summary = {
-        "recording": str(rec.path), "method": cfg.method, "frames": int(len(fr)),
+        "recording": str(Path(rec.path).resolve()), "method": cfg.method, "frames": int(len(fr)),
         "frames_per_second": round(len(fr) / total, 2) if total > 0 else None,
         "registration_frames_per_second": round(len(fr) / run.timings_s["registration_and_mapping"], 2),
         "peak_rss_mb": round(peak_rss_mb(), 1),
