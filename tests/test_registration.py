@@ -239,3 +239,30 @@ def test_icp_with_nothing_to_register_against_returns_the_prior():
     some = corridor(length=1.0)
     res = icp(some, empty, pose([0, 0, 0.1], [1, 2, 3]), IcpConfig())
     assert not res.accepted and np.allclose(res.T, pose([0, 0, 0.1], [1, 2, 3]))
+
+
+@pytest.mark.parametrize("layout", ["npy-stack", "cloud"])
+def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
+    """The same frames as a memory-mapped stack and as unorganised PLY clouds register alike."""
+    from tofmap.read.frames_npz import write_frame_index
+    from tofmap.read.frames_stack import write_npy_stack
+
+    frames = [still_room.frames[i] for i in range(10)]  # the first 2 s: the rig stands still
+    times = np.array([f.t for f in frames])
+    folder = tmp_path / layout
+    folder.mkdir()
+    if layout == "npy-stack":
+        write_npy_stack(folder, times, np.stack([f.xyz for f in frames]))
+    else:
+        names = []
+        for f in frames:
+            names.append(f"{f.index:06d}.ply")
+            o3d.io.write_point_cloud(str(folder / names[-1]), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(f.points())))
+        write_frame_index(folder, times, names)
+    rec = open_recording(folder)
+    assert rec.format == layout and len(rec.frames) == 10
+    run = register_recording(rec, RegistrationConfig(method=3), MapConfig(), progress=False)
+    # the rig stands still in these frames (noiseless): ICP must not invent motion
+    P = run.trajectory.matrices()
+    dt, dr = rel_error(P[0], P[-1])
+    assert dt < 0.01 and dr < 0.2 and len(run.voxel_map) > 1000
