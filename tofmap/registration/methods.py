@@ -162,7 +162,8 @@ class Registrar:
         corr, report = stitch_correction(
             [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
             [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
-            self.cfg.icp, self.cfg.stitch_voxel_m, weight)
+            self.cfg.icp, self.cfg.stitch_voxel_m, weight,
+            keep_rotation=self.cfg.method == 4 and self.cfg.nav_rotation)
         report["segment_start_frame"] = self.current_idx[0]
         self.stitches.append(report)
         if report["accepted"]:

@@ -24,16 +24,18 @@ def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel
 
 def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np.ndarray,
                       cur_clouds: list[o3d.geometry.PointCloud], cur_poses: np.ndarray, icp_cfg: IcpConfig,
-                      voxel: float, weight: float = 1.0) -> tuple[np.ndarray, dict]:
+                      voxel: float, weight: float = 1.0, keep_rotation: bool = False) -> tuple[np.ndarray, dict]:
     """The world-frame correction (4 × 4) that aligns the current segment's merged cloud
-    to the previous one's (``weight`` scales it on SE(3): method 2 uses W_ICP), and a
-    report: accepted, fitness, RMSE, degenerate directions, size of the correction."""
+    to the previous one's (``weight`` scales it on SE(3): method 2 uses W_ICP;
+    ``keep_rotation``: a translation only, as method 4 keeps the navigation's rotation),
+    and a report: accepted, fitness, RMSE, degenerate directions, size of the correction."""
     prev = merged_cloud(prev_clouds, prev_poses, voxel)
     cur = merged_cloud(cur_clouds, cur_poses, voxel)
     if len(prev.points) < 50 or len(cur.points) < 50:
         return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": float("nan"), "degenerate_directions": 6,
                            "correction_m": 0.0, "correction_deg": 0.0}
-    res: IcpResult = icp(cur, prev, np.eye(4), icp_cfg, keep_prior_where_degenerate=True)
+    res: IcpResult = icp(cur, prev, np.eye(4), icp_cfg, keep_prior_where_degenerate=True,
+                         keep_prior_rotation=keep_rotation)
     corr = blend_se3(res.T, np.eye(4), weight) if res.accepted else np.eye(4)
     angle = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
     return corr, {"accepted": res.accepted, "fitness": res.fitness, "rmse_m": res.rmse,
