@@ -43,6 +43,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tofmap.evaluation.attitude import AttitudeError, align, attitude_error
+from tofmap.evaluation.navigation import overlap
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.filters import iir_lowpass, moving_average
@@ -152,10 +153,6 @@ def motion_error(res: NavResult, idx: np.ndarray, gt: Trajectory, g: Trajectory,
                   final=float(np.linalg.norm(dp[-1])), path=g.path_length())
 
 
-def common(t_est: np.ndarray, gt: Trajectory) -> np.ndarray:
-    return np.flatnonzero((t_est >= gt.t[0]) & (t_est <= gt.t[-1]))
-
-
 def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
     t_start = time.perf_counter()
     rec = open_recording(path)
@@ -169,7 +166,7 @@ def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
     dropped = rec.report.count("optitrack", "poses repeating the previous one exactly (marker dropout held), dropped")
     res = estimate_navigation(rec.navdata, NavConfig())
     t = res.states["t"].to_numpy()
-    idx = common(t, gt)
+    idx = np.flatnonzero(overlap(t, gt))
     if len(idx) < 10:
         raise SystemExit(f"{path}: estimate and ground truth share fewer than 10 samples")
     g = gt.interpolate(t[idx])
@@ -194,7 +191,7 @@ def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
         try:
             ekf_res = estimate_navigation(rec.navdata, NavConfig(method="ekf"))
             te = ekf_res.states["t"].to_numpy()
-            ekf_idx = common(te, gt)
+            ekf_idx = np.flatnonzero(overlap(te, gt))
             ekf_g = g if np.array_equal(te[ekf_idx], t[idx]) else gt.interpolate(te[ekf_idx])
             r_ekf = ekf_res.rotations()[ekf_idx]
             out.attitude["ekf"] = attitude_error(r_ekf, ekf_g.rotations, a, b)

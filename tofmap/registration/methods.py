@@ -90,7 +90,8 @@ class LocalMap:
         return self._merged
 
 
-def _row(k: int, frame: PreparedFrame, source: str, res: IcpResult | None, covered: bool) -> dict:
+def frame_row(k: int, frame: PreparedFrame, source: str, res: IcpResult | None, covered: bool) -> dict:
+    """One line of frames.csv: where frame k's pose came from, with ICP's diagnostics."""
     row = {"frame": k, "t": frame.t, "source": source, "nav_covered": bool(covered),
            "points": int(np.isfinite(frame.xyz[..., 2]).sum()), "registration_points": len(frame.cloud.points),
            "fitness": np.nan, "rmse_m": np.nan, "icp_accepted": None, "degenerate_directions": 0,
@@ -178,7 +179,7 @@ class Registrar:
         if k == 0:  # every method starts in the navigation's world where there is one
             use = nav is not None and cov
             T = nav[0].copy() if use else np.eye(4)
-            return T, _row(k, frame, "nav" if use else "origin", None, cov)
+            return T, frame_row(k, frame, "nav" if use else "origin", None, cov)
         nav_ok = self.uses_nav and cov and bool(covered[k - 1])
         prev = self.poses[-1]
         cv = prev @ (np.linalg.inv(self.poses[-2]) @ prev) if k >= 2 else prev.copy()
@@ -206,7 +207,7 @@ class Registrar:
                 source = f"nav+icp ({res.degenerate} directions from nav)"
             else:
                 source = "nav+icp"
-        return T, _row(k, frame, source, res, cov)
+        return T, frame_row(k, frame, source, res, cov)
 
 
 def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,

@@ -26,7 +26,7 @@ from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.read.recording import Recording
-from tofmap.registration.methods import Registrar, RegistrationConfig
+from tofmap.registration.methods import Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
 
@@ -180,10 +180,7 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
     for k, prepared in enumerate(tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc="mapping",
                                       unit="frame", disable=not progress, mininterval=0.5)):
         integrate([prepared], poses[k:k + 1])
-        rows.append({"frame": k, "t": prepared.t, "source": source, "nav_covered": None,
-                     "points": int(np.isfinite(prepared.xyz[..., 2]).sum()), "registration_points": None,
-                     "fitness": np.nan, "rmse_m": np.nan, "icp_accepted": None, "degenerate_directions": 0,
-                     "min_eigen": np.nan, "segment": 0})
+        rows.append(frame_row(k, prepared, source, None, covered is not None and bool(covered[k])))
     timings["registration_and_mapping"] = time.perf_counter() - t1
     notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
