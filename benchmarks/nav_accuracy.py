@@ -43,7 +43,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tofmap.evaluation.attitude import AttitudeError, align, attitude_error
-from tofmap.evaluation.navigation import overlap
+from tofmap.evaluation.navigation import overlap, position_error
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.filters import iir_lowpass, moving_average
@@ -140,17 +140,14 @@ def truth_velocity(gt: Trajectory, t: np.ndarray) -> np.ndarray:
 def motion_error(res: NavResult, idx: np.ndarray, gt: Trajectory, g: Trajectory, a: Rotation) -> Motion:
     """Velocity and position of one estimate against the ground truth (``g`` is ``gt``
     sampled at the estimate's times ``idx``), the estimate rotated by A, positions
-    relative to the first common sample."""
+    relative to the first common sample (``tofmap.evaluation.navigation.position_error``)."""
     st = res.states
-    p = st[["x", "y", "z"]].to_numpy()[idx]
     v = st[["vx", "vy", "vz"]].to_numpy()[idx]
-    p_est = a.apply(p - p[0])
-    p_gt = g.positions - g.positions[0]
     dv = a.apply(v) - truth_velocity(gt, g.t)
-    dp = p_est - p_gt
+    pos = position_error(st["t"].to_numpy()[idx], st[["x", "y", "z"]].to_numpy()[idx], gt, a)
     rms = lambda x: float(np.sqrt((x ** 2).sum(axis=1).mean()))  # noqa: E731
-    return Motion(vel_rmse=rms(dv), vel_rmse_xy=rms(dv[:, :2]), vel_rmse_z=rms(dv[:, 2:]), pos_rmse=rms(dp),
-                  final=float(np.linalg.norm(dp[-1])), path=g.path_length())
+    return Motion(vel_rmse=rms(dv), vel_rmse_xy=rms(dv[:, :2]), vel_rmse_z=rms(dv[:, 2:]),
+                  pos_rmse=pos["position_rmse_m"], final=pos["position_final_error_m"], path=pos["path_length_m"])
 
 
 def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
