@@ -25,6 +25,7 @@ from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import NavResult, estimate_navigation
+from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
@@ -221,7 +222,8 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
         write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
                                                         run.nav.rotations()),
                   comment="tofmap navigation: world <- body, navdata clock")
-        written.append("nav_trajectory.tum")
+        write_states(out / "nav_states.csv", run.nav)
+        written += ["nav_trajectory.tum", "nav_states.csv"]
     run.timings_s["export"] = time.perf_counter() - t0
     total = time.perf_counter() - started
     fr = run.frames
