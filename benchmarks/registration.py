@@ -226,19 +226,26 @@ def _ground_truth(rec_path: Path):
 
 
 def evaluate(out: Path, gt_info) -> dict:
-    """ATE / drift / end yaw error of OUT/trajectory.tum."""
+    """ATE / drift / end yaw error of OUT/trajectory.tum, and the accuracy of OUT/map.ply
+    against the recording's scene.ply where both are there (simulations)."""
     from scipy.spatial.transform import Rotation
 
     from tofmap.errors import TofmapError
     from tofmap.evaluation.run import _body_to_camera, evaluate_run
     from tofmap.evaluation.trajectory import align_trajectory, associate, drift_percent
+    from tofmap.read.recording import open_recording
     from tofmap.trajectory import read_tum
 
     gt_file, frame, T_bc, offset = gt_info
     res: dict = {"ate_flag": ""}
+    scene = gt_file.parent / "scene.ply"
+    view = {}
+    if scene.exists() and (out / "map.ply").exists():
+        cam = open_recording(gt_file.parent).camera
+        view = {"scene": scene, "fov_deg": tuple(cam.fov_deg), "range_m": tuple(cam.range_m)}
     try:
-        ev = evaluate_run(out, gt_file, gt_frame=frame, T_body_camera=T_bc, time_offset=offset, plot=False)
-        res.update(ate=ev["ate_rmse_m"], drift=ev["drift_percent"], n=ev["frames_evaluated"])
+        ev = evaluate_run(out, gt_file, gt_frame=frame, T_body_camera=T_bc, time_offset=offset, plot=False, **view)
+        res.update(ate=ev["ate_rmse_m"], drift=ev["drift_percent"], n=ev["frames_evaluated"], map=ev.get("map"))
     except TofmapError as exc:
         if "cannot align" not in str(exc):
             raise
@@ -343,7 +350,7 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
                 if gt_info is not None:
                     ev = evaluate(out, gt_info)
                     row.update(ate=ev["ate"], ate_flag=ev["ate_flag"], drift=ev["drift"],
-                               yaw=ev.get("yaw_err_deg"))
+                               yaw=ev.get("yaw_err_deg"), map=ev.get("map"))
                     if r.get("walls") and (out / "map.ply").exists() and "T_align" in ev:
                         walls = wall_planarity(out / "map.ply", ev["T_align"])
                         row["walls"] = walls
@@ -362,16 +369,19 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
 
 
 COLUMNS = ["recording", "size", "method", "frames", "ATE RMSE m", "drift %", "end yaw err °", "walls cm (max)",
-           "frames/s", "peak MB", "note"]
+           "map acc. cm mean/p90", "complete % 2/5 cm", "frames/s", "peak MB", "note"]
 
 
 def table_rows(rows: list[dict]) -> list[list[str]]:
     out = []
     for r in rows:
+        m = r.get("map") or {}  # map.ply against scene.ply (tofmap.evaluation.map_accuracy)
+        acc = f"{100 * m['accuracy_mean_m']:.1f} / {100 * m['accuracy_p90_m']:.1f}" if m else "–"
+        complete = f"{100 * m['completeness_2cm']:.0f} / {100 * m['completeness_5cm']:.0f}" if m else "–"
         out.append([r["recording"], r.get("size", ""), r["method"], _fmt(r.get("frames"), "d", ""),
                     _fmt(r.get("ate"), ".4f", "") + r.get("ate_flag", ""), _fmt(r.get("drift"), ".2f"),
                     _fmt(r.get("yaw"), ".2f"), _fmt(100 * r["walls_max"] if "walls_max" in r else None, ".1f"),
-                    _fmt(r.get("fps"), ".1f", ""), _fmt(r.get("rss"), ".0f", ""), r.get("note", "")])
+                    acc, complete, _fmt(r.get("fps"), ".1f", ""), _fmt(r.get("rss"), ".0f", ""), r.get("note", "")])
     return out
 
 

@@ -1,2 +1,11 @@
 """tofmap: offline mapping from a ToF camera and drone navdata."""
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # imported on first use, so that `import tofmap` stays light (the CLI imports it)
+    if name in ("load_run", "compare_runs"):
+        from tofmap.inspect import run
+
+        return getattr(run, name)
+    raise AttributeError(f"module 'tofmap' has no attribute {name!r}")

@@ -138,19 +138,28 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
 
 @cli.command()
 @click.argument("out", type=REC)
-@click.option("--ground-truth", "gt_path", type=REC, required=True, help="Ground-truth trajectory (TUM).")
+@click.option("--ground-truth", "gt_path", type=REC, default=None,
+              help="Ground-truth trajectory (TUM; default: the recording's, from OUT/summary.json).")
 @click.option("--gt-frame", type=click.Choice(["auto", "body", "camera"]), default="auto", show_default=True,
               help="What the ground truth tracks; auto: 'world <- body' in its header means body.")
 @click.option("--time-offset", type=float, default=None,
               help="Camera clock − ground-truth clock, s (default: the recording's known offset).")
 @click.option("--no-plot", is_flag=True, help="Do not write trajectory_top.png.")
-def evaluate(out: Path, gt_path: Path, gt_frame: str, time_offset: float | None, no_plot: bool):
-    """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift."""
+@click.option("--scene", type=REC, default=None,
+              help="Mesh of the true surface (a simulated recording's scene.ply): adds the map's accuracy and "
+                   "completeness.")
+def evaluate(out: Path, gt_path: Path | None, gt_frame: str, time_offset: float | None, no_plot: bool,
+             scene: Path | None):
+    """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift
+    (and, with --scene, the map against the true surface)."""
     from tofmap.evaluation.run import evaluate_run, format_evaluation
     from tofmap.read.recording import open_recording
 
     if not (out / "trajectory.tum").exists():
         raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
+    camera = None
+    if gt_path is None:
+        gt_path = _recording_ground_truth(out)
     if gt_frame == "auto":
         try:
             head = "".join(line for line in gt_path.read_text().splitlines()[:5] if line.startswith("#"))
@@ -169,7 +178,7 @@ def evaluate(out: Path, gt_path: Path, gt_frame: str, time_offset: float | None,
             raise TofmapError(f"not a tofmap register summary ({exc})", path=summary_path) from None
         if rec_path.exists():
             rec = open_recording(rec_path)
-            T_body_camera, offset = rec.camera.T_body_camera, rec.camera_offset_s
+            T_body_camera, offset, camera = rec.camera.T_body_camera, rec.camera_offset_s, rec.camera
         else:
             click.echo(f"note: the recording {rec_path} is not there: default camera mounting, clock offset 0 s",
                        err=True)
@@ -177,11 +186,36 @@ def evaluate(out: Path, gt_path: Path, gt_frame: str, time_offset: float | None,
             offset = used_offset
     if time_offset is not None:
         offset = time_offset
+    view = {} if camera is None else {"fov_deg": tuple(camera.fov_deg), "range_m": tuple(camera.range_m)}
     result = evaluate_run(out, gt_path, gt_frame=gt_frame, T_body_camera=T_body_camera, time_offset=offset,
-                          plot=not no_plot)
+                          plot=not no_plot, scene=scene, **view)
     for line in format_evaluation(result):
         click.echo(line)
     click.echo(f"wrote {out}/evaluation.json" + ("" if no_plot else f", {out}/trajectory_top.png"))
+
+
+def _recording_ground_truth(out: Path) -> Path:
+    """The ground-truth file of the recording run OUT was made from (summary.json names it)."""
+    try:
+        rec_path = Path(json.loads((out / "summary.json").read_text())["recording"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise TofmapError(f"cannot tell the run's recording from summary.json ({exc}): give --ground-truth",
+                          path=out) from None
+    for name in ("groundtruth.tum", "groundtruth.txt"):
+        if (rec_path / name).exists():
+            return rec_path / name
+    raise TofmapError("the run's recording has no groundtruth.tum or groundtruth.txt: give --ground-truth",
+                      path=rec_path)
+
+
+@cli.command()
+@click.argument("out", type=REC)
+@click.option("-o", "--output", "html_path", type=REC, default=None, help="HTML file (default: OUT/report.html).")
+def report(out: Path, html_path: Path | None):
+    """Write a self-contained HTML page of run OUT: summary, accuracy, plots, tables."""
+    from tofmap.inspect.report import write_report
+
+    click.echo(f"wrote {write_report(out, html_path)}")
 
 
 @cli.command()

@@ -1,5 +1,6 @@
 """``tofmap demo``: the whole pipeline on the bundled recording — read, navigation,
-registration (method 4), map and mesh, evaluation against the bundled ground truth."""
+registration (method 4), map and mesh, evaluation against the bundled ground truth
+and scene, and the HTML report."""
 from __future__ import annotations
 
 import json
@@ -13,6 +14,7 @@ import open3d as o3d
 from tofmap.atomic import atomic_write_text
 from tofmap.evaluation.run import evaluate_run, format_evaluation
 from tofmap.export import write_point_cloud
+from tofmap.inspect.report import write_report
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
 from tofmap.registration.methods import RegistrationConfig
@@ -66,11 +68,14 @@ def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
     if rec.ground_truth is not None:
         yield ""
         gt_frame = "body" if (Path(rec.path) / "groundtruth.tum").exists() else "camera"
+        scene = Path(rec.path) / "scene.ply"  # simulated recordings: the true surface, for the map's accuracy
         evaluation = evaluate_run(out, rec.ground_truth, gt_frame=gt_frame, T_body_camera=rec.camera.T_body_camera,
-                                  time_offset=rec.camera_offset_s)
+                                  time_offset=rec.camera_offset_s, scene=scene if scene.exists() else None,
+                                  fov_deg=tuple(rec.camera.fov_deg), range_m=tuple(rec.camera.range_m))
         yield from format_evaluation(evaluation)
         write_point_cloud(out / "groundtruth_map.ply", ground_truth_map(rec))
         yield "wrote groundtruth_map.ply: the frames placed by the ground truth, to compare with map.ply"
     yield ""
+    yield f"wrote the report {write_report(out)} (open it in a browser)"
     yield f"demo done in {time.perf_counter() - started:.1f} s; open {out}/map.ply or {out}/mesh.glb in a " \
-          "viewer (MeshLab, CloudCompare, Blender), or load the run in Python"
+          f"viewer (MeshLab, CloudCompare, Blender), or load the run in Python: tofmap.load_run(\"{out}\")"

@@ -14,6 +14,7 @@ import numpy as np
 
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
+from tofmap.evaluation.map_accuracy import evaluate_map
 from tofmap.evaluation.plots import plot_trajectory_top
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate, drift_percent, end_point_error, rpe
 from tofmap.read.recording import DEFAULT_T_BODY_CAMERA
@@ -33,7 +34,8 @@ def _body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
 
 def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_name: str = "trajectory.tum",
                  gt_frame: str = "camera", T_body_camera=None, time_offset: float = 0.0, plot: bool = True,
-                 mode: str = "interpolate", max_dt: float = 0.02) -> dict:
+                 mode: str = "interpolate", max_dt: float = 0.02, scene: str | Path | None = None,
+                 fov_deg: tuple[float, float] = (62.0, 45.0), range_m: tuple[float, float] = (0.1, 4.0)) -> dict:
     """ATE (SE(3)-aligned), RPE (1 frame) and drift (first-pose aligned) of
     ``out/est_name`` against ``ground_truth``; writes ``out/evaluation.json`` (and
     ``out/trajectory_top.png`` if ``plot``) and returns the same dict.
@@ -42,7 +44,10 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
     converted with ``T_body_camera``, 4×4 camera → body; default: the conventions'
     default mounting). ``time_offset`` (s) is subtracted from the estimate's times to put
     them on the ground truth's clock (the camera clock offset, camera − navdata).
-    ``mode``, ``max_dt`` (s): the association, see ``associate``."""
+    ``mode``, ``max_dt`` (s): the association, see ``associate``. ``scene``: a mesh of
+    the true surface (simulated recordings' scene.ply): adds ``map``, the accuracy and
+    completeness of ``out/map.ply`` (``tofmap.evaluation.map_accuracy``; the camera's
+    field of view ``fov_deg`` and range ``range_m`` decide what it could see)."""
     out = Path(out)
     est_path = out / est_name
     est = read_tum(est_path)
@@ -98,6 +103,8 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
                   "path_length_m": path_length, "drift_percent": drift},
         "plot": None,
     }
+    if scene is not None:
+        d["map"] = evaluate_map(out / "map.ply", scene, est_m, gt_m, fov_deg, range_m)
     if plot:
         aligned, _ = align_trajectory(est_m, gt_m, alignment)
         how = "SE(3)-aligned" if alignment == "se3" else "first-pose aligned"
@@ -125,6 +132,14 @@ def format_evaluation(d: dict) -> list[str]:
         f"RPE (delta {r['delta']} {delta_unit}): translation RMSE {r['translation']['rmse']:.4f} m, "
         f"rotation RMSE {r['rotation']['rmse']:.3f} deg",
         f"drift (first-pose aligned): {drift}, end-point error {dr['end_error_m']:.4f} m",
+    ]
+    m = d.get("map")
+    if m:
+        lines.append(f"map against the scene (first-pose aligned): accuracy mean {m['accuracy_mean_m'] * 100:.2f} cm, "
+                     f"90th percentile {m['accuracy_p90_m'] * 100:.2f} cm; completeness "
+                     f"{m['completeness_2cm'] * 100:.1f} % within 2 cm, {m['completeness_5cm'] * 100:.1f} % within "
+                     f"5 cm of the visible surface")
+    lines += [
         f"wrote {EVALUATION_FILE}" + (f", {d['plot']}" if d["plot"] else ""),
     ]
     return lines

@@ -56,7 +56,24 @@ def write_states(path: Path, result: NavResult) -> None:
             result.states.to_parquet(tmp, index=False)
     else:
         with atomic_path(path) as tmp:
-            result.states.to_csv(tmp, index=False, float_format="%.9g")
+            # t is Unix time (~1.7e9 s): microseconds need 16 digits, the other columns 9
+            states = result.states.assign(t=result.states["t"].map("{:.6f}".format))
+            states.to_csv(tmp, index=False, float_format="%.9g")
+
+
+def plot_firmware_filter(t: np.ndarray, roll: np.ndarray, rate_hz: float, path: Path) -> Path:
+    """The firmware roll (rad) over 6 s in the middle of ``t`` (s) before and after a
+    20-sample moving average and a 2 Hz IIR low-pass (both zero-phase); returns ``path``."""
+    from tofmap.nav import plots
+    from tofmap.nav.filters import iir_lowpass, moving_average
+
+    mid = t[len(t) // 2]
+    win = np.flatnonzero((t >= mid - 3.0) & (t <= mid + 3.0))
+    roll = roll[win]
+    return plots.plot_filter_before_after(
+        t[win], roll, {"moving average, 20 samples (zero-phase)": moving_average(roll, 20),
+                       "IIR low-pass 2 Hz (zero-phase)": iir_lowpass(roll, 2.0, rate_hz)},
+        "firmware roll", path)
 
 
 def write_navigation_plots(out: Path, result: NavResult, rec: Recording, max_points: int = 6000) -> list[str]:
@@ -65,18 +82,11 @@ def write_navigation_plots(out: Path, result: NavResult, rec: Recording, max_poi
     from tofmap.evaluation.attitude import align
     from tofmap.evaluation.navigation import overlap
     from tofmap.nav import plots
-    from tofmap.nav.filters import iir_lowpass, moving_average
 
     inp, written = result.inputs, []
     t = result.states["t"].to_numpy()
     if inp.firmware is not None:
-        mid = t[len(t) // 2]
-        win = np.flatnonzero((inp.t >= mid - 3.0) & (inp.t <= mid + 3.0))
-        roll = inp.firmware[win, 0]
-        plots.plot_filter_before_after(
-            inp.t[win], roll, {"moving average, 20 samples (zero-phase)": moving_average(roll, 20),
-                               "IIR low-pass 2 Hz (zero-phase)": iir_lowpass(roll, 2.0, inp.rate_hz)},
-            "firmware roll", out / "nav_filter.png")
+        plot_firmware_filter(inp.t, inp.firmware[:, 0], inp.rate_hz, out / "nav_filter.png")
         written.append("nav_filter.png")
     gt = rec.ground_truth
     if gt is not None:

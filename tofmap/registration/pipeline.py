@@ -215,7 +215,7 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     write_tum(out / "trajectory.tum", run.trajectory,
               comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
     with atomic_path(out / "frames.csv") as tmp:
-        run.frames.to_csv(tmp, index=False, float_format="%.6g")
+        run.frames.assign(t=run.frames["t"].map("{:.6f}".format)).to_csv(tmp, index=False, float_format="%.6g")
     written += ["trajectory.tum", "frames.csv"]
     if run.nav is not None:
         st = run.nav.states

@@ -1,0 +1,373 @@
+"""A registration run's output folder as one typed object (``tofmap.load_run``).
+
+A run folder (``tofmap register``/``tofmap demo``, ``write_run``) holds
+``summary.json``, ``trajectory.tum`` (world ← camera, camera clock) and ``frames.csv``
+— required — and, where they were written, ``nav_states.csv`` (the fused navigation
+states, navdata clock, SI), ``evaluation.json``, ``map.ply``, ``mesh.ply``,
+``groundtruth_map.ply`` and ``info.json``. Tables are pandas DataFrames in SI units;
+the map and mesh are read on first use. Plots are PNG files (``tofmap.inspect.plots``),
+written into ``OUT/plots/`` unless a path is given, returned as ``PlotFile`` (shown
+inline in Jupyter).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+from tofmap.errors import TofmapError
+from tofmap.evaluation.trajectory import align_trajectory, associate
+from tofmap.trajectory import Trajectory, read_tum
+
+REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
+PLOTS_DIR = "plots"
+
+
+@dataclass(frozen=True)
+class PlotFile:
+    """A PNG written to ``path``; Jupyter shows it inline, ``os.fspath`` gives the path."""
+
+    path: Path
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def _repr_png_(self) -> bytes:
+        return self.path.read_bytes()
+
+
+@dataclass
+class Summary:
+    """``summary.json`` of a run: the common fields typed, everything in ``raw``."""
+
+    method: int | str
+    frames: int
+    frames_per_second: float | None
+    peak_rss_mb: float | None
+    wall_time_s: float | None
+    map_points: int | None
+    path_length_m: float | None
+    icp_rejected: int | None
+    segments: int | None
+    sources: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+    recording: Path | None = None
+    raw: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict, path: Path) -> "Summary":
+        try:
+            return cls(method=d["method"], frames=int(d["frames"]), frames_per_second=d.get("frames_per_second"),
+                       peak_rss_mb=d.get("peak_rss_mb"), wall_time_s=d.get("wall_time_s"),
+                       map_points=d.get("map_points"), path_length_m=d.get("path_length_m"),
+                       icp_rejected=d.get("icp_rejected"), segments=d.get("segments"),
+                       sources=d.get("sources") or {}, notes=d.get("notes") or [],
+                       recording=Path(d["recording"]) if d.get("recording") else None, raw=d)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise TofmapError(f"not a tofmap run summary (field {exc} missing or wrong)", path=path) from None
+
+
+@dataclass
+class Evaluation:
+    """``evaluation.json``: trajectory accuracy (m, deg, %) and, with ``--scene``, the
+    map's accuracy (``map``, see ``tofmap.evaluation.map_accuracy``)."""
+
+    ate_rmse_m: float
+    rpe_trans_rmse_m: float
+    rpe_rot_rmse_deg: float
+    drift_percent: float | None
+    frames_evaluated: int
+    map: dict | None
+    raw: dict
+
+    @classmethod
+    def from_dict(cls, d: dict, path: Path) -> "Evaluation":
+        try:
+            return cls(ate_rmse_m=d["ate_rmse_m"], rpe_trans_rmse_m=d["rpe_trans_rmse_m"],
+                       rpe_rot_rmse_deg=d["rpe_rot_rmse_deg"], drift_percent=d.get("drift_percent"),
+                       frames_evaluated=d["frames_evaluated"], map=d.get("map"), raw=d)
+        except KeyError as exc:
+            raise TofmapError(f"not a tofmap evaluation (field {exc} missing)", path=path) from None
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        raise TofmapError(f"not valid JSON: {exc}", path=path) from None
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    try:
+        return pd.read_csv(path)
+    except (ValueError, pd.errors.ParserError) as exc:
+        raise TofmapError(f"not a readable CSV table: {exc}", path=path) from None
+
+
+def trajectory_table(traj: Trajectory) -> pd.DataFrame:
+    """A trajectory as a table: t (s), x, y, z (m), qx, qy, qz, qw."""
+    q = traj.rotations.as_quat()
+    return pd.DataFrame({"t": traj.t, "x": traj.positions[:, 0], "y": traj.positions[:, 1],
+                         "z": traj.positions[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
+
+
+def ground_truth_frame(rec) -> str:
+    """What the recording's ground truth tracks: "body" where its file's header says
+    ``world <- body`` (tofmap's simulations), else "camera" (TUM RGB-D)."""
+    gt_name = rec.meta.get("ground_truth", {}).get("file")
+    folder = Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent
+    for name in [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]:
+        if (folder / name).exists():
+            head = "".join(ln for ln in (folder / name).read_text().splitlines()[:5] if ln.startswith("#"))
+            return "body" if "world <- body" in head else "camera"
+    return "camera"
+
+
+@dataclass
+class Run:
+    """One run folder: summary, per-frame registration table, trajectory, navigation
+    states and evaluation; map, mesh and the recording are loaded on first use."""
+
+    path: Path
+    summary: Summary
+    frames: pd.DataFrame
+    trajectory: pd.DataFrame
+    nav_states: pd.DataFrame | None
+    evaluation: Evaluation | None
+    info: dict | None
+
+    @property
+    def name(self) -> str:
+        return f"{self.path.name} (method {self.summary.method})"
+
+    # -- lazily loaded parts ------------------------------------------------------------
+    def _optional(self, name: str) -> Path | None:
+        p = self.path / name
+        return p if p.exists() else None
+
+    @cached_property
+    def map(self):
+        """``map.ply`` as an open3d PointCloud (world frame, m), or None."""
+        import open3d as o3d
+
+        p = self._optional("map.ply")
+        return None if p is None else o3d.io.read_point_cloud(str(p))
+
+    @cached_property
+    def groundtruth_map(self):
+        """``groundtruth_map.ply`` (the frames placed by the true poses; demo), or None."""
+        import open3d as o3d
+
+        p = self._optional("groundtruth_map.ply")
+        return None if p is None else o3d.io.read_point_cloud(str(p))
+
+    @cached_property
+    def mesh(self):
+        """``mesh.ply`` as a trimesh.Trimesh (world frame, m), or None."""
+        import trimesh
+
+        p = self._optional("mesh.ply")
+        return None if p is None else trimesh.load(p, force="mesh")
+
+    @cached_property
+    def recording(self):
+        """The recording the run was made from (``summary.recording``), or None where
+        it is no longer there."""
+        from tofmap.read.recording import open_recording
+
+        rec = self.summary.recording
+        return open_recording(rec) if rec is not None and rec.exists() else None
+
+    @property
+    def time_offset_s(self) -> float:
+        """Camera clock − navdata clock (s) the run used."""
+        used = (self.summary.raw.get("config") or {}).get("time_offset_s")
+        if used is not None:
+            return float(used)
+        return self.recording.camera_offset_s if self.recording is not None else 0.0
+
+    @property
+    def T_body_camera(self) -> np.ndarray:
+        from tofmap.read.recording import DEFAULT_T_BODY_CAMERA
+
+        return np.asarray(self.recording.camera.T_body_camera if self.recording is not None
+                          else DEFAULT_T_BODY_CAMERA, float)
+
+    def camera_trajectory(self) -> Trajectory:
+        """The estimated camera poses T_WC (camera clock)."""
+        tr = self.trajectory
+        return Trajectory(tr["t"].to_numpy(), tr[["x", "y", "z"]].to_numpy(),
+                          Rotation.from_quat(tr[["qx", "qy", "qz", "qw"]].to_numpy()))
+
+    @cached_property
+    def _matched(self) -> tuple[Trajectory, Trajectory] | None:
+        rec = self.recording
+        if rec is None or rec.ground_truth is None:
+            return None
+        gt = rec.ground_truth
+        if ground_truth_frame(rec) == "body":
+            gt = Trajectory.from_matrices(gt.t, gt.matrices() @ self.T_body_camera)
+        est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
+        return (est_m, gt_m) if len(est_m) >= 2 else None
+
+    def matched_ground_truth(self) -> tuple[Trajectory, Trajectory] | None:
+        """(estimate, ground truth) camera poses T_WC at the same instants (as
+        ``tofmap evaluate`` pairs them), or None without a ground truth."""
+        return self._matched
+
+    def aligned_trajectory(self) -> tuple[Trajectory, Trajectory, str] | None:
+        """(estimate aligned onto the ground truth, ground truth, alignment name) with
+        the evaluation's alignment: SE(3) Umeyama, first pose where that is undetermined."""
+        if self._matched is None:
+            return None
+        est_m, gt_m = self._matched
+        try:
+            return align_trajectory(est_m, gt_m, "se3")[0], gt_m, "SE(3)-aligned"
+        except ValueError:
+            return align_trajectory(est_m, gt_m, "first")[0], gt_m, "first-pose aligned"
+
+    # -- plots --------------------------------------------------------------------------
+    def _plot_path(self, path, name: str) -> Path:
+        return Path(path) if path is not None else self.path / PLOTS_DIR / name
+
+    def plot_trajectory(self, path=None) -> PlotFile:
+        """Top (x–y) and side (x–z) views of the camera path against the ground truth
+        (aligned as the evaluation does), or alone without one."""
+        from tofmap.inspect.plots import plot_trajectory_views
+
+        aligned = self.aligned_trajectory()
+        if aligned is None:
+            est, truth, how = self.camera_trajectory().positions, None, "no ground truth"
+        else:
+            est, truth, how = aligned[0].positions, aligned[1].positions, aligned[2]
+        return PlotFile(plot_trajectory_views({f"estimate ({how})": est}, truth,
+                                              self._plot_path(path, "trajectory.png"),
+                                              f"{self.name}: camera path"))
+
+    def plot_attitude(self, path=None) -> PlotFile | None:
+        """Body roll, pitch and yaw of the registration (and of the navigation, where
+        nav_states.csv is there) against the ground truth at the frame times; None
+        without a ground truth."""
+        from tofmap.evaluation.attitude import align
+        from tofmap.nav.plots import plot_attitude_vs_truth
+        from tofmap.sync import nav_poses_at
+
+        if self._matched is None:
+            return None
+        est_m, gt_m = self._matched
+        r_cb = Rotation.from_matrix(self.T_body_camera[:3, :3]).inv()
+        truth = gt_m.rotations * r_cb
+        sources = {"registration": est_m.rotations * r_cb}
+        if self.nav_states is not None:
+            T_wb, covered = nav_poses_at(self.nav_states, est_m.t, self.time_offset_s)
+            if covered.all():
+                sources["navigation"] = Rotation.from_matrix(T_wb[:, :3, :3])
+        a, b = align(sources["registration"], truth, with_body_offset=False)
+        return PlotFile(plot_attitude_vs_truth(est_m.t, sources, truth, self._plot_path(path, "attitude.png"),
+                                               align=(a, b), title=f"{self.name}: body attitude vs ground truth "
+                                                                   "(aligned)"))
+
+    def plot_filter(self, path=None) -> PlotFile | None:
+        """The recording's firmware roll before and after the navigation's filters
+        (6 s in the middle); None without a recording or a firmware attitude."""
+        from tofmap.nav.outputs import plot_firmware_filter
+
+        rec = self.recording
+        if rec is None or rec.navdata is None or "roll" not in rec.navdata.table:
+            return None
+        return PlotFile(plot_firmware_filter(rec.navdata.t, rec.navdata.table["roll"].to_numpy(float),
+                                             rec.navdata.rate_hz(), self._plot_path(path, "filter.png")))
+
+    def plot_registration(self, path=None) -> PlotFile:
+        """Per-frame ICP fitness, inlier RMSE and fallback flags, and the path coloured by fitness."""
+        from tofmap.inspect.plots import plot_registration_frames
+
+        return PlotFile(plot_registration_frames(self.frames, self.camera_trajectory().positions,
+                                                 self._plot_path(path, "registration.png"),
+                                                 f"{self.name}: per-frame registration"))
+
+    def plot_map(self, path=None, max_points: int = 150_000) -> PlotFile | None:
+        """Top and side views of map.ply coloured by height; None without a map."""
+        from tofmap.inspect.plots import plot_cloud_views
+
+        if self.map is None or not len(self.map.points):
+            return None
+        return PlotFile(plot_cloud_views(np.asarray(self.map.points), self._plot_path(path, "map_views.png"),
+                                         f"{self.name}: map.ply ({len(self.map.points)} points)", max_points))
+
+    def render_map(self, path=None) -> tuple[PlotFile | None, str]:
+        """A perspective render of map.ply (open3d's offscreen renderer, in a child
+        process); (None, reason) where it cannot render here."""
+        from tofmap.inspect.render import render_perspective
+
+        p = self._optional("map.ply")
+        if p is None:
+            return None, "no map.ply"
+        png, reason = render_perspective(p, self._plot_path(path, "map_render.png"))
+        return (PlotFile(png) if png else None), reason
+
+
+def load_run(out: str | Path) -> Run:
+    """Read the run folder ``out``; TofmapError naming the folder and the missing
+    file(s) if it is not one."""
+    out = Path(out)
+    if not out.is_dir():
+        raise TofmapError("not a folder (expected a run's output folder from `tofmap register`)", path=out)
+    missing = [n for n in REQUIRED if not (out / n).exists()]
+    if missing:
+        raise TofmapError(f"not a tofmap run folder: {', '.join(missing)} missing (a run from `tofmap register` "
+                          f"holds {', '.join(REQUIRED)})", path=out)
+    summary = Summary.from_dict(_read_json(out / "summary.json"), out / "summary.json")
+    frames = _read_csv(out / "frames.csv")
+    nav = _read_csv(out / "nav_states.csv") if (out / "nav_states.csv").exists() else None
+    ev_path = out / "evaluation.json"
+    evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
+    info = _read_json(out / "info.json") if (out / "info.json").exists() else None
+    return Run(out, summary, frames, trajectory_table(read_tum(out / "trajectory.tum")), nav, evaluation, info)
+
+
+@dataclass
+class Comparison:
+    """Several runs side by side: ``table`` (one row a run) and their paths overlaid."""
+
+    runs: list[Run]
+    table: pd.DataFrame
+
+    def plot_trajectories(self, path) -> PlotFile:
+        """Top and side views of every run's camera path (each aligned onto the ground
+        truth as its evaluation does, where there is one) and the first run's ground truth."""
+        from tofmap.inspect.plots import plot_trajectory_views
+
+        series, truth = {}, None
+        for run in self.runs:
+            aligned = run.aligned_trajectory()
+            if aligned is None:
+                series[run.name] = run.camera_trajectory().positions
+            else:
+                series[f"{run.name}, {aligned[2]}"] = aligned[0].positions
+                truth = aligned[1].positions if truth is None else truth
+        return PlotFile(plot_trajectory_views(series, truth, Path(path), f"{len(self.runs)} runs compared"))
+
+
+def compare_runs(runs) -> Comparison:
+    """Runs (``Run`` objects or folders) compared: method, frames, speed, memory,
+    trajectory accuracy and (where evaluated against the scene) map accuracy."""
+    runs = [r if isinstance(r, Run) else load_run(r) for r in runs]
+    rows = []
+    for r in runs:
+        s, ev = r.summary, r.evaluation
+        m = (ev.map if ev is not None else None) or {}
+        rows.append({
+            "run": r.path.name, "method": s.method, "frames": s.frames, "frames/s": s.frames_per_second,
+            "peak MB": s.peak_rss_mb, "path m": s.path_length_m, "ICP rejected": s.icp_rejected,
+            "ATE RMSE m": ev.ate_rmse_m if ev else None, "drift %": ev.drift_percent if ev else None,
+            "RPE trans m": ev.rpe_trans_rmse_m if ev else None,
+            "map acc. mean m": m.get("accuracy_mean_m"), "map acc. p90 m": m.get("accuracy_p90_m"),
+            "complete 2 cm": m.get("completeness_2cm"), "complete 5 cm": m.get("completeness_5cm"),
+        })
+    return Comparison(runs, pd.DataFrame(rows))
