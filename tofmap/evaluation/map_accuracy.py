@@ -43,8 +43,9 @@ def raycasting_scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.Raycasti
 
 
 def sample_surface(mesh: o3d.geometry.TriangleMesh, spacing_m: float = SURFACE_SPACING_M,
-                   seed: int = 0) -> np.ndarray:
-    """(N, 3) points uniformly distributed by area on ``mesh``, one per spacing² (m²)."""
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) uniformly distributed by area on ``mesh``, one per spacing² (m²),
+    and their triangles' unit normals (N, 3)."""
     v = np.asarray(mesh.vertices, float)
     tri = v[np.asarray(mesh.triangles)]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -55,32 +56,42 @@ def sample_surface(mesh: o3d.geometry.TriangleMesh, spacing_m: float = SURFACE_S
     flip = u + w > 1
     u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
     t = tri[k]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0])
+    normals = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + w[:, None] * (t[:, 2] - t[:, 0]), normals
 
 
 def visible_mask(points: np.ndarray, scene: o3d.t.geometry.RaycastingScene, camera_poses: np.ndarray,
-                 fov_deg: tuple[float, float], range_m: tuple[float, float],
+                 fov_deg: tuple[float, float], range_m: tuple[float, float], normals: np.ndarray | None = None,
                  tolerance_m: float = OCCLUSION_TOLERANCE_M) -> np.ndarray:
     """Which ``points`` (N, 3, scene frame) at least one camera pose T_WC (K, 4, 4;
     camera frame C: x right, y down, z forward) sees: in the field of view (H × V deg),
-    within the range (m) and not occluded by the scene."""
+    within the range (m) and not occluded by the scene. With the surface ``normals``
+    (N, 3), a point whose surface faces away from the camera is skipped before the ray
+    test (which would find it hidden: it only saves time)."""
     tan_h, tan_v = np.tan(np.radians(np.asarray(fov_deg, float) / 2))
-    seen = np.zeros(len(points), bool)
-    for T in camera_poses:
+    pts = np.asarray(points, np.float32)
+    nrm = None if normals is None else np.asarray(normals, np.float32)
+    seen = np.zeros(len(pts), bool)
+    for T in np.asarray(camera_poses, float):
+        centre = T[:3, 3].astype(np.float32)
         todo = np.flatnonzero(~seen)
-        p_c = (points[todo] - T[:3, 3]) @ T[:3, :3]
-        dist = np.linalg.norm(p_c, axis=1)
+        rel = pts[todo] - centre
+        if nrm is not None:
+            facing = np.einsum("ij,ij->i", nrm[todo], rel) < 0
+            todo, rel = todo[facing], rel[facing]
+        p_c = np.einsum("ij,jk->ik", rel, T[:3, :3].astype(np.float32))
+        dist = np.sqrt(np.einsum("ij,ij->i", p_c, p_c))
         z = p_c[:, 2]
         ok = (z > 0) & (np.abs(p_c[:, 0]) <= tan_h * z) & (np.abs(p_c[:, 1]) <= tan_v * z) \
             & (dist >= range_m[0]) & (dist <= range_m[1])
-        cand = todo[ok]
-        if not len(cand):
+        if not ok.any():
             continue
-        rays = np.empty((len(cand), 6), np.float32)
-        rays[:, :3] = T[:3, 3]
-        rays[:, 3:] = (points[cand] - T[:3, 3]) / dist[ok, None]
+        rays = np.empty((int(ok.sum()), 6), np.float32)
+        rays[:, :3] = centre
+        rays[:, 3:] = rel[ok] / dist[ok, None]
         t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        seen[cand[t_hit >= dist[ok] - tolerance_m]] = True
+        seen[todo[ok][t_hit >= dist[ok] - tolerance_m]] = True
     return seen
 
 
@@ -97,8 +108,8 @@ def map_accuracy(map_points: np.ndarray, scene_mesh: o3d.geometry.TriangleMesh, 
     d = scene.compute_distance(o3d.core.Tensor(map_points.astype(np.float32))).numpy().astype(float)
     poses = np.asarray(camera_poses, float)
     poses = poses[np.unique(np.linspace(0, len(poses) - 1, min(max_poses, len(poses))).round().astype(int))]
-    surface = sample_surface(scene_mesh, spacing_m)
-    visible = surface[visible_mask(surface, scene, poses, fov_deg, range_m)]
+    surface, normals = sample_surface(scene_mesh, spacing_m)
+    visible = surface[visible_mask(surface, scene, poses, fov_deg, range_m, normals)]
     gap = cKDTree(map_points).query(visible, distance_upper_bound=max(THRESHOLDS_M))[0] if len(visible) \
         else np.zeros(0)
     result = {

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -24,12 +25,15 @@ from tofmap.atomic import atomic_path
 log = logging.getLogger(__name__)
 WIDTH, HEIGHT = 1000, 700     # px
 TIMEOUT_S = 120.0
+ANSI = re.compile(r"\x1b\[[0-9;]*m")  # open3d colours its messages
 
 
 def render_perspective(cloud_path: str | Path, png_path: str | Path, width: int = WIDTH, height: int = HEIGHT,
-                       timeout_s: float = TIMEOUT_S) -> tuple[Path | None, str]:
-    """Render the point cloud file ``cloud_path`` (PLY/PCD, metres) to ``png_path``.
-    Returns (path, "") or, where it cannot render here, (None, the reason)."""
+                       timeout_s: float | None = None) -> tuple[Path | None, str]:
+    """Render the point cloud file ``cloud_path`` (PLY/PCD, metres) to ``png_path``
+    within ``timeout_s`` (default ``TIMEOUT_S``). Returns (path, "") or, where it cannot
+    render here, (None, the reason)."""
+    timeout_s = TIMEOUT_S if timeout_s is None else timeout_s
     cmd = [sys.executable, "-m", "tofmap.inspect.render", str(cloud_path), str(png_path), str(width), str(height)]
     package_root = str(Path(__file__).resolve().parents[2])  # the child imports this tofmap
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package_root, os.environ.get("PYTHONPATH")]))}
@@ -40,8 +44,8 @@ def render_perspective(cloud_path: str | Path, png_path: str | Path, width: int 
     else:
         if proc.returncode == 0 and Path(png_path).exists():
             return Path(png_path), ""
-        lines = [ln for ln in (proc.stderr + proc.stdout).splitlines() if ln.strip()]
-        last = lines[-1].strip() if lines else f"exit code {proc.returncode}"
+        lines = [ANSI.sub("", ln).strip() for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
+        last = lines[-1] if lines else f"exit code {proc.returncode}"
         reason = f"open3d's offscreen renderer failed here ({last})"
     log.warning("no perspective render of %s: %s", cloud_path, reason)
     return None, reason

@@ -1,0 +1,42 @@
+"""Registration runs of the bundled recording, made once per test session and shared by
+the inspection tests (test_inspect, test_report, test_map_accuracy): each takes ~5 s."""
+from __future__ import annotations
+
+import atexit
+import shutil
+import tempfile
+import time
+from functools import cache
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO = ROOT / "data" / "demo"
+_WORK = Path(tempfile.mkdtemp(prefix="tofmap-test-runs-"))
+atexit.register(shutil.rmtree, _WORK, ignore_errors=True)
+
+
+@cache
+def demo_run(method: int = 4, mesh: str = "tsdf", scene: bool = True) -> Path:
+    """A run folder of data/demo by ``method`` (write_run), evaluated against the
+    ground truth and (``scene``) scene.ply (evaluation.json with ``map``). Treat it as read-only:
+    tests that change a run copy it first."""
+    from tofmap.evaluation.run import evaluate_run
+    from tofmap.read.recording import open_recording
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+
+    started = time.perf_counter()
+    out = _WORK / f"method{method}_{mesh}_{scene}"
+    rec = open_recording(DEMO)
+    cfg, map_cfg = RegistrationConfig(method=method), MapConfig(mesh=mesh)
+    write_run(out, register_recording(rec, cfg, map_cfg, progress=False), rec, cfg, map_cfg, started)
+    evaluate_run(out, rec.ground_truth, gt_frame="body", T_body_camera=rec.camera.T_body_camera,
+                 time_offset=rec.camera_offset_s, plot=False, scene=DEMO / "scene.ply" if scene else None,
+                 fov_deg=tuple(rec.camera.fov_deg), range_m=tuple(rec.camera.range_m))
+    return out
+
+
+def copy_run(src: Path, dst: Path) -> Path:
+    """A writable copy of a run folder."""
+    shutil.copytree(src, dst)
+    return dst
