@@ -13,25 +13,14 @@ from typing import Mapping
 
 import numpy as np
 import pandas as pd
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from tofmap.atomic import atomic_path
 from tofmap.nav.plots import TRUTH_STYLE
+from tofmap.nav.plots import _save as save_png  # the same PNG writer (100 dpi, atomic) as the navigation's
 
-DPI = 100
 FIGSIZE_VIEWS = (13.0, 6.0)          # inches: 1300 × 600 px
 FIGSIZE_FRAMES = (13.0, 8.0)         # 1300 × 800 px
 FIGSIZE_CLOUD = (13.0, 6.0)          # 1300 × 600 px
-
-
-def save_png(fig: Figure, path: str | Path) -> Path:
-    """Write ``fig`` as a PNG at ``DPI`` (atomically); returns the path."""
-    path = Path(path)
-    FigureCanvasAgg(fig)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=DPI)
-    return path
 
 
 def plot_trajectory_views(estimates: Mapping[str, np.ndarray], truth: np.ndarray | None, path: str | Path,
