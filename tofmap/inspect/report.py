@@ -125,8 +125,9 @@ def write_report(out: str | Path, path: str | Path | None = None) -> Path:
     if s.raw.get("stitches"):
         parts.append("<h2>Segment stitches</h2>")
         parts.append(pd.DataFrame(s.raw["stitches"]).to_html(index=False, float_format=lambda v: f"{v:.4g}"))
-    parts.append("<h2>Per-frame table (frames.csv)</h2>")
-    parts.append(run.frames.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="–"))
+    parts.append("<h2>Per-frame table (frames.csv; t from the first frame)</h2>")
+    frames = run.frames.assign(t=run.frames["t"] - run.frames["t"].iloc[0]).rename(columns={"t": "t s"})
+    parts.append(frames.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="–"))
     parts.append("</body></html>")
     atomic_write_text(path, "\n".join(parts) + "\n")
     return path
