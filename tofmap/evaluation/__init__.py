@@ -1,1 +1,1 @@
-"""Accuracy against ground truth: attitude, trajectories (and later maps)."""
+"""Accuracy against ground truth: attitude, trajectories and maps (against the true scene)."""
