@@ -25,6 +25,7 @@ from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import NavResult, estimate_navigation
+from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
@@ -214,14 +215,15 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     write_tum(out / "trajectory.tum", run.trajectory,
               comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
     with atomic_path(out / "frames.csv") as tmp:
-        run.frames.to_csv(tmp, index=False, float_format="%.6g")
+        run.frames.assign(t=run.frames["t"].map("{:.6f}".format)).to_csv(tmp, index=False, float_format="%.6g")
     written += ["trajectory.tum", "frames.csv"]
     if run.nav is not None:
         st = run.nav.states
         write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
                                                         run.nav.rotations()),
                   comment="tofmap navigation: world <- body, navdata clock")
-        written.append("nav_trajectory.tum")
+        write_states(out / "nav_states.csv", run.nav)
+        written += ["nav_trajectory.tum", "nav_states.csv"]
     run.timings_s["export"] = time.perf_counter() - t0
     total = time.perf_counter() - started
     fr = run.frames
