@@ -97,6 +97,9 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @click.option("--no-stitch", is_flag=True, help="Do not align segments to each other.")
 @click.option("--time-offset", type=float, default=None,
               help="Camera clock − navdata clock, s (default: the recording's known offset).")
+@click.option("--estimate-time-offset", is_flag=True,
+              help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
+                   "when it is not observable the known offset is used.")
 @click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
               help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")
 @click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
@@ -111,8 +114,8 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, knn_k: int, knn_radius: float, voxel: float, mesh: str, nav_method: str,
-             calibration_path: Path | None, fmt: str | None, lenient: bool):
+             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, voxel: float,
+             mesh: str, nav_method: str, calibration_path: Path | None, fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
     from dataclasses import replace
@@ -123,6 +126,8 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, format_run_summary, register_recording, write_run
 
+    if estimate_time_offset and time_offset is not None:
+        raise click.UsageError("--estimate-time-offset and --time-offset exclude each other")
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
@@ -130,10 +135,52 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
     map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
+    estimate = None
+    if estimate_time_offset:
+        from tofmap.sync_offset import estimate_time_offset as estimate_offset, format_time_offset, offset_note
+
+        estimate = estimate_offset(recording, registration=cfg, nav_config=NavConfig(method=nav_method),
+                                   calibration=calibration, progress=True)
+        for line in format_time_offset(estimate):
+            click.echo(line)
+        if estimate.observable:
+            cfg = replace(cfg, time_offset_s=estimate.offset_s)
     run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
+    if estimate is not None:
+        run.notes.append(offset_note(estimate))
     summary = write_run(out, run, recording, cfg, map_cfg, started)
+    if estimate is not None:
+        from tofmap.sync_offset import write_time_offset
+
+        write_time_offset(out / "time_offset.json", estimate)
     for line in format_run_summary(summary, out):
         click.echo(line)
+    if estimate is not None:
+        click.echo(f"wrote {out}/time_offset.json")
+
+
+@cli.command()
+@click.argument("rec", type=REC)
+@click.option("--max-lag", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True,
+              help="Search the known offset ± this, s.")
+@click.option("--window", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Rotations are compared over windows this long, s.")
+@_calibration_option
+@_format_option
+@_lenient_option
+@click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
+def sync(rec: Path, max_lag: float, window: float, calibration_path: Path | None, fmt: str | None, lenient: bool,
+         as_json: bool):
+    """Estimate REC's camera − navdata clock offset (gyro against ICP odometry); report only."""
+    from tofmap.nav.calibration import Calibration
+    from tofmap.read.recording import open_recording
+    from tofmap.sync_offset import TimeOffsetConfig, estimate_time_offset, format_time_offset
+
+    recording = open_recording(rec, format=fmt, lenient=lenient)
+    calibration = Calibration.load(calibration_path) if calibration_path else None
+    est = estimate_time_offset(recording, config=TimeOffsetConfig(window_s=window, max_lag_s=max_lag),
+                               calibration=calibration, progress=True)
+    click.echo(json.dumps(est.to_dict(), indent=2) if as_json else "\n".join(format_time_offset(est)))
 
 
 @cli.command()

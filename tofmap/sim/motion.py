@@ -189,7 +189,32 @@ def flight(still_s: float) -> Motion:
                                                                  "touchdown": landed})
 
 
-SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight, "yaw-holds": yaw_holds}
+def wiggle(still_s: float) -> Motion:
+    """Rig held by hand at (0.3, 0.2, 1.3) m facing −y (the counter and cabinets), still,
+    then turned back and forth about all three axes for 40 s — yaw −90° + 12° sin(2π·0.2 τ)
+    + 3° sin(2π·0.5 τ), pitch 6° sin(2π·0.3 τ), roll 5° sin(2π·0.37 τ), with a ±2 cm hand
+    sway, faded in and out over 2 s — and still 5 s: the changing rotation rate that
+    makes the clock offset between camera and navdata observable. State 3 throughout."""
+    start, ramp, length = still_s, 2.0, 40.0
+    stop = start + length
+    duration = stop + 5.0
+    tau = _grid(duration)
+    u = tau - start
+    env = smoothstep(u / ramp) - smoothstep((tau - stop + ramp) / ramp)       # 0 when still
+
+    def sine(amplitude_deg: float, hz: float, phase: float = 0.0) -> np.ndarray:
+        return np.radians(amplitude_deg) * np.sin(2 * np.pi * hz * u + phase)
+
+    euler = np.column_stack([np.radians(-90.0) + env * (sine(12.0, 0.2) + sine(3.0, 0.5, 1.0)),
+                             env * sine(6.0, 0.3, 0.5), env * sine(5.0, 0.37, 2.0)])
+    sway = 0.02 * env[:, None] * np.column_stack([np.sin(2 * np.pi * 0.27 * u), np.sin(2 * np.pi * 0.43 * u + 1.0),
+                                                  np.sin(2 * np.pi * 0.19 * u + 2.0)])
+    pos = np.array([0.3, 0.2, 1.3]) + sway
+    return _fit("wiggle", duration, tau, pos, euler, [], [FLYING], {"wiggle_start": start, "wiggle_end": stop})
+
+
+SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight, "yaw-holds": yaw_holds,
+                    "wiggle": wiggle}
 
 
 def build_motion(scenario: str, still_s: float) -> Motion:

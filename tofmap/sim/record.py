@@ -23,13 +23,16 @@ from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import Motion, build_motion
 from tofmap.trajectory import write_tum
 
-SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds")
-_SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room, "yaw-holds": scenes.room}
+SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle")
+_SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room, "yaw-holds": scenes.room,
+           "wiggle": scenes.room}
 _DESCRIPTIONS = {
     "workspace": "rig on a chair in a furnished room, still, then turned 360° about the vertical",
     "hallway": "rig pushed 49 m along a 60 m corridor with door recesses, windows and dark floor tiles",
     "flight": "quadrotor in a furnished room: take-off, two figure-eights with yaw swings, landing",
     "yaw-holds": "static attitude test: rig on a chair holding yaw 0°, 90°, 180° and 270° for 30 s each",
+    "wiggle": "rig held by hand in a furnished room, turned back and forth about all three axes for 40 s "
+              "(for the clock offset)",
 }
 
 
