@@ -103,11 +103,6 @@ def simulated_wiggle(folder: Path, offset_s: float, seed: int, frames: int = 80)
     return simulate("wiggle", folder, seed=seed, still_s=2.0, frames=frames, config=cfg)
 
 
-@pytest.fixture(scope="module")
-def wiggle_45ms(tmp_path_factory):
-    return simulated_wiggle(tmp_path_factory.mktemp("sync") / "w45", 0.045, seed=24)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("offset_ms,seed", [(-80.0, 21), (-30.0, 22), (0.0, 23), (80.0, 25)])
 def test_injected_offsets_are_recovered_within_5_ms(tmp_path, offset_ms, seed):
@@ -121,19 +116,18 @@ def test_injected_offsets_are_recovered_within_5_ms(tmp_path, offset_ms, seed):
 
 
 @pytest.mark.slow
-def test_cli_sync_reports_and_register_applies_the_estimate(wiggle_45ms, tmp_path):
-    r = run_cli("sync", wiggle_45ms, "--json")
-    assert r.returncode == 0, r.stderr
-    est = json.loads(r.stdout)
-    assert est["observable"] and abs(est["offset_s"] - 0.045) < 0.005 and 0 < est["sigma_s"] < 0.005
+def test_cli_register_estimates_applies_and_records_the_offset(tmp_path):
+    rec = simulated_wiggle(tmp_path / "rec", 0.045, seed=24)
     out = tmp_path / "out"
-    r = run_cli("register", wiggle_45ms, "-o", out, "--method", "3", "--mesh", "none", "--estimate-time-offset")
+    r = run_cli("register", rec, "-o", out, "--method", "3", "--mesh", "none", "--estimate-time-offset")
     assert r.returncode == 0, r.stderr
-    assert "clock offset camera − navdata: +4" in r.stdout
+    assert "clock offset camera − navdata: +4" in r.stdout and "time_offset.json" in r.stdout
+    est = json.loads((out / "time_offset.json").read_text())
+    assert est["observable"] and abs(est["offset_s"] - 0.045) < 0.005 and 0 < est["sigma_s"] < 0.005
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["config"]["time_offset_s"] == pytest.approx(est["offset_s"], abs=1e-9)  # the same estimate, applied
-    assert any(n.startswith("clock offset estimated and applied") for n in summary["notes"])
-    assert json.loads((out / "time_offset.json").read_text())["sigma_s"] == pytest.approx(est["sigma_s"])
+    assert summary["config"]["time_offset_s"] == est["offset_s"]  # applied
+    note = next(n for n in summary["notes"] if n.startswith("clock offset estimated and applied"))
+    assert f"{est['offset_s'] * 1e3:+.1f} ± {est['sigma_s'] * 1e3:.1f} ms" in note
 
 
 def test_cli_refuses_both_offset_options(tmp_path):
@@ -141,12 +135,15 @@ def test_cli_refuses_both_offset_options(tmp_path):
     assert r.returncode == 2 and "exclude each other" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_still_recording_is_not_observable_end_to_end(tmp_path):
+def test_cli_sync_on_a_still_recording_reports_not_observable(tmp_path):
     folder = simulate("workspace", tmp_path / "still", seed=26, still_s=30.0, frames=25,
                       config=replace(SimConfig(), clock=replace(SimConfig().clock, camera_offset_s=0.03)))
     r = run_cli("sync", folder)
     assert r.returncode == 0, r.stderr
     assert "not observable" in r.stdout and "barely rotates" in r.stdout
+    r = run_cli("sync", folder, "--json")
+    est = json.loads(r.stdout)
+    assert est["observable"] is False and est["offset_s"] is None and est["rms_rate_deg_s"] < 1.0
 
 
 def test_recording_without_gyro_is_refused(tmp_path):
@@ -158,3 +155,15 @@ def test_recording_without_gyro_is_refused(tmp_path):
     nav.write_text("\n".join(":".join(line.split(":")[i] for i in keep) for line in lines) + "\n")
     r = run_cli("sync", folder)
     assert r.returncode == 2 and "gyroscope" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_wiggle_scenario_turns_about_all_axes_between_still_periods():
+    m = build_motion("wiggle", 3.0)
+    assert m.duration_s == pytest.approx(48.0)
+    tau = np.arange(0.0, m.duration_s, 0.01)
+    rate = np.degrees(np.abs(m.body_rate(tau)))
+    still = (tau < 3.0) | (tau > 43.0)
+    # still before and after (the 20 Hz spline rings by < 0.01 °/s)
+    assert rate[still].max() < 0.01 and np.allclose(m.euler(tau[still])[:, 0], np.radians(-90.0), atol=1e-4)
+    assert (rate[~still].max(axis=0) > 5.0).all() and rate.max() < 30.0  # every axis turns, at most ~25 °/s
+    assert np.ptp(m.position(tau), axis=0).max() < 0.05                 # held in place: a hand's sway
