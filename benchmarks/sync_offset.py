@@ -30,7 +30,8 @@ OTHERS = [("flight", 250), ("workspace", 415), ("yaw-holds", 795), ("hallway", 7
 
 def run(scenario: str, frames: int, offset: float, seed: int, work: Path) -> str:
     cfg = SimConfig()
-    cfg = replace(cfg, clock=replace(cfg.clock, camera_offset_s=offset), camera=replace(cfg.camera, write_amplitude=False))
+    cfg = replace(cfg, clock=replace(cfg.clock, camera_offset_s=offset),
+                  camera=replace(cfg.camera, write_amplitude=False))
     folder = simulate(scenario, work / f"{scenario}_{seed}", seed=seed, still_s=2.0, frames=frames, config=cfg)
     t0 = time.perf_counter()
     est = estimate_time_offset(open_recording(folder))

@@ -9,14 +9,14 @@ T_body_camera) — is compared with the gyro's over the shifted window
 [t_k − d, t_k+m − d], where it is exact (the gyro attitude is integrated at 200 Hz and
 slerped). The offset d (camera − navdata, docs/conventions.md: t_nav = t_camera − d)
 minimises Σ_k ‖r_k − s·g_k(d)‖²_W with a free gain s (gyro scale error, ICP's
-under-rotation) and per-axis weights W from the residual variance: a normalised
+under-rotation) and per-axis weights W from the residuals' spread (MAD): a normalised
 cross-correlation of the three axes jointly, over lags d₀ ± ``max_lag_s`` on a
 ``grid_step_s`` grid, refined on the continuous lag by a bounded scalar minimiser.
 
-Windows longer than one frame interval matter: ICP's rotation error is mostly a
-per-frame error that does not grow much with the window, while the signal (how the
-rate changes across the window) grows with it; at 5 FPS a 1 s window gives several
-times the precision of single intervals.
+Windows longer than one frame interval help: ICP's rotation error grows slowly with
+the window, while the signal (how much the rate changes across it) grows with it up
+to the motion's time scale; 1 s gave the smallest σ on the simulated flight
+(docs/sync.md).
 
 The statistical uncertainty is the sandwich (Gauss–Newton with a Newey–West correction
 for the overlapping, autocorrelated windows): var d = Σ_h w_h Σ_k u_k·u_k+h / H², u_k
@@ -53,8 +53,9 @@ class TimeOffsetConfig:
     max_sigma_s: float = 0.02          # an estimate less certain than this is not observable
     min_correlation: float = 0.5       # normalised cross-correlation at the optimum, at least
     outlier_sigmas: float = 5.0        # windows with a residual beyond this many σ are left out
-    #: systematic allowance added to σ in quadrature: ICP's rotation ran 1.1 ms late on average
-    #: (RMS 1.4 ms) against the truth on simulated wiggle recordings (docs/sync.md)
+    #: systematic allowance added to σ in quadrature for ICP's lag: estimates ran 1.1 ms late on
+    #: average (RMS 1.4 ms) on 8 simulated wiggle runs, ICP's rotation 1.7–2.1 ms late against
+    #: the ground truth (docs/sync.md)
     icp_systematic_s: float = 0.0015
     max_gyro_gap_s: float = 0.05       # a window over a longer navdata gap is left out
 
