@@ -108,7 +108,11 @@ def simulated_wiggle(folder: Path, offset_s: float, seed: int, frames: int = 80)
 def test_injected_offsets_are_recovered_within_5_ms(tmp_path, offset_ms, seed):
     rec = open_recording(simulated_wiggle(tmp_path / "rec", offset_ms / 1e3, seed))
     assert rec.camera_offset_s == 0.0 and rec.meta["simulation"]["camera_offset_s"] == offset_ms / 1e3
-    est = estimate_time_offset(rec)
+    nav = None
+    if offset_ms == -30.0:  # the calibrated gyro of a navigation already computed
+        from tofmap.nav.estimate import estimate_navigation
+        nav = estimate_navigation(rec.navdata)
+    est = estimate_time_offset(rec, nav=nav)
     assert est.observable, est.notes
     err = est.offset_s - offset_ms / 1e3
     assert abs(err) < 0.005, format_time_offset(est)
