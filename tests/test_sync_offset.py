@@ -139,6 +139,7 @@ def test_cli_refuses_both_offset_options(tmp_path):
     assert r.returncode == 2 and "exclude each other" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_cli_sync_on_a_still_recording_reports_not_observable(tmp_path):
     folder = simulate("workspace", tmp_path / "still", seed=26, still_s=30.0, frames=25,
                       config=replace(SimConfig(), clock=replace(SimConfig().clock, camera_offset_s=0.03)))
