@@ -83,6 +83,32 @@ def _prepared_frames(rec: Recording, cfg: RegistrationConfig, ahead: int = 2) ->
             yield pending.popleft().result()
 
 
+def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes: list[str]):
+    """An empty voxel map and mesher for ``rec``, and ``integrate(frames, poses)`` that
+    adds prepared frames at their poses T_WC to both."""
+    vmap = VoxelMap(map_cfg.voxel_m)
+    mesher = None
+    if map_cfg.mesh == "tsdf":
+        first = rec.frames[0]
+        kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
+        if first.organised and hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
+            intr = rec.frames.intrinsics()
+            h, w = first.shape
+            mesher = TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
+        elif first.organised:
+            mesher = TsdfMesher.for_camera(rec.camera, **kw)
+        else:
+            notes.append("unorganised frames: no TSDF mesh")
+
+    def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
+        for f, T in zip(frames, poses):
+            pts = f.points
+            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
+            if mesher is not None:
+                mesher.integrate(f.xyz, T)
+    return vmap, mesher, integrate
+
+
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
                        progress: bool = True) -> RegistrationRun:
@@ -119,26 +145,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             notes.append(f"{int((~covered).sum())} frames outside the navigation's coverage: registered by ICP")
     timings["navigation"] = time.perf_counter() - t0
 
-    vmap = VoxelMap(map_cfg.voxel_m)
-    mesher = None
-    if map_cfg.mesh == "tsdf":
-        first = rec.frames[0]
-        kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
-        if first.organised and hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
-            intr = rec.frames.intrinsics()
-            h, w = first.shape
-            mesher = TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
-        elif first.organised:
-            mesher = TsdfMesher.for_camera(rec.camera, **kw)
-        else:
-            notes.append("unorganised frames: no TSDF mesh")
-
-    def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
-        for f, T in zip(frames, poses):
-            pts = f.points
-            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
-            if mesher is not None:
-                mesher.integrate(f.xyz, T)
+    vmap, mesher, integrate = map_model(rec, cfg, map_cfg, notes)
 
     if cfg.backend == "kiss-icp":
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,

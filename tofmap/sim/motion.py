@@ -213,8 +213,36 @@ def wiggle(still_s: float) -> Motion:
     return _fit("wiggle", duration, tau, pos, euler, [], [FLYING], {"wiggle_start": start, "wiggle_end": stop})
 
 
+def loop(still_s: float) -> Motion:
+    """Rig carried down the hallway from its closed end and back, 1 m up: at (3, 0) m
+    facing −x (the end wall 3 m ahead), still; a +180° turn in place at 30 °/s (2 s rate
+    ramps); 5 m along +x at 0.5 m/s (2 s speed ramps); a second +180° turn while
+    stepping 0.4 m to +y; 5 m back along −x — facing the end wall again, 0.4 m beside
+    the start, so the last frames see what the first saw —; still 3 s. Yaw wobble ±1°.
+    State 3 throughout."""
+    speed, rate, ramp, leg, step = 0.5, np.radians(30.0), 2.0, 10.0, 0.4
+    turn = float(np.pi / rate)                          # plateau of a 180° turn (s)
+    turn0 = still_s
+    out0 = turn0 + turn + ramp
+    turn1 = out0 + leg + ramp
+    back0 = turn1 + turn + ramp
+    end = back0 + leg + ramp
+    duration = end + 3.0
+    tau = _grid(duration)
+    x = 3.0 + speed * (plateau_integral(tau, out0, out0 + leg, ramp) - plateau_integral(tau, back0, back0 + leg, ramp))
+    y = step * smoothstep((tau - turn1) / (turn + ramp))
+    moving = smoothstep((tau - turn0) / ramp) - smoothstep((tau - end + ramp) / ramp)
+    yaw = np.pi + rate * (plateau_integral(tau, turn0, turn0 + turn, ramp) + plateau_integral(tau, turn1, turn1 + turn, ramp)) \
+        + np.radians(1.0) * moving * np.sin(2 * np.pi * (tau - turn0) / 5.3)
+    pos = np.column_stack([x, y, np.ones_like(tau)])
+    euler = np.column_stack([yaw, np.zeros_like(tau), np.zeros_like(tau)])
+    return _fit("loop", duration, tau, pos, euler, [], [FLYING],
+                {"turn_start": turn0, "out_start": out0, "second_turn_start": turn1, "back_start": back0,
+                 "loop_end": end})
+
+
 SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight, "yaw-holds": yaw_holds,
-                    "wiggle": wiggle}
+                    "wiggle": wiggle, "loop": loop}
 
 
 def build_motion(scenario: str, still_s: float) -> Motion:

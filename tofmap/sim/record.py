@@ -23,9 +23,9 @@ from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import Motion, build_motion
 from tofmap.trajectory import write_tum
 
-SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle")
+SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle", "loop")
 _SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room, "yaw-holds": scenes.room,
-           "wiggle": scenes.room}
+           "wiggle": scenes.room, "loop": scenes.hallway}
 _DESCRIPTIONS = {
     "workspace": "rig on a chair in a furnished room, still, then turned 360° about the vertical",
     "hallway": "rig pushed 49 m along a 60 m corridor with door recesses, windows and dark floor tiles",
@@ -33,6 +33,8 @@ _DESCRIPTIONS = {
     "yaw-holds": "static attitude test: rig on a chair holding yaw 0°, 90°, 180° and 270° for 30 s each",
     "wiggle": "rig held by hand in a furnished room, turned back and forth about all three axes for 40 s "
               "(for the clock offset)",
+    "loop": "rig at the hallway's closed end facing the end wall, turned, carried 5 m down the corridor, turned, "
+            "carried back on a line 0.4 m aside to face the end wall again (a loop that closes: for the pose graph)",
 }
 
 

@@ -1,0 +1,179 @@
+"""Loop-closure candidates from the current trajectory estimate and their
+verification by registration (keyframe poses T_WC, camera frame C, metres).
+
+A candidate pairs a keyframe j with an earlier keyframe i that is not among its
+``min_gap`` predecessors: near it (camera centres within ``near_m``) with
+overlapping view frustums (a fraction of j's cloud, placed by the estimate, lies in
+i's field of view and range) — verified by ICP from the estimate —, or, for larger
+drift, merely within ``far_m`` — verified by global registration (FPFH features +
+RANSAC, open3d), then the same ICP. The registration aligns the segment clouds
+around j and i (``segment`` keyframes either side, merged by the estimate), and a
+loop is accepted when ICP's fitness and inlier RMSE pass.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class LoopConfig:
+    """Loop search and verification (metres, radians)."""
+
+    min_gap: int = 8                    # keyframes between i and j at least
+    near_m: float = 2.0
+    min_overlap: float = 0.3            # fraction of j's points inside i's frustum
+    per_keyframe: int = 2               # best candidates kept for each keyframe j
+    #: FPFH + RANSAC for keyframes without a near candidate (slow, and aliased in corridors)
+    global_registration: bool = False
+    far_m: float = 4.0
+    max_global: int = 20                # global-registration attempts at most
+    segment: int = 0                    # keyframes either side merged into a segment cloud
+    segment_voxel_m: float = 0.05
+    icp_distances_m: tuple[float, ...] = (0.3, 0.15, 0.08)   # coarse to fine
+    icp_iterations: int = 30
+    min_fitness: float = 0.5
+    #: a loop must constrain this many of the six pose directions (5: all but a corridor's axis)
+    min_constrained_directions: int = 5
+    max_rmse_m: float = 0.04
+    fpfh_voxel_m: float = 0.1
+    fpfh_radius_m: float = 0.5
+    ransac_distance_m: float = 0.15
+
+
+@dataclass
+class LoopCandidate:
+    """Keyframes i < j (indices into the keyframe list), how it was found and the
+    estimate's relative pose T_ij = T_i⁻¹·T_j (j's camera → i's camera)."""
+
+    i: int
+    j: int
+    kind: str                           # "near", "global" or "given" (from outside)
+    overlap: float
+    T_ij_estimate: np.ndarray
+
+
+@dataclass
+class LoopResult:
+    """A verified candidate: the registered T_ij, ICP fitness and RMSE, accepted or not;
+    ``information`` (6 × 6) only for loops given from outside (else it is computed from
+    the clouds)."""
+
+    candidate: LoopCandidate
+    T_ij: np.ndarray
+    fitness: float
+    rmse_m: float
+    accepted: bool
+    reason: str
+    information: np.ndarray | None = None
+
+
+def frustum_overlap(points_j: np.ndarray, T_ij: np.ndarray, fov_rad: tuple[float, float],
+                    range_m: tuple[float, float]) -> float:
+    """Fraction of ``points_j`` (camera j) that camera i sees: inside its horizontal
+    and vertical field of view and range, after ``T_ij`` (j → i)."""
+    if len(points_j) == 0:
+        return 0.0
+    p = points_j @ T_ij[:3, :3].T + T_ij[:3, 3]
+    z = p[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inside = (z > 0) & (np.abs(p[:, 0] / z) <= np.tan(fov_rad[0] / 2)) & \
+                 (np.abs(p[:, 1] / z) <= np.tan(fov_rad[1] / 2))
+    r = np.linalg.norm(p, axis=1)
+    return float((inside & (r >= range_m[0]) & (r <= range_m[1])).mean())
+
+
+def find_candidates(poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], fov_rad: tuple[float, float],
+                    range_m: tuple[float, float], cfg: LoopConfig) -> list[LoopCandidate]:
+    """Loop candidates among keyframes with poses ``poses`` (K, 4, 4) and camera-frame
+    ``clouds``: near ones with overlapping frustums, then (if enabled) farther ones."""
+    centres = poses[:, :3, 3]
+    near: list[LoopCandidate] = []
+    far: list[tuple[float, LoopCandidate]] = []
+    for j in range(len(poses)):
+        earlier = np.arange(0, j - cfg.min_gap)
+        if not len(earlier):
+            continue
+        dist = np.linalg.norm(centres[earlier] - centres[j], axis=1)
+        pts = np.asarray(clouds[j].points)
+        found = []
+        for i in earlier[dist <= cfg.near_m]:
+            T_ij = np.linalg.inv(poses[i]) @ poses[j]
+            ov = frustum_overlap(pts, T_ij, fov_rad, range_m)
+            if ov >= cfg.min_overlap:
+                found.append(LoopCandidate(int(i), j, "near", ov, T_ij))
+        found.sort(key=lambda c: -c.overlap)
+        near += found[:cfg.per_keyframe]
+        if cfg.global_registration and not found:
+            for i in earlier[(dist > cfg.near_m) & (dist <= cfg.far_m)]:
+                far.append((float(dist[i]), LoopCandidate(int(i), j, "global", 0.0,
+                                                          np.linalg.inv(poses[i]) @ poses[j])))
+    far.sort(key=lambda dc: dc[0])
+    return near + [c for _, c in far[:cfg.max_global]]
+
+
+def segment_cloud(k: int, poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], cfg: LoopConfig
+                  ) -> o3d.geometry.PointCloud:
+    """Keyframe k's cloud with its ``cfg.segment`` neighbours either side, in camera k's
+    frame (placed by the estimate), voxelised."""
+    inv = np.linalg.inv(poses[k])
+    merged = o3d.geometry.PointCloud()
+    for m in range(max(0, k - cfg.segment), min(len(clouds), k + cfg.segment + 1)):
+        merged += o3d.geometry.PointCloud(clouds[m]).transform(inv @ poses[m])
+    merged = merged.voxel_down_sample(cfg.segment_voxel_m)
+    merged.normalize_normals()
+    return merged
+
+
+def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
+               cfg: LoopConfig) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP, coarse to fine over ``cfg.icp_distances_m``: (T, fitness, RMSE)
+    of the finest stage."""
+    T = init
+    result = None
+    for d in cfg.icp_distances_m:
+        result = reg.registration_icp(source, target, d, T, reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=cfg.icp_iterations))
+        T = np.asarray(result.transformation)
+    return T, float(result.fitness), float(result.inlier_rmse)
+
+
+def _fpfh(cloud: o3d.geometry.PointCloud, cfg: LoopConfig):
+    down = cloud.voxel_down_sample(cfg.fpfh_voxel_m)
+    feat = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=100))
+    return down, feat
+
+
+def global_registration(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                        cfg: LoopConfig) -> np.ndarray:
+    """T (source → target) from FPFH feature matches by RANSAC (open3d), seeded for repeatability."""
+    o3d.utility.random.seed(0)
+    src, fs = _fpfh(source, cfg)
+    tgt, ft = _fpfh(target, cfg)
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                reg.CorrespondenceCheckerBasedOnDistance(cfg.ransac_distance_m)]
+    res = reg.registration_ransac_based_on_feature_matching(
+        src, tgt, fs, ft, True, cfg.ransac_distance_m, reg.TransformationEstimationPointToPoint(False), 3, checkers,
+        reg.RANSACConvergenceCriteria(100000, 0.999))
+    return np.asarray(res.transformation)
+
+
+def verify(c: LoopCandidate, poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], cfg: LoopConfig
+           ) -> LoopResult:
+    """Register the segment around j to the segment around i (from the estimate, or
+    from global registration for "global" candidates) and check fitness and RMSE."""
+    source = segment_cloud(c.j, poses, clouds, cfg)
+    target = segment_cloud(c.i, poses, clouds, cfg)
+    if len(source.points) < 50 or len(target.points) < 50:
+        return LoopResult(c, c.T_ij_estimate, 0.0, float("nan"), False, "too few points")
+    init = global_registration(source, target, cfg) if c.kind == "global" else c.T_ij_estimate
+    T, fitness, rmse = refine_icp(source, target, init, cfg)
+    if fitness < cfg.min_fitness:
+        return LoopResult(c, T, fitness, rmse, False, f"fitness {fitness:.2f} < {cfg.min_fitness:g}")
+    if rmse > cfg.max_rmse_m:
+        return LoopResult(c, T, fitness, rmse, False, f"RMSE {rmse * 100:.1f} cm > {cfg.max_rmse_m * 100:g} cm")
+    return LoopResult(c, T, fitness, rmse, True, "ICP verified")

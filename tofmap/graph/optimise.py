@@ -1,0 +1,229 @@
+"""The pose graph stage: keyframes of a registered trajectory as nodes, odometry and
+loop-closure edges with information matrices, open3d's global optimisation
+(Levenberg–Marquardt with the line process, which weighs and prunes the uncertain loop
+edges), and the keyframes' corrections spread to every frame.
+
+Nodes are camera poses T_WC (camera → world, W the navigation world). An edge from
+source keyframe j to target keyframe i (i < j) carries T_ij = T_i⁻¹·T_j (j's camera →
+i's camera) and Λ over the twist in j's frame (tofmap.graph.information).
+- Odometry (consecutive keyframes): the registered relative motion, with Λ = Λ_ICP
+  (point-to-plane normal equations of j's cloud against i's at that motion) + Λ_nav
+  (the navigation's drift over Δt) + ``min_information``·I (keeps directions neither
+  constrains, e.g. a corridor's axis without navigation, from leaving the system singular).
+- Loop closures (tofmap.graph.loops): ICP-verified, Λ_ICP of the two segment clouds at
+  the registered pose, ``uncertain`` — the line process gives each a confidence
+  (μ / (μ + eᵀΛe))², e its residual after optimisation, and open3d drops those below
+  ``edge_prune_threshold``; μ is ``loop_chi2``: a loop whose Mahalanobis residual
+  eᵀΛe exceeds it is rejected.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from tofmap.graph.information import NavNoise, point_to_plane_information
+from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
+from tofmap.graph.loops import LoopCandidate, LoopConfig, LoopResult, find_candidates, segment_cloud, verify
+from tofmap.nav.estimate import NavResult
+from tofmap.read.recording import Recording
+from tofmap.trajectory import Trajectory
+
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class GraphConfig:
+    """Settings of the pose graph (metres, radians, seconds)."""
+
+    keyframe_max_gap: int = 10              # frames between keyframes at most
+    keyframe_translation_m: float = 0.3
+    keyframe_rotation_rad: float = float(np.radians(15.0))
+    #: σ (m) of a fully constrained direction of an ICP relative pose (see information.py)
+    icp_sigma_m: float = 0.01
+    icp_max_correspondence_m: float = 0.1
+    #: eigenvalue per correspondence (rotation scaled by the cloud's size) below which a
+    #: direction gets no ICP information — the registration stage's threshold (IcpConfig)
+    degenerate_eigen: float = 0.05
+    min_information: float = 1e-3           # 1/m², 1/rad² on every odometry edge (σ ≈ 30 m / 30 rad)
+    #: navigation noise where the calibration has none (NavNoise; SI units)
+    gyro_density: float = float(np.radians(0.005))      # rad/s/√Hz
+    gyro_bias: float = float(np.radians(0.01))          # rad/s
+    #: scale-factor uncertainty: still data cannot show it; 1 % is typical of consumer MEMS gyros
+    gyro_scale: float = 0.01
+    velocity_density: float = 0.02                       # m/s/√Hz
+    velocity_bias: float = 0.01                          # m/s
+    velocity_scale: float = 0.05                         # optical-flow velocity scale uncertainty
+    #: line-process threshold μ on a loop edge's Mahalanobis residual eᵀΛe (χ² with 6
+    #: degrees of freedom at 99.9 % is 22.5)
+    loop_chi2: float = 22.5
+    edge_prune_threshold: float = 0.25
+    loops: LoopConfig = field(default_factory=LoopConfig)
+
+
+@dataclass
+class GraphResult:
+    """Corrected camera poses of every frame, the keyframes (frame indices), their poses
+    before and after, one report per loop candidate, timings and notes."""
+
+    trajectory: Trajectory
+    keyframes: np.ndarray
+    keyframe_poses_before: np.ndarray
+    keyframe_poses_after: np.ndarray
+    loops: list[dict]
+    nav_noise: NavNoise | None
+    timings_s: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def accepted_loops(self) -> list[dict]:
+        return [lp for lp in self.loops if lp["accepted"]]
+
+
+def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
+    """The navigation noise model from the navigation's still calibration (gyro and
+    odometry white-noise densities and bias instabilities, worst axis), the config's
+    values where it has none."""
+    cal = nav.inputs.calibration if nav is not None else None
+
+    def worst(sensor: str, what: str, default: float) -> tuple[float, bool]:
+        s = cal.sensors.get(sensor) if cal is not None else None
+        vals = np.abs(np.asarray(getattr(s, what), float)) if s is not None else np.array([np.nan])
+        vals = vals[np.isfinite(vals)]
+        return (float(vals.max()), True) if len(vals) and vals.max() > 0 else (default, False)
+
+    got = [worst("gyro", "noise_density", cfg.gyro_density), worst("gyro", "bias_instability", cfg.gyro_bias),
+           worst("odometry", "noise_density", cfg.velocity_density),
+           worst("odometry", "bias_instability", cfg.velocity_bias)]
+    n_cal = sum(ok for _, ok in got)
+    source = "calibration" if n_cal == 4 else ("defaults" if n_cal == 0 else f"calibration ({n_cal}/4), defaults")
+    return NavNoise(got[0][0], got[1][0], cfg.gyro_scale, got[2][0], got[3][0], cfg.velocity_scale, source)
+
+
+def _twist(T: np.ndarray) -> np.ndarray:
+    """(ω, v) of a 4 × 4 near the identity, as open3d's residual."""
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def spread_corrections(poses: np.ndarray, t: np.ndarray, keyframes: np.ndarray, before: np.ndarray,
+                       after: np.ndarray) -> np.ndarray:
+    """Every frame's pose corrected like its keyframes: frame f between keyframes a and
+    b (by time, u ∈ [0, 1]) gets the rotation correction slerped between C_a and C_b
+    (C = T_after·T_before⁻¹) and the position interpolated linearly between C_a·p_f and
+    C_b·p_f; frames outside the keyframes take the nearest one's correction."""
+    C = after @ np.linalg.inv(before)
+    tk = t[keyframes]
+    b = np.clip(np.searchsorted(tk, t, side="right"), 1, len(keyframes) - 1)
+    a = b - 1
+    span = np.where(tk[b] > tk[a], tk[b] - tk[a], 1.0)
+    u = np.clip((t - tk[a]) / span, 0.0, 1.0)
+    if len(keyframes) == 1:
+        a = b = np.zeros(len(t), dtype=int)
+    Ra, Rb = Rotation.from_matrix(C[a, :3, :3]), Rotation.from_matrix(C[b, :3, :3])
+    R_corr = Ra * Rotation.from_rotvec((Ra.inv() * Rb).as_rotvec() * u[:, None])
+    p = poses[:, :3, 3]
+    pa = np.einsum("nij,nj->ni", C[a, :3, :3], p) + C[a, :3, 3]
+    pb = np.einsum("nij,nj->ni", C[b, :3, :3], p) + C[b, :3, 3]
+    out = poses.copy()
+    out[:, :3, :3] = (R_corr * Rotation.from_matrix(poses[:, :3, :3])).as_matrix()
+    out[:, :3, 3] = (1 - u[:, None]) * pa + u[:, None] * pb
+    return out
+
+
+def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
+                       clouds: list[o3d.geometry.PointCloud], cfg: GraphConfig,
+                       nav_poses: np.ndarray | None = None, nav_covered: np.ndarray | None = None,
+                       nav_noise: NavNoise | None = None, fov_deg: tuple[float, float] = (62.0, 45.0),
+                       range_m: tuple[float, float] = (0.1, 4.0), extra_loops: list[LoopResult] | None = None,
+                       progress: bool = False) -> GraphResult:
+    """The graph stage on frames in memory: ``t`` (N,) s, ``poses`` (N, 4, 4) T_WC,
+    ``keyframes`` frame indices with their camera-frame ``clouds``; navigation camera
+    poses (N, 4, 4) with their covered mask and noise model add navigation information
+    to the odometry edges. ``extra_loops``: loop constraints given from outside (e.g.
+    marked by hand) — not verified by ICP, the optimiser alone judges them."""
+    timings: dict[str, float] = {}
+    notes: list[str] = []
+    t0 = time.perf_counter()
+    K = len(keyframes)
+    kf_poses = poses[keyframes]
+    graph = reg.PoseGraph()
+    for T in kf_poses:
+        graph.nodes.append(reg.PoseGraphNode(T))
+    use_nav = nav_poses is not None and nav_noise is not None
+    for a in range(K - 1):
+        i, j = keyframes[a], keyframes[a + 1]
+        T_ij = np.linalg.inv(poses[i]) @ poses[j]
+        info = point_to_plane_information(clouds[a + 1], clouds[a], T_ij, cfg.icp_max_correspondence_m,
+                                          cfg.icp_sigma_m, cfg.degenerate_eigen).information
+        if use_nav and (nav_covered is None or (nav_covered[i] and nav_covered[j])):
+            info = info + nav_noise.information(np.linalg.inv(nav_poses[i]) @ nav_poses[j], t[j] - t[i])
+        graph.edges.append(reg.PoseGraphEdge(a + 1, a, T_ij, info + cfg.min_information * np.eye(6), uncertain=False))
+    timings["odometry_edges"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    candidates = find_candidates(kf_poses, clouds, tuple(np.radians(fov_deg)), range_m, cfg.loops)
+    results = [verify(c, kf_poses, clouds, cfg.loops)
+               for c in tqdm(candidates, desc="loop candidates", unit="pair", disable=not progress, mininterval=0.5)]
+    results += list(extra_loops or [])
+    loop_info: dict[tuple[int, int], np.ndarray] = {}
+    constrained: dict[tuple[int, int], int] = {}
+    for r in results:
+        if not r.accepted:
+            continue
+        c = r.candidate
+        got = None if r.information is not None else point_to_plane_information(
+            segment_cloud(c.j, kf_poses, clouds, cfg.loops), segment_cloud(c.i, kf_poses, clouds, cfg.loops), r.T_ij,
+            cfg.icp_max_correspondence_m, cfg.icp_sigma_m, cfg.degenerate_eigen)
+        if got is not None and got.constrained_directions < cfg.loops.min_constrained_directions:
+            r.accepted = False
+            r.reason = (f"the overlap constrains {got.constrained_directions} of 6 directions "
+                        f"(< {cfg.loops.min_constrained_directions})")
+            continue
+        info = got.information if got is not None else r.information
+        constrained[(c.j, c.i)] = got.constrained_directions if got is not None else None
+        loop_info[(c.j, c.i)] = info
+        graph.edges.append(reg.PoseGraphEdge(c.j, c.i, r.T_ij, info, uncertain=True))
+    timings["loop_closures"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    surviving: dict[tuple[int, int], float] = {}
+    if loop_info:
+        mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges]))
+        option = reg.GlobalOptimizationOption(max_correspondence_distance=1.0,
+                                              edge_prune_threshold=cfg.edge_prune_threshold,
+                                              preference_loop_closure=cfg.loop_chi2 / mean_info, reference_node=0)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                                    reg.GlobalOptimizationConvergenceCriteria(), option)
+        surviving = {(e.source_node_id, e.target_node_id): float(e.confidence) for e in graph.edges if e.uncertain}
+    after = np.stack([np.asarray(n.pose) for n in graph.nodes])
+    timings["optimisation"] = time.perf_counter() - t2
+
+    report = []
+    for r in results:
+        c = r.candidate
+        key = (c.j, c.i)
+        residual = None
+        if key in loop_info:  # eᵀΛe of the loop edge at the optimised poses
+            e = _twist(np.linalg.inv(r.T_ij) @ np.linalg.inv(after[c.i]) @ after[c.j])
+            residual = float(e @ loop_info[key] @ e)
+        asked = np.linalg.inv(c.T_ij_estimate) @ r.T_ij      # what the loop asks to change
+        report.append({
+            "keyframes": [c.i, c.j], "frames": [int(keyframes[c.i]), int(keyframes[c.j])], "kind": c.kind,
+            "overlap": c.overlap, "fitness": r.fitness, "rmse_m": r.rmse_m, "verified": r.accepted,
+            "verification": r.reason, "kept_by_optimiser": key in surviving, "confidence": surviving.get(key),
+            "constrained_directions": constrained.get(key), "mahalanobis_residual": residual, "accepted": r.accepted and key in surviving,
+            "correction_m": float(np.linalg.norm(asked[:3, 3])),
+            "correction_deg": float(np.degrees(Rotation.from_matrix(asked[:3, :3]).magnitude())),
+        })
+    if not loop_info:
+        notes.append(f"no verified loop closure among {len(results)} candidates: poses unchanged")
+    t3 = time.perf_counter()
+    corrected = spread_corrections(poses, t, keyframes, kf_poses, after)
+    timings["spread"] = time.perf_counter() - t3
+    return GraphResult(Trajectory.from_matrices(t, corrected), keyframes, kf_poses, after, report, nav_noise,
+                       timings, notes)

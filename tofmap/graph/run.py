@@ -1,0 +1,92 @@
+"""The pose graph on a registration run: ``optimise_run`` takes what
+``register_recording`` returned (and the recording, whose frames are re-read for the
+keyframes), ``rebuild_map`` re-reads and re-prepares every frame and maps it at the
+corrected poses (the registration keeps only two segments of frames in memory)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from tofmap.errors import TofmapError
+from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
+from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
+from tofmap.mapping.mesh import TsdfMesher
+from tofmap.mapping.voxel_map import VoxelMap
+from tofmap.read.recording import Recording
+from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.pipeline import (MapConfig, RegistrationRun, _prepared_frames, map_model,
+                                          navigation_camera_poses)
+
+
+def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None = None,
+                 reg_cfg: RegistrationConfig | None = None, progress: bool = False) -> GraphResult:
+    """Keyframes of ``run.trajectory``, their clouds prepared from ``rec`` as the
+    registration prepared them (``reg_cfg.frames``), odometry edges with ICP and (where
+    ``run.nav`` covers both keyframes) navigation information, loop closures, the
+    optimisation, and the corrected poses of every frame."""
+    cfg = cfg or GraphConfig()
+    reg_cfg = reg_cfg or RegistrationConfig()
+    poses = run.trajectory.matrices()
+    if rec.frames is None or len(rec.frames) != len(poses):
+        raise TofmapError(f"the run has {len(poses)} poses but the recording "
+                          f"{0 if rec.frames is None else len(rec.frames)} frames: not the run of this recording",
+                          path=rec.path)
+    t0 = time.perf_counter()
+    keyframes = select_keyframes(poses, cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad)
+    clouds = keyframe_clouds(rec, keyframes, reg_cfg.frames, progress)
+    t_clouds = time.perf_counter() - t0
+    nav_poses = covered = None
+    if run.nav is not None:
+        offset = rec.camera_offset_s if reg_cfg.time_offset_s is None else reg_cfg.time_offset_s
+        nav_poses, covered = navigation_camera_poses(rec, run.nav, offset, reg_cfg.max_sync_gap_s)
+    noise = nav_noise_from(run.nav, cfg) if run.nav is not None else None
+    result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
+                                tuple(rec.camera.fov_deg), tuple(rec.camera.range_m), progress=progress)
+    result.timings_s = {"keyframe_clouds": t_clouds, **result.timings_s}
+    if noise is None:
+        result.notes.append("no navigation: odometry edges carry ICP information only")
+    else:
+        result.notes.append(f"navigation noise from {noise.source}")
+    return result
+
+
+def graph_frames(frames: pd.DataFrame, before: np.ndarray, result: GraphResult) -> pd.DataFrame:
+    """The per-frame table ``frames`` (frames.csv) with the graph's columns: keyframe,
+    loop_with (the frames an accepted loop closure ties this keyframe to, ';'-separated),
+    graph_correction_m and graph_correction_deg (how far the graph moved the pose)."""
+    after = result.trajectory.matrices()
+    loops: dict[int, list[int]] = {}
+    for lp in result.accepted_loops:
+        a, b = lp["frames"]
+        loops.setdefault(a, []).append(b)
+        loops.setdefault(b, []).append(a)
+    delta = np.linalg.inv(before) @ after
+    out = frames.copy()
+    n = len(out)
+    out["keyframe"] = np.isin(np.arange(n), result.keyframes)
+    out["loop_with"] = [";".join(str(m) for m in sorted(loops.get(k, []))) for k in range(n)]
+    out["graph_correction_m"] = np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1)
+    out["graph_correction_deg"] = np.degrees(Rotation.from_matrix(delta[:, :3, :3]).magnitude())
+    return out
+
+
+def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = None,
+                reg_cfg: RegistrationConfig | None = None, progress: bool = False
+                ) -> tuple[VoxelMap, TsdfMesher | None, list[str]]:
+    """The voxel map and mesher of every frame of ``rec`` re-prepared (``reg_cfg.frames``)
+    and integrated at ``poses`` (N, 4, 4, T_WC), as the registration maps them; and notes."""
+    map_cfg = map_cfg or MapConfig()
+    reg_cfg = reg_cfg or RegistrationConfig()
+    if rec.frames is None or len(rec.frames) != len(poses):
+        raise TofmapError(f"{len(poses)} poses for {0 if rec.frames is None else len(rec.frames)} frames",
+                          path=rec.path)
+    notes: list[str] = []
+    vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
+    for k, prepared in enumerate(tqdm(_prepared_frames(rec, reg_cfg), total=len(poses), desc="re-mapping",
+                                      unit="frame", disable=not progress, mininterval=0.5)):
+        integrate([prepared], poses[k:k + 1])
+    return vmap, mesher, notes
