@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from tofmap.graph.information import point_to_plane_information
+
 reg = o3d.pipelines.registration
 
 
@@ -59,9 +61,8 @@ class LoopCandidate:
 
 @dataclass
 class LoopResult:
-    """A verified candidate: the registered T_ij, ICP fitness and RMSE, accepted or not;
-    ``information`` (6 × 6) only for loops given from outside (else it is computed from
-    the clouds)."""
+    """A verified candidate: the registered T_ij, ICP fitness and RMSE, accepted or not,
+    and the information (6 × 6, tofmap.graph.information) of T_ij."""
 
     candidate: LoopCandidate
     T_ij: np.ndarray
@@ -162,10 +163,13 @@ def global_registration(source: o3d.geometry.PointCloud, target: o3d.geometry.Po
     return np.asarray(res.transformation)
 
 
-def verify(c: LoopCandidate, poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], cfg: LoopConfig
-           ) -> LoopResult:
+def verify(c: LoopCandidate, poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], cfg: LoopConfig,
+           sigma_m: float, max_correspondence_m: float, degenerate_eigen: float) -> LoopResult:
     """Register the segment around j to the segment around i (from the estimate, or
-    from global registration for "global" candidates) and check fitness and RMSE."""
+    from global registration for "global" candidates); check fitness, RMSE and that the
+    overlap constrains at least ``cfg.min_constrained_directions`` directions; attach
+    the point-to-plane information (tofmap.graph.information, with ``sigma_m``,
+    ``max_correspondence_m``, ``degenerate_eigen``) at the registered pose."""
     source = segment_cloud(c.j, poses, clouds, cfg)
     target = segment_cloud(c.i, poses, clouds, cfg)
     if len(source.points) < 50 or len(target.points) < 50:
@@ -176,4 +180,8 @@ def verify(c: LoopCandidate, poses: np.ndarray, clouds: list[o3d.geometry.PointC
         return LoopResult(c, T, fitness, rmse, False, f"fitness {fitness:.2f} < {cfg.min_fitness:g}")
     if rmse > cfg.max_rmse_m:
         return LoopResult(c, T, fitness, rmse, False, f"RMSE {rmse * 100:.1f} cm > {cfg.max_rmse_m * 100:g} cm")
-    return LoopResult(c, T, fitness, rmse, True, "ICP verified")
+    got = point_to_plane_information(source, target, T, max_correspondence_m, sigma_m, degenerate_eigen)
+    if got.constrained_directions < cfg.min_constrained_directions:
+        return LoopResult(c, T, fitness, rmse, False, f"the overlap constrains {got.constrained_directions} of 6 "
+                          f"directions (< {cfg.min_constrained_directions})", got.information)
+    return LoopResult(c, T, fitness, rmse, True, "ICP verified", got.information)

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from tofmap.graph.information import NavNoise, point_to_plane_information
 from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
-from tofmap.graph.loops import LoopCandidate, LoopConfig, LoopResult, find_candidates, segment_cloud, verify
+from tofmap.graph.loops import LoopConfig, LoopResult, find_candidates, verify
 from tofmap.nav.estimate import NavResult
 from tofmap.read.recording import Recording
 from tofmap.trajectory import Trajectory
@@ -144,7 +144,8 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     ``keyframes`` frame indices with their camera-frame ``clouds``; navigation camera
     poses (N, 4, 4) with their covered mask and noise model add navigation information
     to the odometry edges. ``extra_loops``: loop constraints given from outside (e.g.
-    marked by hand) — not verified by ICP, the optimiser alone judges them."""
+    marked by hand, with their information) — not verified by ICP, the optimiser alone
+    judges them."""
     timings: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -166,27 +167,16 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
 
     t1 = time.perf_counter()
     candidates = find_candidates(kf_poses, clouds, tuple(np.radians(fov_deg)), range_m, cfg.loops)
-    results = [verify(c, kf_poses, clouds, cfg.loops)
+    results = [verify(c, kf_poses, clouds, cfg.loops, cfg.icp_sigma_m, cfg.icp_max_correspondence_m,
+                      cfg.degenerate_eigen)
                for c in tqdm(candidates, desc="loop candidates", unit="pair", disable=not progress, mininterval=0.5)]
     results += list(extra_loops or [])
     loop_info: dict[tuple[int, int], np.ndarray] = {}
-    constrained: dict[tuple[int, int], int] = {}
     for r in results:
-        if not r.accepted:
-            continue
-        c = r.candidate
-        got = None if r.information is not None else point_to_plane_information(
-            segment_cloud(c.j, kf_poses, clouds, cfg.loops), segment_cloud(c.i, kf_poses, clouds, cfg.loops), r.T_ij,
-            cfg.icp_max_correspondence_m, cfg.icp_sigma_m, cfg.degenerate_eigen)
-        if got is not None and got.constrained_directions < cfg.loops.min_constrained_directions:
-            r.accepted = False
-            r.reason = (f"the overlap constrains {got.constrained_directions} of 6 directions "
-                        f"(< {cfg.loops.min_constrained_directions})")
-            continue
-        info = got.information if got is not None else r.information
-        constrained[(c.j, c.i)] = got.constrained_directions if got is not None else None
-        loop_info[(c.j, c.i)] = info
-        graph.edges.append(reg.PoseGraphEdge(c.j, c.i, r.T_ij, info, uncertain=True))
+        if r.accepted:
+            c = r.candidate
+            loop_info[(c.j, c.i)] = r.information
+            graph.edges.append(reg.PoseGraphEdge(c.j, c.i, r.T_ij, r.information, uncertain=True))
     timings["loop_closures"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -216,7 +206,7 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
             "keyframes": [c.i, c.j], "frames": [int(keyframes[c.i]), int(keyframes[c.j])], "kind": c.kind,
             "overlap": c.overlap, "fitness": r.fitness, "rmse_m": r.rmse_m, "verified": r.accepted,
             "verification": r.reason, "kept_by_optimiser": key in surviving, "confidence": surviving.get(key),
-            "constrained_directions": constrained.get(key), "mahalanobis_residual": residual, "accepted": r.accepted and key in surviving,
+            "mahalanobis_residual": residual, "accepted": r.accepted and key in surviving,
             "correction_m": float(np.linalg.norm(asked[:3, 3])),
             "correction_deg": float(np.degrees(Rotation.from_matrix(asked[:3, :3]).magnitude())),
         })
