@@ -196,6 +196,7 @@ def test_false_loop_is_rejected_and_true_loops_kept(loop):
     assert end_error(res.trajectory.matrices(), T_true)[0] < 0.05
 
 
+@pytest.mark.slow
 def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     from tofmap.graph.run import graph_frames, optimise_run, rebuild_map
     from tofmap.registration.methods import RegistrationConfig
@@ -218,3 +219,43 @@ def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     with pytest.raises(TofmapError, match="25 frames"):
         optimise_run(rec, type(run)(run.trajectory.interpolate(run.trajectory.t[:10]), run.frames, [], None,
                                     run.voxel_map, None), GraphConfig(), reg_cfg)
+
+
+@pytest.mark.slow
+def test_global_registration_recovers_a_loop_the_estimate_has_lost(loop):
+    """Two views of the corridor's closed end 2 s apart, with an estimate 1 m and 40° off:
+    ICP from the estimate fails, FPFH + RANSAC then ICP finds the true relative pose."""
+    rec, T_true, T_drift, kf, clouds = loop
+    cfg = GraphConfig()
+    i, j = 0, 1
+    T_true_ij = np.linalg.inv(T_true[kf[i]]) @ T_true[kf[j]]
+    lost = T_true_ij @ pose((0, np.radians(40.0), 0), (1.0, 0, 0.3))
+    args = (cfg.loops, cfg.icp_sigma_m, cfg.icp_max_correspondence_m, cfg.degenerate_eigen)
+    near = verify(LoopCandidate(i, j, "near", 0.0, lost), T_true[kf], clouds, *args)
+    off = np.linalg.inv(T_true_ij) @ near.T_ij
+    assert not near.accepted or np.linalg.norm(off[:3, 3]) > 0.2
+    found = verify(LoopCandidate(i, j, "global", 0.0, lost), T_true[kf], clouds, *args)
+    assert found.accepted, found.reason
+    err = np.linalg.inv(T_true_ij) @ found.T_ij
+    assert np.linalg.norm(err[:3, 3]) < 0.05 and np.degrees(Rotation.from_matrix(err[:3, :3]).magnitude()) < 1.0
+
+
+@pytest.mark.slow
+def test_globally_consistent_run_writes_a_complete_output(tmp_path):
+    import json
+
+    from tofmap.graph.run import globally_consistent, write_loops
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+
+    rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0))
+    reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(mesh="none")
+    run = register_recording(rec, reg_cfg, map_cfg, progress=False)
+    new, result = globally_consistent(rec, run, reg_cfg, map_cfg)
+    summary = write_run(tmp_path / "out", new, rec, reg_cfg, map_cfg, 0.0)
+    write_loops(tmp_path / "out" / "loops.json", result)
+    assert "pose_graph" in summary["timings_s"] and any("pose graph:" in n for n in summary["notes"])
+    doc = json.loads((tmp_path / "out" / "loops.json").read_text())
+    assert doc["keyframes"][0] == 0 and len(doc["loops"]) == len(result.loops)
+    header = (tmp_path / "out" / "frames.csv").read_text().splitlines()[0]
+    assert "keyframe" in header and "loop_with" in header

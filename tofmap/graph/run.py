@@ -4,13 +4,17 @@ keyframes), ``rebuild_map`` re-reads and re-prepares every frame and maps it at 
 corrected poses (the registration keeps only two segments of frames in memory)."""
 from __future__ import annotations
 
+import json
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
+from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
 from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
@@ -90,3 +94,38 @@ def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = N
                                       unit="frame", disable=not progress, mininterval=0.5)):
         integrate([prepared], poses[k:k + 1])
     return vmap, mesher, notes
+
+
+def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: RegistrationConfig, map_cfg: MapConfig,
+                        cfg: GraphConfig | None = None, progress: bool = False) -> tuple[RegistrationRun, GraphResult]:
+    """``run`` after the pose graph: corrected trajectory, the per-frame table with the
+    graph's columns (``graph_frames``), the map re-built at the corrected poses (kept
+    when no loop was accepted: the poses did not change), timings and notes added."""
+    t0 = time.perf_counter()
+    before = run.trajectory.matrices()
+    result = optimise_run(rec, run, cfg, reg_cfg, progress)
+    timings = {**run.timings_s, "pose_graph": time.perf_counter() - t0}
+    accepted = result.accepted_loops
+    notes = run.notes + result.notes + [
+        f"pose graph: {len(result.keyframes)} keyframes, {len(accepted)} of {len(result.loops)} loop candidates "
+        f"accepted ({sum(not lp['verified'] for lp in result.loops)} rejected by verification, "
+        f"{sum(lp['verified'] and not lp['kept_by_optimiser'] for lp in result.loops)} by the optimiser)"]
+    vmap, mesher = run.voxel_map, run.mesher
+    if accepted:
+        t1 = time.perf_counter()
+        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress)
+        timings["re-mapping"] = time.perf_counter() - t1
+        notes += map_notes
+    new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,
+                  mesher=mesher, timings_s=timings, notes=notes)
+    return new, result
+
+
+def write_loops(path: str | Path, result: GraphResult) -> None:
+    """The loop-closure report (one entry per candidate: keyframes, frames, kind,
+    fitness, RMSE, verification, optimiser verdict, residual, correction) and the
+    keyframes, as JSON, atomically."""
+    doc = {"keyframes": result.keyframes.tolist(), "nav_noise": None if result.nav_noise is None
+           else {k: v for k, v in vars(result.nav_noise).items()},
+           "timings_s": result.timings_s, "notes": result.notes, "loops": result.loops}
+    atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
