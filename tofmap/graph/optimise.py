@@ -6,10 +6,11 @@ edges), and the keyframes' corrections spread to every frame.
 Nodes are camera poses T_WC (camera → world, W the navigation world). An edge from
 source keyframe j to target keyframe i (i < j) carries T_ij = T_i⁻¹·T_j (j's camera →
 i's camera) and Λ over the twist in j's frame (tofmap.graph.information).
-- Odometry (consecutive keyframes): the registered relative motion, with Λ = Λ_ICP
-  (point-to-plane normal equations of j's cloud against i's at that motion) + Λ_nav
-  (the navigation's drift over Δt) + ``min_information``·I (keeps directions neither
-  constrains, e.g. a corridor's axis without navigation, from leaving the system singular).
+- Odometry (consecutive keyframes), two edges: the registered relative motion with
+  Λ_ICP (point-to-plane normal equations of j's cloud against i's at that motion) +
+  ``min_information``·I (keeps directions nothing constrains, e.g. a corridor's axis
+  without navigation, from leaving the system singular); and the navigation's relative
+  motion with Λ_nav (its drift over Δt), where the navigation covers both keyframes.
 - Loop closures (tofmap.graph.loops): ICP-verified, Λ_ICP of the two segment clouds at
   the registered pose, ``uncertain`` — the line process gives each a confidence
   (μ / (μ + eᵀΛe))², e its residual after optimisation, and open3d drops those below
@@ -160,9 +161,11 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
         T_ij = np.linalg.inv(poses[i]) @ poses[j]
         info = point_to_plane_information(clouds[a + 1], clouds[a], T_ij, cfg.icp_max_correspondence_m,
                                           cfg.icp_sigma_m, cfg.degenerate_eigen).information
-        if use_nav and (nav_covered is None or (nav_covered[i] and nav_covered[j])):
-            info = info + nav_noise.information(np.linalg.inv(nav_poses[i]) @ nav_poses[j], t[j] - t[i])
         graph.edges.append(reg.PoseGraphEdge(a + 1, a, T_ij, info + cfg.min_information * np.eye(6), uncertain=False))
+        if use_nav and (nav_covered is None or (nav_covered[i] and nav_covered[j])):
+            nav_ij = np.linalg.inv(nav_poses[i]) @ nav_poses[j]
+            graph.edges.append(reg.PoseGraphEdge(a + 1, a, nav_ij, nav_noise.information(nav_ij, t[j] - t[i]),
+                                                 uncertain=False))
     timings["odometry_edges"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()

@@ -241,8 +241,41 @@ def loop(still_s: float) -> Motion:
                  "loop_end": end})
 
 
+def door_loop(still_s: float) -> Motion:
+    """Rig carried out of the room through its open door into the corridor outside and
+    back (scene ``suite``), 1 m up, stopping between legs (each leg's position and yaw
+    follow a smoothstep): from (−1, −1.15) m facing −x (the door 2 m ahead), still;
+    through the door to the corridor's middle (−4.2, −1.15) m; turn +90° (facing −y);
+    3.85 m to y = −5; turn +180°; 7.5 m to y = 2.5; turn +180°; 3.65 m back to y = −1.15;
+    turn +90° (facing +x, the door); back through it to the start; turn +180° to face the
+    door again — the view the recording began with —; still 3 s. State 3 throughout."""
+    legs = [  # (seconds, x, y, yaw in degrees) at the end of each leg
+        (11.0, -4.2, -1.15, 180.0), (4.0, -4.2, -1.15, 270.0), (11.0, -4.2, -5.0, 270.0),
+        (6.0, -4.2, -5.0, 450.0), (18.0, -4.2, 2.5, 450.0), (6.0, -4.2, 2.5, 630.0),
+        (11.0, -4.2, -1.15, 630.0), (4.0, -4.2, -1.15, 720.0), (11.0, -1.0, -1.15, 720.0),
+        (6.0, -1.0, -1.15, 900.0)]
+    duration = still_s + sum(leg[0] for leg in legs) + 3.0
+    tau = _grid(duration)
+    x, y, yaw = np.full_like(tau, -1.0), np.full_like(tau, -1.15), np.full_like(tau, np.radians(180.0))
+    start, events = still_s, {}
+    prev = (-1.0, -1.15, 180.0)
+    for k, (seconds, *goal) in enumerate(legs):
+        u = smoothstep((tau - start) / seconds)
+        x += u * (goal[0] - prev[0])
+        y += u * (goal[1] - prev[1])
+        yaw += u * np.radians(goal[2] - prev[2])
+        events[f"leg{k}_start"] = float(start)
+        start += seconds
+        prev = tuple(goal)
+    events["loop_end"] = float(start)
+    pos = np.column_stack([x, y, np.ones_like(tau)])
+    euler = np.column_stack([yaw, np.zeros_like(tau), np.zeros_like(tau)])
+    return _fit("door-loop", duration, tau, pos, euler, [], [FLYING], events)
+
+
 SCENARIO_MOTIONS = {"workspace": workspace, "hallway": hallway, "flight": flight, "yaw-holds": yaw_holds,
-                    "wiggle": wiggle, "loop": loop}
+                    "wiggle": wiggle, "loop": loop,
+                    "door-loop": door_loop}
 
 
 def build_motion(scenario: str, still_s: float) -> Motion:

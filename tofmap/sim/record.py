@@ -23,9 +23,10 @@ from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import Motion, build_motion
 from tofmap.trajectory import write_tum
 
-SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle", "loop")
+SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle", "loop", "door-loop")
 _SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room, "yaw-holds": scenes.room,
-           "wiggle": scenes.room, "loop": scenes.hallway}
+           "wiggle": scenes.room, "loop": scenes.hallway,
+           "door-loop": scenes.suite}
 _DESCRIPTIONS = {
     "workspace": "rig on a chair in a furnished room, still, then turned 360° about the vertical",
     "hallway": "rig pushed 49 m along a 60 m corridor with door recesses, windows and dark floor tiles",
@@ -35,6 +36,8 @@ _DESCRIPTIONS = {
               "(for the clock offset)",
     "loop": "rig at the hallway's closed end facing the end wall, turned, carried 5 m down the corridor, turned, "
             "carried back on a line 0.4 m aside to face the end wall again (a loop that closes: for the pose graph)",
+    "door-loop": "rig carried out of the furnished room through its open door into a corridor, down it and back, "
+                 "and through the door into the room again to face the door as at the start (for the pose graph)",
 }
 
 

@@ -5,6 +5,8 @@ colour, so scene.ply shows it).
 - ``room``: a furnished 6 × 5 × 2.7 m room, x ∈ [−3, 3], y ∈ [−2.5, 2.5], floor z = 0.
 - ``hallway``: a 60 × 2.2 × 2.7 m corridor, x ∈ [0, 60], y ∈ [−1.1, 1.1], with door
   recesses, windows (holes: rays miss) and dark floor tiles (too dark to return depth).
+- ``suite``: the room with its door open onto a 12 × 2.2 m corridor outside its −x wall,
+  x ∈ [−5.3, −3.1], y ∈ [−7, 5], built like the hallway (door recesses, a window).
 """
 from __future__ import annotations
 
@@ -47,6 +49,14 @@ class _Builder:
         lo, hi = np.minimum(lo, hi).astype(float), np.maximum(lo, hi).astype(float)
         self.boxes.append((lo, hi, reflectivity))
 
+    def place(self, other: "_Builder", quarter_turns: int, offset) -> None:
+        """Add ``other``'s boxes turned by quarter_turns × 90° about z, then shifted by ``offset``."""
+        c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
+        for lo, hi, r in other.boxes:
+            a, b = rot @ lo + offset, rot @ hi + offset
+            self.box(a, b, r)
+
     def build(self, name: str) -> Scene:
         verts = np.concatenate([lo + _UNIT_V * (hi - lo) for lo, hi, _ in self.boxes])
         tris = np.concatenate([_UNIT_T + 8 * k for k in range(len(self.boxes))])
@@ -72,13 +82,23 @@ def _chair(b: _Builder, x: float, y: float, back: str) -> None:
         b.box((x - s, y + sign * s, h), (x + s, y + sign * (s - 0.04), 0.9), 0.4)
 
 
-def room() -> Scene:
-    """The furnished room (workspace and flight scenarios)."""
+def room(door_open: bool = False) -> Scene:
+    """The furnished room (workspace and flight scenarios); with ``door_open`` the door in
+    its −x wall is an opening (y ∈ [−1.6, −0.7] m, 2.1 m high) instead of a closed panel."""
+    return _room(door_open).build("room")
+
+
+def _room(door_open: bool) -> _Builder:
     b = _Builder()
     X, Y, H, t = 3.0, 2.5, CEILING_M, 0.1
     b.box((-X - t, -Y - t, -t), (X + t, Y + t, 0), 0.45)           # floor
     b.box((-X - t, -Y - t, H), (X + t, Y + t, H + t), 0.8)         # ceiling
-    b.box((-X - t, -Y - t, 0), (-X, Y + t, H), 0.7)                # walls
+    if door_open:                                                  # walls
+        b.box((-X - t, -Y - t, 0), (-X, -1.6, H), 0.7)
+        b.box((-X - t, -0.7, 0), (-X, Y + t, H), 0.7)
+        b.box((-X - t, -1.6, 2.1), (-X, -0.7, H), 0.7)
+    else:
+        b.box((-X - t, -Y - t, 0), (-X, Y + t, H), 0.7)
     b.box((X, -Y - t, 0), (X + t, Y + t, H), 0.7)
     b.box((-X, -Y - t, 0), (X, -Y, H), 0.65)
     b.box((-X, Y, 0), (X, Y + t, H), 0.65)
@@ -105,12 +125,14 @@ def room() -> Scene:
     b.box((-X, -1.68, 0), (-X + 0.05, -1.6, 2.1), 0.6)
     b.box((-X, -0.7, 0), (-X + 0.05, -0.62, 2.1), 0.6)
     b.box((-X, -1.68, 2.1), (-X + 0.05, -0.62, 2.18), 0.6)
-    b.box((-X, -1.6, 0), (-X + 0.02, -0.7, 2.1), 0.3)
+    if not door_open:
+        b.box((-X, -1.6, 0), (-X + 0.02, -0.7, 2.1), 0.3)
     b.box((0.0, Y - 0.03, 1.2), (1.0, Y, 1.9), 0.2)                # picture on the +y wall
-    return b.build("room")
+    return b
 
 
-def _hallway_wall(b: _Builder, side: float, doors: list[float], windows: list[float]) -> None:
+def _hallway_wall(b: _Builder, side: float, doors: list[float], windows: list[float],
+                  length: float = HALLWAY_LENGTH_M) -> None:
     """A wall along x at y = side·1.1 (side ±1), 0.35 m thick, with door recesses
     (0.9 × 2.1 m, 0.25 m deep) and window holes (1.2 m wide, 0.9–2.0 m) at the given
     centres."""
@@ -126,7 +148,7 @@ def _hallway_wall(b: _Builder, side: float, doors: list[float], windows: list[fl
         if kind == "door":
             b.box((x0, side * (HALLWAY_HALF_WIDTH_M + 0.25), 0), (x1, back, z1), 0.4)
         x = x1
-    b.box((x, face, 0), (HALLWAY_LENGTH_M, back, CEILING_M), 0.6)
+    b.box((x, face, 0), (length, back, CEILING_M), 0.6)
 
 
 #: hallway features: door centres (alternating +y, −y), windows (−y wall), dark tiles
@@ -150,3 +172,24 @@ def hallway() -> Scene:
     for x in HALLWAY_TILES:
         b.box((x - TILE_HALF_M, -TILE_HALF_M, 0), (x + TILE_HALF_M, TILE_HALF_M, 0.002), DARK_TILE_REFLECTIVITY)
     return b.build("hallway")
+
+
+SUITE_CORRIDOR_M = 12.0
+
+
+def suite() -> Scene:
+    """The room with its door open onto a corridor (door-loop scenario): the corridor is
+    built along its own x like the hallway — far wall with door recesses at 2.5, 5.85
+    (opposite the room's door) and 10 m and a window at 8 m, floor, ceiling, end walls;
+    the room's −x wall is its near wall — and turned +90° so that it runs along world y
+    outside the room: local (x, y) ↦ world (−4.2 − y, x − 7)."""
+    b = _room(door_open=True)
+    c = _Builder()
+    L, W, H, t = SUITE_CORRIDOR_M, HALLWAY_HALF_WIDTH_M, CEILING_M, 0.1
+    c.box((-t, -W, -t), (L + t, W + 0.35, 0), 0.45)                 # floor
+    c.box((-t, -W, H), (L + t, W + 0.35, H + t), 0.8)               # ceiling
+    c.box((-t, -W, 0), (0, W + 0.35, H), 0.7)                       # end walls
+    c.box((L, -W, 0), (L + t, W + 0.35, H), 0.7)
+    _hallway_wall(c, +1.0, [2.5, 5.85, 10.0], [8.0], length=L)
+    b.place(c, 1, np.array([-4.2, -7.0, 0.0]))
+    return b.build("suite")
