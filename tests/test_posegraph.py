@@ -259,3 +259,26 @@ def test_globally_consistent_run_writes_a_complete_output(tmp_path):
     assert doc["keyframes"][0] == 0 and len(doc["loops"]) == len(result.loops)
     header = (tmp_path / "out" / "frames.csv").read_text().splitlines()[0]
     assert "keyframe" in header and "loop_with" in header
+
+
+@pytest.mark.slow
+def test_a_wrong_registration_step_the_navigation_disagrees_with_is_removed(loop):
+    """The registration jumps 0.4 m sideways in one step (as ICP can in a fast turn) while
+    the navigation does not: navigation and ICP are separate odometry edges, so the loop
+    closures can undo the jump (summed onto the registered step, the jump would be as
+    certain as the navigation)."""
+    rec, T_true, T_drift, kf, clouds = loop
+    cfg = GraphConfig()
+    k = int(np.searchsorted(kf, 120))
+    jump = pose((0, 0, 0), (0.0, 0.4, 0.0))                 # world-frame step at keyframe k
+    T_reg = T_true.copy()
+    T_reg[kf[k]:] = jump @ T_reg[kf[k]:]
+    assert end_error(T_reg, T_true)[0] > 0.35
+    # the noise the navigation's still calibration gave on a simulated recording (door-loop):
+    # visual-odometry velocity density 1 mm/s/√Hz, so the navigation's step is certain
+    calibrated = NavNoise(6.4e-5, 1.65e-4, 0.01, 0.00107, 0.0034, 0.05, "calibration")
+    res = optimise_keyframes(rec.frames.timestamps, T_reg, kf, clouds, cfg, nav_poses=T_true, nav_noise=calibrated)
+    assert res.accepted_loops
+    # (one odometry edge with the summed information left 4.0 cm and 0.86° here)
+    metres, degrees = end_error(res.trajectory.matrices(), T_true)
+    assert metres < 0.02 and degrees < 0.3
