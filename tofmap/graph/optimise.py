@@ -28,10 +28,8 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from tofmap.graph.information import NavNoise, point_to_plane_information
-from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
 from tofmap.graph.loops import LoopConfig, LoopResult, find_candidates, verify
 from tofmap.nav.estimate import NavResult
-from tofmap.read.recording import Recording
 from tofmap.trajectory import Trajectory
 
 reg = o3d.pipelines.registration
@@ -50,7 +48,7 @@ class GraphConfig:
     #: eigenvalue per correspondence (rotation scaled by the cloud's size) below which a
     #: direction gets no ICP information — the registration stage's threshold (IcpConfig)
     degenerate_eigen: float = 0.05
-    min_information: float = 1e-3           # 1/m², 1/rad² on every odometry edge (σ ≈ 30 m / 30 rad)
+    min_information: float = 1e-3           # 1/m², 1/rad² added to every ICP odometry edge (σ ≈ 30 m / 30 rad)
     #: navigation noise where the calibration has none (NavNoise; SI units)
     gyro_density: float = float(np.radians(0.005))      # rad/s/√Hz
     gyro_bias: float = float(np.radians(0.01))          # rad/s

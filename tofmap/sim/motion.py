@@ -232,8 +232,8 @@ def loop(still_s: float) -> Motion:
     x = 3.0 + speed * (plateau_integral(tau, out0, out0 + leg, ramp) - plateau_integral(tau, back0, back0 + leg, ramp))
     y = step * smoothstep((tau - turn1) / (turn + ramp))
     moving = smoothstep((tau - turn0) / ramp) - smoothstep((tau - end + ramp) / ramp)
-    yaw = np.pi + rate * (plateau_integral(tau, turn0, turn0 + turn, ramp) + plateau_integral(tau, turn1, turn1 + turn, ramp)) \
-        + np.radians(1.0) * moving * np.sin(2 * np.pi * (tau - turn0) / 5.3)
+    turned = plateau_integral(tau, turn0, turn0 + turn, ramp) + plateau_integral(tau, turn1, turn1 + turn, ramp)
+    yaw = np.pi + rate * turned + np.radians(1.0) * moving * np.sin(2 * np.pi * (tau - turn0) / 5.3)
     pos = np.column_stack([x, y, np.ones_like(tau)])
     euler = np.column_stack([yaw, np.zeros_like(tau), np.zeros_like(tau)])
     return _fit("loop", duration, tau, pos, euler, [], [FLYING],
