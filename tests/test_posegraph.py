@@ -259,6 +259,9 @@ def test_globally_consistent_run_writes_a_complete_output(tmp_path):
     assert doc["keyframes"][0] == 0 and len(doc["loops"]) == len(result.loops)
     header = (tmp_path / "out" / "frames.csv").read_text().splitlines()[0]
     assert "keyframe" in header and "loop_with" in header
+    from tofmap import load_run
+    loaded = load_run(tmp_path / "out")                    # the inspection tools read it as any run
+    assert int(loaded.frames["keyframe"].sum()) == len(result.keyframes)
 
 
 @pytest.mark.slow
