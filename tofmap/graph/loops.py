@@ -4,7 +4,7 @@ verification by registration (keyframe poses T_WC, camera frame C, metres).
 A candidate pairs a keyframe j with an earlier keyframe i that is not among its
 ``min_gap`` predecessors: near it (camera centres within ``near_m``) with
 overlapping view frustums (a fraction of j's cloud, placed by the estimate, lies in
-i's field of view and range) — verified by ICP from the estimate —, or, for larger
+i's field of view and range; the nearest ``max_near_tested`` keyframes are tested) — verified by ICP from the estimate —, or, for larger
 drift, merely within ``far_m`` — verified by global registration (FPFH features +
 RANSAC, open3d), then the same ICP. The registration aligns the segment clouds
 around j and i (``segment`` keyframes either side, merged by the estimate), and a
@@ -29,6 +29,8 @@ class LoopConfig:
     min_gap: int = 8                    # keyframes between i and j at least
     near_m: float = 2.0
     min_overlap: float = 0.3            # fraction of j's points inside i's frustum
+    overlap_points: int = 500           # j's cloud is thinned to about this many for the overlap test
+    max_near_tested: int = 30           # nearest earlier keyframes tested for overlap, per keyframe j
     per_keyframe: int = 2               # best candidates kept for each keyframe j
     #: FPFH + RANSAC for keyframes without a near candidate (slow, and aliased in corridors)
     global_registration: bool = False
@@ -101,8 +103,10 @@ def find_candidates(poses: np.ndarray, clouds: list[o3d.geometry.PointCloud], fo
             continue
         dist = np.linalg.norm(centres[earlier] - centres[j], axis=1)
         pts = np.asarray(clouds[j].points)
+        pts = pts[::max(1, len(pts) // cfg.overlap_points)]
+        near_i = earlier[dist <= cfg.near_m]
         found = []
-        for i in earlier[dist <= cfg.near_m]:
+        for i in near_i[np.argsort(dist[near_i])][:cfg.max_near_tested]:
             T_ij = np.linalg.inv(poses[i]) @ poses[j]
             ov = frustum_overlap(pts, T_ij, fov_rad, range_m)
             if ov >= cfg.min_overlap:
