@@ -2,13 +2,14 @@
 verification by registration (keyframe poses T_WC, camera frame C, metres).
 
 A candidate pairs a keyframe j with an earlier keyframe i that is not among its
-``min_gap`` predecessors: near it (camera centres within ``near_m``) with
-overlapping view frustums (a fraction of j's cloud, placed by the estimate, lies in
-i's field of view and range; the nearest ``max_near_tested`` keyframes are tested) — verified by ICP from the estimate —, or, for larger
-drift, merely within ``far_m`` — verified by global registration (FPFH features +
-RANSAC, open3d), then the same ICP. The registration aligns the segment clouds
-around j and i (``segment`` keyframes either side, merged by the estimate), and a
-loop is accepted when ICP's fitness and inlier RMSE pass.
+``min_gap`` predecessors: near it (camera centres within ``near_m``; the nearest
+``max_near_tested`` are tested) with overlapping view frustums (a fraction of j's cloud,
+placed by the estimate, lies in i's field of view and range) — verified by ICP from
+the estimate —, or, for larger drift, merely within ``far_m`` — verified by global
+registration (FPFH features + RANSAC, open3d), then the same ICP. The registration
+aligns the clouds of j and i (with ``segment`` keyframes either side merged by the
+estimate, 0 by default); a loop is accepted when ICP's fitness and inlier RMSE pass
+and the overlap constrains enough directions.
 """
 from __future__ import annotations
 
