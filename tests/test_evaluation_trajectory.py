@@ -62,6 +62,16 @@ def test_umeyama_rejects_collinear_points():
         umeyama(src, src)
 
 
+def test_umeyama_rejects_a_point_blurred_by_float_noise():
+    """A camera turning in place: one position up to 1e-16 m. The cross-covariance's
+    singular values are then all noise of one size, so only the sets' own spread shows it."""
+    rng = np.random.default_rng(3)
+    est = rng.normal(scale=0.05, size=(40, 3))             # an estimate that wanders
+    truth = np.array([0.3, -1.0, 1.2]) + 1e-16 * rng.normal(size=(40, 3))
+    with pytest.raises(ValueError, match="degenerate"):
+        umeyama(est, truth)
+
+
 def test_ate_of_rigid_copy():
     gt = loop()
     est = transformed(gt, R_KNOWN, T_KNOWN)

@@ -75,6 +75,9 @@ def associate(est: Trajectory, gt: Trajectory, max_dt: float = 0.02, offset: flo
     return _subset(est, ie), _subset(gt, ig)
 
 
+MIN_SPREAD_M = 1e-6  # a point set spanning less than this across its second axis is degenerate
+
+
 def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares (R, t, s) with dst ≈ s·R·src + t for point sets (N, 3) (Umeyama
     1991; s = 1 unless ``with_scale``). Raises ValueError if the points are degenerate
@@ -87,7 +90,10 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     xs, xd = src - mu_s, dst - mu_d
     cov = xd.T @ xs / len(src)
     u, d, vt = np.linalg.svd(cov)
-    if d[1] <= 1e-10 * max(d[0], np.finfo(float).tiny):
+    # each set must span a plane by more than float noise: a camera turning in place is one
+    # point up to 1e-16 m, which would leave the rotation to that noise (spread in m)
+    spread = min(np.linalg.svd(x, compute_uv=False)[1] for x in (xs, xd)) / np.sqrt(len(src))
+    if spread < MIN_SPREAD_M or d[1] <= 1e-10 * max(d[0], np.finfo(float).tiny):
         raise ValueError("degenerate point set (collinear or a single point): alignment is not determined")
     S = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
