@@ -22,11 +22,16 @@ Public API::
 - Returns ``Ekf2dResult``: ``states`` (N, 5) = (x, y, ψ, vx, vy) per scan, world frame, SI
   (the filtered estimate at each scan's time), plus counts of what was used and skipped.
 
-Model. State (x, y, ψ, vx, vy, b_ω): world position and velocity, yaw, and a gyro bias b_ω
-(rad/s; without it a consumer gyro's bias would turn every fused increment), predicted from
-one scan to the next at every IMU sample:
+Model. State (x, y, ψ, v_B, b_ω, b_a): world position, yaw, the velocity in **body** axes, a
+gyro bias b_ω (rad/s; without it a consumer gyro's bias would turn every fused increment) and
+an accelerometer bias b_a (body x, y; m/s², e.g. a tilt left in the levelled samples).
+Keeping the velocity in body axes makes the increment measurement blind to the absolute yaw,
+which the increments cannot observe: with world-frame velocity the filter's growing absolute
+yaw uncertainty leaked into every update through the velocity (the classic EKF inconsistency)
+and the fused yaw followed the matcher's noise. The output velocity is rotated into world
+axes. Predicted from one scan to the next at every IMU sample:
 
-    ψ̇ = ω − b_ω,   v̇ = R(ψ)·a_B,   ṗ = v
+    ψ̇ = ω − b_ω,   v̇_W = R(ψ)·(a_B − b_a),   ṗ = v_W,   v_B = R(ψ)ᵀ·v_W
 
 (the IMU sample holds until the next one). The covariance is propagated once per scan
 interval with the exact Jacobian of that discrete integration, and white process noise from
@@ -48,10 +53,11 @@ import numpy as np
 from tofmap.errors import TofmapError
 from tofmap.scan2d.scan import Match, relative, wrap_angle
 
-# state layout: pose (x, y, ψ), velocity (vx, vy), gyro bias; then the clone of the previous pose
-P, PSI, V, B = slice(0, 2), 2, slice(3, 5), 5
-POSE, CLONE = slice(0, 3), slice(6, 9)
-N_STATE, N_AUG = 6, 9
+# state layout: pose (x, y, ψ), body-frame velocity, gyro bias, accelerometer bias (body x, y);
+# then the clone of the previous pose
+P, PSI, V, B, BA = slice(0, 2), 2, slice(3, 5), 5, slice(6, 8)
+POSE, CLONE = slice(0, 3), slice(8, 11)
+N_AUG = 11
 J2 = np.array([[0.0, -1.0], [1.0, 0.0]])  # d R(ψ)/dψ = J2·R(ψ)
 
 
@@ -62,8 +68,13 @@ class Ekf2dConfig:
     gyro_noise_density: float = 2e-3          # rad/s/√Hz
     accel_noise_density: float = 0.05         # m/s²/√Hz (includes unmodelled tilt and vibration)
     gyro_bias_walk: float = 1e-4              # rad/s/√s
+    accel_bias_walk: float = 1e-3             # m/s²/√s
     init_velocity_std: float = 0.5            # m/s
-    init_gyro_bias_std: float = 0.02          # rad/s
+    #: the gyro bias left after the usual start-up trim (≈ 0.1°/s). Relative increments never
+    #: observe absolute yaw, so a bias known only roughly costs what the gyro gains: each bias
+    #: correction rotates all the yaw integrated so far
+    init_gyro_bias_std: float = 0.002         # rad/s
+    init_accel_bias_std: float = 0.3          # m/s²
     #: a gap between IMU samples longer than this: the interval is predicted at constant
     #: velocity with ``unaided_accel_std`` as the acceleration noise
     max_imu_gap_s: float = 0.1
@@ -134,57 +145,80 @@ def _predict(x, cov, t0, t1, imu_t, omega, acc, cfg: Ekf2dConfig) -> tuple[np.nd
     idx = np.arange(i0, i0 + len(dt))
     aided = i0 >= 0 and i1 < len(imu_t) and np.max(np.diff(np.concatenate([[imu_t[i0]], inside, [imu_t[i1]]]))) \
         <= cfg.max_imu_gap_s
-    phi = np.eye(N_AUG)
+    psi0, v_w0 = x[PSI], _rot(x[PSI]) @ x[V]
+    # the integration runs on world velocity (phi_w, q_w); the state keeps body velocity
+    phi_w = np.eye(N_AUG)
     q = np.zeros((N_AUG, N_AUG))
+    x = x.copy()
     if aided:
         w = omega[idx] - x[B]
-        psi = x[PSI] + np.concatenate([[0.0], np.cumsum(w * dt)[:-1]])   # yaw at each sub-step start
+        a_b = acc[idx] - x[BA]
+        psi = psi0 + np.concatenate([[0.0], np.cumsum(w * dt)[:-1]])   # yaw at each sub-step start
         c, s = np.cos(psi), np.sin(psi)
-        a_w = np.column_stack([c * acc[idx, 0] - s * acc[idx, 1], s * acc[idx, 0] + c * acc[idx, 1]])
+        a_w = np.column_stack([c * a_b[:, 0] - s * a_b[:, 1], s * a_b[:, 0] + c * a_b[:, 1]])
         dv = a_w * dt[:, None]
-        v_start = x[V] + np.concatenate([[np.zeros(2)], np.cumsum(dv, axis=0)[:-1]])
-        x = x.copy()
+        v_start = v_w0 + np.concatenate([[np.zeros(2)], np.cumsum(dv, axis=0)[:-1]])
         x[P] += np.sum(v_start * dt[:, None] + 0.5 * dv * dt[:, None], axis=0)
-        x[V] += dv.sum(axis=0)
-        x[PSI] = wrap_angle(x[PSI] + np.sum(w * dt))
+        v_w1 = v_w0 + dv.sum(axis=0)
+        x[PSI] = psi0 + np.sum(w * dt)
         # exact Jacobian of the sub-step integration: δψ_j = δψ0 − τ_j δb, u_j = J·R(ψ_j)·a_j·dt_j
         tau = edges[:-1] - t0
         u = dv @ J2.T
         lever = (T - tau - 0.5 * dt)[:, None]
-        phi[P, V] = T * np.eye(2)
-        phi[P, PSI] = np.sum(u * lever, axis=0)
-        phi[P, B] = -np.sum(u * lever * tau[:, None], axis=0)
-        phi[V, PSI] = u.sum(axis=0)
-        phi[V, B] = -np.sum(u * tau[:, None], axis=0)
-        phi[PSI, B] = -T
+        phi_w[P, V] = T * np.eye(2)
+        phi_w[P, PSI] = np.sum(u * lever, axis=0)
+        phi_w[P, B] = -np.sum(u * lever * tau[:, None], axis=0)
+        phi_w[V, PSI] = u.sum(axis=0)
+        phi_w[V, B] = -np.sum(u * tau[:, None], axis=0)
+        phi_w[PSI, B] = -T
+        # accelerometer bias: δv = −Σ R(ψ_j)·dt_j·δb_a, δp = −Σ R(ψ_j)·dt_j·(T − τ_j − dt_j/2)·δb_a
+        rot_dt = np.stack([np.column_stack([c, -s]), np.column_stack([s, c])], axis=1) * dt[:, None, None]
+        phi_w[V, BA] = -rot_dt.sum(axis=0)
+        phi_w[P, BA] = -np.sum(rot_dt * lever[:, :, None], axis=0)
         qa, qg, qb = cfg.accel_noise_density ** 2, cfg.gyro_noise_density ** 2, cfg.gyro_bias_walk ** 2
         q[PSI, PSI] = qg * T + qb * T ** 3 / 3
         q[PSI, B] = q[B, PSI] = -qb * T ** 2 / 2
         q[B, B] = qb * T
     else:
-        x = x.copy()
-        x[P] += x[V] * T
-        phi[P, V] = T * np.eye(2)
+        x[P] += v_w0 * T
+        v_w1 = v_w0
+        phi_w[P, V] = T * np.eye(2)
         qa = cfg.unaided_accel_std ** 2 * T   # a white acceleration of that std, sampled once per interval
         q[PSI, PSI] = (cfg.unaided_yaw_rate_std * T) ** 2
         q[B, B] = cfg.gyro_bias_walk ** 2 * T
     q[P, P] = qa * T ** 3 / 3 * np.eye(2)
     q[P, V] = q[V, P] = qa * T ** 2 / 2 * np.eye(2)
     q[V, V] = qa * T * np.eye(2)
-    return x, phi @ cov @ phi.T + q, bool(aided)
+    q[BA, BA] = cfg.accel_bias_walk ** 2 * T * np.eye(2)
+    x[V] = _rot(x[PSI]).T @ v_w1
+    x[PSI] = wrap_angle(x[PSI])
+    # body velocity ↔ world velocity at both ends: v_W = R(ψ)·v_B
+    to_w = np.eye(N_AUG)
+    to_w[V, V] = _rot(psi0)
+    to_w[V, PSI] = J2 @ v_w0
+    to_b = np.eye(N_AUG)
+    to_b[V, V] = _rot(x[PSI]).T
+    to_b[V, PSI] = -J2 @ x[V]
+    phi = to_b @ phi_w @ to_w
+    return x, phi @ cov @ phi.T + to_b @ q @ to_b.T, bool(aided)
+
+
+def _rot(psi: float) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, -s], [s, c]])
 
 
 def _update(x, cov, z, sigma, gate) -> tuple[np.ndarray, np.ndarray, bool]:
     """Relative-pose update: z = (R(ψc)ᵀ(p − c), ψ − ψc). Returns (x, cov, accepted)."""
-    c, s = np.cos(x[CLONE][2]), np.sin(x[CLONE][2])
+    c, s = np.cos(x[CLONE.stop - 1]), np.sin(x[CLONE.stop - 1])
     rt = np.array([[c, s], [-s, c]])
-    d = x[P] - x[CLONE][:2]
-    h = np.concatenate([rt @ d, [wrap_angle(x[PSI] - x[CLONE][2])]])
+    d = x[P] - x[CLONE.start:CLONE.start + 2]
+    h = np.concatenate([rt @ d, [wrap_angle(x[PSI] - x[CLONE.stop - 1])]])
     H = np.zeros((3, N_AUG))
     H[:2, P] = rt
-    H[:2, 6:8] = -rt
-    H[:2, 8] = -(rt @ J2) @ d
-    H[2, PSI], H[2, 8] = 1.0, -1.0
+    H[:2, CLONE.start:CLONE.start + 2] = -rt
+    H[:2, CLONE.stop - 1] = -(rt @ J2) @ d
+    H[2, PSI], H[2, CLONE.stop - 1] = 1.0, -1.0
     r = z - h
     r[2] = wrap_angle(r[2])
     S = H @ cov @ H.T + np.diag([sigma[0] ** 2, sigma[0] ** 2, sigma[1] ** 2])
@@ -209,6 +243,11 @@ def _clone(x, cov):
     return x, cov
 
 
+def _world(x) -> np.ndarray:
+    """(x, y, ψ, vx, vy) with the velocity in world axes."""
+    return np.concatenate([x[POSE], _rot(x[PSI]) @ x[V]])
+
+
 def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate=None, accel_xy=None,
                       config: Ekf2dConfig | None = None) -> Ekf2dResult:
     """Fuse the matcher's increments with the IMU (see the module docstring for units and frames)."""
@@ -228,9 +267,10 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
     cov = np.zeros((N_AUG, N_AUG))
     cov[V, V] = cfg.init_velocity_std ** 2 * np.eye(2)
     cov[B, B] = cfg.init_gyro_bias_std ** 2
+    cov[BA, BA] = cfg.init_accel_bias_std ** 2 * np.eye(2)
     x, cov = _clone(x, cov)
     out = np.empty((len(times), 5))
-    out[0] = x[:5]
+    out[0] = _world(x)
     used = rejected = missing = unaided = 0
     for k in range(1, len(times)):
         x, cov, aided = _predict(x, cov, times[k - 1], times[k], imu_t, omega, acc, cfg)
@@ -242,8 +282,8 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
             rejected += not ok
         else:
             missing += 1
-        out[k] = x[:5]
+        out[k] = _world(x)
         x, cov = _clone(x, cov)
     return Ekf2dResult(states=out, fused=True, increments_used=used, increments_rejected=rejected,
                        increments_missing=missing, unaided_intervals=unaided,
-                       info={"gyro_bias_rad_s": float(x[B])})
+                       info={"gyro_bias_rad_s": float(x[B]), "accel_bias_m_s2": x[BA].tolist()})
