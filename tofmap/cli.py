@@ -243,6 +243,67 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
 
 
 @cli.command()
+@click.argument("log", type=REC)
+@click.option("-o", "--out", type=REC, required=True, help="Output folder.")
+@click.option("--matcher", type=click.Choice(["psm", "lines", "icp"]), default="psm", show_default=True,
+              help="Polar scan matching, line segments + ICP, or point-to-point ICP.")
+@click.option("--format", "fmt", type=click.Choice(["carmen", "text", "tof"]), default=None,
+              help="Scan log format (default: a folder is a ToF recording; CARMEN if the first message is one).")
+@click.option("--odom-noise", default=None, metavar="SIGMA_XY_M,SIGMA_YAW_DEG",
+              help="Use the logged poses' motion plus Gaussian noise of this σ per scan as the odometry prior.")
+@click.option("--coarse", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Coarse initial search (direction/position histograms); auto: when there is no odometry prior.")
+@click.option("--no-keyscan", is_flag=True, help="Match every scan against its predecessor, not the key scan.")
+@click.option("--key-translation", type=click.FloatRange(min=0), default=0.3, show_default=True,
+              help="New key scan after this much translation, m.")
+@click.option("--key-rotation", type=click.FloatRange(min=0), default=15.0, show_default=True,
+              help="New key scan after this much rotation, degrees.")
+@click.option("--grid-resolution", type=click.FloatRange(min=0.005), default=0.05, show_default=True,
+              help="Occupancy grid cell size, m.")
+@click.option("--max-range", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="CARMEN: readings at or beyond this are no return, m (default: the log's out-of-range code).")
+@click.option("--band", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True,
+              help="ToF: half-height of the horizontal band cut from each frame, m.")
+@click.option("--bearing-step", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True,
+              help="ToF: bearing bin of the cut scan, degrees.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the odometry-prior noise.")
+@click.option("--lenient", is_flag=True, help="Skip and count malformed lines instead of stopping at the first.")
+def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, coarse: str,
+           no_keyscan: bool, key_translation: float, key_rotation: float, grid_resolution: float,
+           max_range: float | None, band: float, bearing_step: float, seed: int, lenient: bool):
+    """Planar odometry and map from the 2D laser scans in LOG (or scans cut from a ToF recording)."""
+    import math
+
+    from tofmap.scan2d.output import format_summary, write_run
+    from tofmap.scan2d.pipeline import OdometryConfig, run_odometry
+    from tofmap.scan2d.read import detect_format, read_scans
+
+    noise = None
+    if odom_noise is not None:
+        try:
+            sxy, syaw = (float(v) for v in odom_noise.split(","))
+        except ValueError:
+            raise TofmapError(f"--odom-noise '{odom_noise}': expected SIGMA_XY_M,SIGMA_YAW_DEG") from None
+        if not (sxy >= 0 and syaw >= 0):
+            raise TofmapError(f"--odom-noise '{odom_noise}': σ must be ≥ 0")
+        noise = (sxy, math.radians(syaw))
+    fmt = fmt or (detect_format(log) if log.exists() else None)
+    options = {"lenient": lenient}
+    if fmt == "carmen":
+        options["max_range_m"] = max_range
+    if fmt == "tof":
+        options.update(band_m=band, angle_step_rad=math.radians(bearing_step), progress=True)
+    scans = read_scans(log, fmt, **options)
+    cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
+                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, coarse=coarse, seed=seed)
+    result = run_odometry(scans, cfg, progress=True)
+    summary = write_run(out, scans, result, grid_resolution_m=grid_resolution)
+    for line in format_summary(summary):
+        click.echo(line)
+    click.echo(f"wrote {out}/: " + ", ".join(summary["files"]))
+
+
+@cli.command()
 @click.option("--rec", type=REC, default=None, help="Recording to use (default: the bundled data/demo).")
 @click.option("-o", "--out", type=REC, default=Path("out/demo"), show_default=True, help="Output folder.")
 def demo(rec: Path | None, out: Path):

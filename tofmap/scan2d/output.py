@@ -1,0 +1,108 @@
+"""What ``tofmap scan2d`` writes into OUT, and its printed summary.
+
+- ``trajectory.tum``: the scans' world poses (z = 0, yaw about +z), world ← scanner;
+- ``map.pgm`` + ``map.yaml`` (ROS map_server) and ``map.png``: occupancy grid of the key scans;
+- ``lines.svg`` (``--matcher lines``): the merged line map (tofmap.scan2d.linemap);
+- ``scans.csv``: per scan t, pose, iterations, time, residual, converged, key flag;
+- ``summary.json``: inputs, options, counts, timings and (when the log has poses) the
+  RPE of consecutive-scan motion and the end-point error against them.
+Every file is written atomically.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+from tofmap.atomic import atomic_write_text
+from tofmap.scan2d.evaluate import end_error, rpe_summary
+from tofmap.scan2d.grid import build_grid, write_grid
+from tofmap.scan2d.pipeline import OdometryResult
+from tofmap.scan2d.read.log import ScanLog
+from tofmap.trajectory import Trajectory, write_tum
+
+
+def scan_table(log: ScanLog, result: OdometryResult) -> pd.DataFrame:
+    """One row per scan: what its match reported (the first scan has no match)."""
+    rows = []
+    for k, (scan, pose, m) in enumerate(zip(log.scans, result.poses, result.matches)):
+        rows.append({"scan": k, "t": scan.timestamp, "x": pose[0], "y": pose[1], "yaw_deg": np.degrees(pose[2]),
+                     "key": bool(result.is_key[k]), "iterations": 0 if m is None else m.iterations,
+                     "time_ms": np.nan if m is None else m.time_s * 1e3,
+                     "residual_m": np.nan if m is None else m.residual_m,
+                     "converged": m is None or bool(m.converged), "valid_returns": int(scan.valid.sum())})
+    return pd.DataFrame(rows)
+
+
+def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolution_m: float = 0.05) -> dict:
+    """Write every output into ``out``; returns the summary (also summary.json)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    poses = result.poses
+    traj = Trajectory(np.array([s.timestamp for s in log.scans]), np.column_stack([poses[:, :2], np.zeros(len(poses))]),
+                      Rotation.from_euler("z", poses[:, 2:3]))
+    write_tum(out / "trajectory.tum", traj, comment=f"tofmap scan2d {result.config.matcher}: world <- scanner, z = 0")
+    files.append("trajectory.tum")
+    table = scan_table(log, result)
+    atomic_write_text(out / "scans.csv", table.to_csv(index=False, float_format="%.6g"))
+    files.append("scans.csv")
+    keys = np.flatnonzero(result.is_key)
+    grid = build_grid([log.scans[k] for k in keys], poses[keys], resolution_m=grid_resolution_m)
+    files += write_grid(out, grid)
+    if result.config.matcher == "lines":
+        from tofmap.scan2d.output_lines import write_line_map
+
+        files.append(write_line_map(out / "lines.svg", [log.scans[k] for k in keys], poses[keys]))
+    matched = table.iloc[1:]
+    summary = {
+        "log": str(log.path), "format": log.format, "scans": len(log), "matcher": result.config.matcher,
+        "options": {"keyscan": result.config.keyscan, "key_translation_m": result.config.key_translation_m,
+                    "key_rotation_deg": float(np.degrees(result.config.key_rotation_rad)),
+                    "odom_noise": None if result.config.odom_noise is None else
+                    {"sigma_xy_m": result.config.odom_noise[0],
+                     "sigma_yaw_deg": float(np.degrees(result.config.odom_noise[1]))},
+                    "coarse_search": result.config.uses_coarse(), "seed": result.config.seed},
+        "key_scans": int(len(keys)),
+        "not_converged": int((~matched["converged"]).sum()),
+        "iterations_mean": float(matched["iterations"].mean()),
+        "time_per_pair_ms": {"mean": float(matched["time_ms"].mean()), "median": float(matched["time_ms"].median()),
+                             "max": float(matched["time_ms"].max())},
+        "residual_median_m": float(matched["residual_m"].median()),
+        "elapsed_s": result.elapsed_s,
+        "path_length_m": float(np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum()),
+        "read_report": log.report.to_dict(), "notes": log.notes + result.notes,
+        "files": files + ["summary.json"],
+    }
+    if log.has_poses:
+        ref = np.array([s.pose for s in log.scans])
+        err = end_error(poses, ref)
+        summary["against_logged_poses"] = {"poses": log.pose_source, "rpe_consecutive": rpe_summary(poses, ref),
+                                           "end_error": {"dx_m": float(err[0]), "dy_m": float(err[1]),
+                                                         "dyaw_deg": float(np.degrees(err[2]))}}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def format_summary(summary: dict) -> list[str]:
+    """A few lines for people (degrees, milliseconds)."""
+    t = summary["time_per_pair_ms"]
+    lines = [f"{summary['scans']} scans ({summary['format']}), matcher {summary['matcher']}: "
+             f"{summary['key_scans']} key scans, path {summary['path_length_m']:.2f} m",
+             f"per pair: {summary['iterations_mean']:.1f} iterations, {t['median']:.2f} ms median "
+             f"({t['max']:.1f} ms max), residual {summary['residual_median_m'] * 100:.2f} cm median; "
+             f"{summary['not_converged']} not converged"]
+    against = summary.get("against_logged_poses")
+    if against:
+        r, e = against["rpe_consecutive"], against["end_error"]
+        if r.get("pairs"):
+            lines.append(f"vs {against['poses']}: consecutive RPE {r['trans_rmse_m'] * 100:.2f} cm, "
+                         f"{r['rot_rmse_deg']:.2f}° RMSE; end error {e['dx_m'] * 100:.1f} cm, {e['dy_m'] * 100:.1f} cm, "
+                         f"{e['dyaw_deg']:.2f}°")
+    for f in summary["read_report"]:
+        lines.append(f"read: {f['count']} {f['kind']} ({f['stream']})")
+    lines += [f"note: {n}" for n in summary["notes"]]
+    return lines

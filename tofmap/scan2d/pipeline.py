@@ -1,0 +1,130 @@
+"""Planar odometry: each scan matched against the current key scan (or its predecessor).
+
+World frame: the first scan's logged pose when the log has poses (so the estimate
+overlays the reference), else the origin. A new key scan is taken when the motion
+from the key scan exceeds ``key_translation_m`` or ``key_rotation_rad`` (with
+``keyscan=False``, every scan is the next one's reference). The matcher's initial
+guess is the previous pose (constant position), or with ``odom_noise`` the logged
+poses' motion plus Gaussian noise of the stated σ per scan step (a stand-in for
+wheel or IMU odometry). ``coarse="auto"`` runs the coarse initial search
+(tofmap.scan2d.coarse) when there is no odometry prior.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from tofmap.errors import TofmapError
+from tofmap.scan2d.read.log import ScanLog
+from tofmap.scan2d.scan import Match, Scan, compose, relative
+
+MATCHERS = ("psm", "lines", "icp")
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """How scans become a trajectory (metres, radians)."""
+
+    matcher: str = "psm"
+    keyscan: bool = True
+    key_translation_m: float = 0.3
+    key_rotation_rad: float = np.radians(15.0)
+    odom_noise: tuple[float, float] | None = None   # σ (m per axis, rad) of the prior's step, or no prior
+    coarse: str = "auto"                            # "auto" (when there is no prior), "on", "off"
+    seed: int = 0
+
+    def uses_coarse(self) -> bool:
+        return self.coarse == "on" or (self.coarse == "auto" and self.odom_noise is None)
+
+
+@dataclass
+class OdometryResult:
+    """World poses (N, 3) of the scans, one Match per scan (None for the first), key flags."""
+
+    poses: np.ndarray
+    matches: list[Match | None]
+    is_key: np.ndarray
+    priors: np.ndarray | None
+    config: OdometryConfig
+    elapsed_s: float
+    notes: list[str] = field(default_factory=list)
+
+
+def matcher_function(name: str, coarse: bool) -> Callable[[Scan, Scan, np.ndarray], Match]:
+    """The matcher ``name`` as f(reference, current, initial) → Match."""
+    if name == "psm":
+        from tofmap.scan2d.psm import PSMConfig, match_psm
+
+        cfg = PSMConfig(coarse=coarse)
+        return lambda ref, cur, init: match_psm(ref, cur, init, cfg)
+    if name == "icp":
+        from tofmap.scan2d.icp2d import ICPConfig, match_icp
+
+        cfg = ICPConfig(coarse=coarse)
+        return lambda ref, cur, init: match_icp(ref, cur, init, cfg)
+    if name == "lines":
+        from tofmap.scan2d.lines import match_lines
+
+        if not coarse:
+            return lambda ref, cur, init: match_lines(ref, cur, init)
+        from tofmap.scan2d.coarse import coarse_candidates
+
+        def coarse_lines(ref, cur, init):
+            started = time.perf_counter()
+            start = coarse_candidates(ref, cur, also=[init])[0]
+            m = match_lines(ref, cur, start)
+            m.time_s = time.perf_counter() - started
+            return m
+        return coarse_lines
+    raise TofmapError(f"unknown matcher '{name}'; known: {', '.join(MATCHERS)}")
+
+
+def noisy_priors(log: ScanLog, sigma: tuple[float, float], seed: int) -> np.ndarray:
+    """Per-step motion priors (N, 3): the logged poses' step k−1 → k plus N(0, σ²) noise
+    (row 0 unused)."""
+    if not log.has_poses:
+        raise TofmapError("--odom-noise needs scans with logged poses (CARMEN, a text log with poses, or a "
+                          "ToF recording with ground truth)", path=log.path)
+    rng = np.random.default_rng(seed)
+    priors = np.zeros((len(log), 3))
+    for k in range(1, len(log)):
+        step = relative(log.scans[k - 1].pose, log.scans[k].pose)
+        priors[k] = step + rng.normal(0.0, [sigma[0], sigma[0], sigma[1]])
+    return priors
+
+
+def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: bool = False) -> OdometryResult:
+    """Match every scan of ``log`` and chain the matches into world poses."""
+    cfg = config or OdometryConfig()
+    if len(log) < 2:
+        raise TofmapError("a scan log needs at least 2 scans", path=log.path)
+    match = matcher_function(cfg.matcher, cfg.uses_coarse())
+    priors = noisy_priors(log, cfg.odom_noise, cfg.seed) if cfg.odom_noise is not None else None
+    n = len(log)
+    poses = np.zeros((n, 3))
+    if log.has_poses:
+        poses[0] = log.scans[0].pose
+    matches: list[Match | None] = [None]
+    is_key = np.zeros(n, bool)
+    is_key[0] = True
+    key = 0
+    started = time.perf_counter()
+    for k in tqdm(range(1, n), desc=f"scan2d {cfg.matcher}", unit="scan", disable=not progress):
+        guess = poses[k - 1] if priors is None else compose(poses[k - 1], priors[k])
+        m = match(log.scans[key], log.scans[k], relative(poses[key], guess))
+        poses[k] = compose(poses[key], m.pose)
+        matches.append(m)
+        moved = relative(poses[key], poses[k])
+        if not cfg.keyscan or np.hypot(moved[0], moved[1]) > cfg.key_translation_m \
+                or abs(moved[2]) > cfg.key_rotation_rad:
+            key = k
+            is_key[k] = True
+    notes = []
+    failed = sum(1 for m in matches[1:] if not m.converged)
+    if failed:
+        notes.append(f"{failed} of {n - 1} matches did not converge (their pose is used; see scans.csv)")
+    return OdometryResult(poses, matches, is_key, priors, cfg, time.perf_counter() - started, notes)

@@ -1,0 +1,246 @@
+"""Polar scan matching (PSM): the current scan's pose in the reference scan's frame.
+
+As the quadcopter PSM study (after Diosi & Kleeman) describes it:
+
+1. median filter on the ranges (``median_window`` beams); segmentation into regions
+   wherever consecutive ranges jump by more than ``max_diff_m`` (or a beam is empty);
+2. projection of the current scan into the reference frame with the pose estimate
+   (x, y, ψ): r′ = √((r cos(ξ+ψ)+x)² + (r sin(ξ+ψ)+y)²), ξ′ = atan2(…, …); the
+   projected points are interpolated, within a region, onto the reference bearings
+   (consecutive points whose ξ′ decreases face away from the reference and are not
+   used; where several surfaces cover a bearing the nearest one is kept);
+3. translation by weighted least squares, Δ = (HᵀWH)⁻¹HᵀW(r_ref − r′), H_i = ∂r′_i/∂(x, y)
+   = (cos ξ_i, sin ξ_i), weights w_i = 1/(d_i² + ε) with d_i the range residual;
+4. orientation by shifting the projected scan ±``search_rad`` in ``search_step_rad``
+   steps, taking the mean absolute range error at each shift and the vertex of the
+   parabola through the best shift and its two neighbours (each error capped at
+   ``max_residual_m`` by default, ``truncate_orientation``: without the cap a surface
+   seen in one scan only dominates the mean and the orientation and translation
+   steps can cycle; on the first 150 Intel pairs with a 10 cm / 5° prior the cap cut
+   the failures (> 20 cm) from 13 % to 3 %); the shift turns the
+   projected scan about the reference origin, so ψ and (x, y) are both updated;
+5. alternating 4 and 3 until the translation step |dx| + |dy| < ``tolerance_m`` or
+   ``max_iterations``.
+
+Both scans must have evenly spaced bearings (a laser scanner's, or a binned ToF cut).
+Units: metres, radians; poses (x, y, ψ) as in tofmap.scan2d.scan.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from tofmap.scan2d.scan import Match, Scan
+
+
+@dataclass(frozen=True)
+class PSMConfig:
+    """PSM parameters (metres, radians)."""
+
+    median_window: int = 5            # beams, odd; 1 = off
+    max_diff_m: float = 0.15          # Max_diff: a larger jump between neighbours starts a new region
+    epsilon_m2: float = 0.01          # ε in w = 1/(d² + ε), m²
+    max_residual_m: float = 1.0       # range residuals above this are not used in the translation step
+    truncate_orientation: bool = True   # cap each |error| of the shift search at max_residual_m
+    search_rad: float = np.radians(20.0)
+    search_step_rad: float = np.radians(1.0)
+    tolerance_m: float = 0.01         # stop when |dx| + |dy| of a translation step is below this
+    max_iterations: int = 30
+    min_matched: int = 20             # fewer matched bearings than this: the match has failed
+    coarse: bool = False              # coarse initial search (tofmap.scan2d.coarse) before matching
+    coarse_refine: int = 2            # best coarse candidates (the initial guess competing) refined
+
+
+@dataclass
+class PolarScan:
+    """A scan prepared for PSM: filtered ranges (NaN = nothing), region labels, bearing grid."""
+
+    ranges: np.ndarray
+    angles: np.ndarray
+    region: np.ndarray
+    angle_min: float
+    angle_step: float
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.isfinite(self.ranges)
+
+
+def median_filter(ranges: np.ndarray, window: int) -> np.ndarray:
+    """Running median over ``window`` beams, ignoring empty beams; empty beams stay empty."""
+    if window <= 1:
+        return ranges.copy()
+    half = window // 2
+    padded = np.pad(ranges, half, constant_values=np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, window)
+    # sort puts NaN last: the median of the finite values of each window
+    s = np.sort(windows, axis=1)
+    n = np.isfinite(windows).sum(axis=1)
+    lo = s[np.arange(len(s)), np.maximum((n - 1) // 2, 0)]
+    hi = s[np.arange(len(s)), np.maximum(n // 2, 0)]
+    out = 0.5 * (lo + hi)
+    out[~np.isfinite(ranges)] = np.nan
+    return out
+
+
+def segment_regions(ranges: np.ndarray, max_diff_m: float) -> np.ndarray:
+    """Region label per beam: a new region starts where the range jumps by more than
+    ``max_diff_m`` from the previous beam or either beam is empty."""
+    d = np.abs(np.diff(ranges))
+    breaks = ~(d <= max_diff_m)              # NaN (an empty beam) breaks too
+    return np.concatenate([[0], np.cumsum(breaks)])
+
+
+def prepare(scan: Scan, config: PSMConfig) -> PolarScan:
+    """Median filter and segmentation; checks that the bearings are evenly spaced."""
+    a = np.asarray(scan.angles, dtype=float)
+    if len(a) < 3:
+        raise ValueError("PSM needs scans of at least 3 beams")
+    step = (a[-1] - a[0]) / (len(a) - 1)
+    if step <= 0 or np.max(np.abs(np.diff(a) - step)) > 1e-6 + 1e-3 * abs(step):
+        raise ValueError("PSM needs evenly spaced, increasing bearings")
+    r = np.where(scan.valid, scan.ranges, np.nan).astype(float)
+    r = median_filter(r, config.median_window)
+    return PolarScan(r, a, segment_regions(r, config.max_diff_m), float(a[0]), float(step))
+
+
+def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
+    """The current scan seen from the reference origin, at the reference bearings:
+    ranges (n_ref,) with NaN where no region of the current scan covers the bearing."""
+    x, y, psi = pose
+    r, xi = current.ranges, current.angles
+    px = r * np.cos(xi + psi) + x
+    py = r * np.sin(xi + psi) + y
+    rp = np.hypot(px, py)
+    ap = np.arctan2(py, px)
+    j = np.flatnonzero(np.isfinite(rp[:-1]) & np.isfinite(rp[1:]) & (current.region[:-1] == current.region[1:])
+                       & (ap[1:] > ap[:-1]) & (ap[1:] - ap[:-1] < np.pi))
+    n = len(reference.ranges)
+    a0, da = reference.angle_min, reference.angle_step
+    lo = np.maximum(np.ceil((ap[j] - a0) / da), 0).astype(int)
+    hi = np.minimum(np.floor((ap[j + 1] - a0) / da), n - 1).astype(int)
+    counts = np.maximum(hi - lo + 1, 0)
+    out = np.full(n, np.inf)
+    total = int(counts.sum())
+    if total:
+        pair = np.repeat(np.arange(len(j)), counts)
+        k = lo[pair] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+        jj = j[pair]
+        f = (a0 + k * da - ap[jj]) / (ap[jj + 1] - ap[jj])
+        np.minimum.at(out, k, rp[jj] + f * (rp[jj + 1] - rp[jj]))
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def orientation_step(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> float:
+    """Rotation δ (rad) about the reference origin that best overlays the projected scan on
+    the reference: mean absolute error over shifts ±search in steps, parabola vertex."""
+    da = reference.angle_step
+    step = max(1, int(round(config.search_step_rad / da)))
+    shifts = np.arange(-int(round(config.search_rad / (step * da))), int(round(config.search_rad / (step * da))) + 1)
+    n = len(projected)
+    pad = np.full(shifts[-1] * step, np.nan)
+    # row s is the projection shifted by s steps: a strided view, no copy
+    shifted = np.lib.stride_tricks.sliding_window_view(np.concatenate([pad, projected, pad]), n)[::step]
+    diff = np.abs(shifted - reference.ranges[None, :])
+    if config.truncate_orientation:
+        np.minimum(diff, config.max_residual_m, out=diff)
+    empty = np.isnan(diff)
+    count = n - empty.sum(axis=1)
+    diff[empty] = 0.0
+    err = np.where(count >= config.min_matched, diff.sum(axis=1) / np.maximum(count, 1), np.inf)
+    m = int(np.argmin(err))
+    if not np.isfinite(err[m]):
+        return 0.0
+    offset = 0.0
+    if 0 < m < len(err) - 1 and np.isfinite(err[m - 1]) and np.isfinite(err[m + 1]):
+        a = err[m - 1] - 2 * err[m] + err[m + 1]
+        if a > 0:
+            offset = 0.5 * (err[m - 1] - err[m + 1]) / a
+    # projected[i + s] matches reference[i]: the projection sits s steps counter-clockwise too far
+    return -float(shifts[m] + offset) * step * da
+
+
+def translation_step(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> np.ndarray | None:
+    """Weighted least-squares translation (dx, dy) (m) of the projected scan; None when
+    too few bearings match or the geometry leaves it undetermined."""
+    e = reference.ranges - projected
+    ok = np.isfinite(e) & (np.abs(e) < config.max_residual_m)
+    if ok.sum() < config.min_matched:
+        return None
+    H = np.column_stack([np.cos(reference.angles[ok]), np.sin(reference.angles[ok])])
+    w = 1.0 / (e[ok] ** 2 + config.epsilon_m2)
+    A = H.T @ (w[:, None] * H)
+    if np.linalg.det(A) <= 1e-12 * np.trace(A) ** 2:
+        return None
+    return np.linalg.solve(A, H.T @ (w * e[ok]))
+
+
+def range_residuals(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> tuple[float, int, float]:
+    """RMS range residual (m) over bearings that match within ``max_residual_m``, their
+    number, and the mean residual truncated at ``max_residual_m`` over every reference
+    return (an empty projection counts the full amount): the score candidates compete on."""
+    e = np.abs(reference.ranges - projected)
+    ref_ok = reference.valid
+    ok = np.isfinite(e) & (e < config.max_residual_m)
+    rms = float(np.sqrt(np.mean(e[ok] ** 2))) if ok.any() else float("nan")
+    truncated = np.where(ok, e, config.max_residual_m)[ref_ok]
+    return rms, int(ok.sum()), float(truncated.mean()) if len(truncated) else float("inf")
+
+
+def _rotate_about_origin(pose: np.ndarray, delta: float) -> np.ndarray:
+    c, s = np.cos(delta), np.sin(delta)
+    return np.array([c * pose[0] - s * pose[1], s * pose[0] + c * pose[1], pose[2] + delta])
+
+
+def _match_prepared(ref: PolarScan, cur: PolarScan, initial, config: PSMConfig) -> tuple[np.ndarray, int, bool]:
+    pose = np.asarray(initial, dtype=float).copy()
+    converged = False
+    it = 0
+    for it in range(1, config.max_iterations + 1):
+        pose = _rotate_about_origin(pose, orientation_step(ref, project(cur, pose, ref), config))
+        delta = translation_step(ref, project(cur, pose, ref), config)
+        if delta is None:
+            break
+        pose[:2] += delta
+        if abs(delta[0]) + abs(delta[1]) < config.tolerance_m:
+            converged = True
+            break
+    pose[2] = np.pi - np.mod(np.pi - pose[2], 2 * np.pi)
+    return pose, it, converged
+
+
+def match_psm(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config: PSMConfig | None = None) -> Match:
+    """Pose (x, y, ψ) of ``current`` in ``reference``'s frame by polar scan matching,
+    starting from ``initial``. With ``config.coarse`` the start comes from the coarse
+    search (tofmap.scan2d.coarse): its ``coarse_refine`` best candidates, ``initial``
+    competing with them, are refined and the one that overlays the points best
+    (``coarse.overlay_score``) is kept."""
+    cfg = config or PSMConfig()
+    started = time.perf_counter()
+    ref, cur = prepare(reference, cfg), prepare(current, cfg)
+    starts = [np.asarray(initial, dtype=float)]
+    if cfg.coarse:
+        from tofmap.scan2d.coarse import coarse_candidates
+
+        starts = coarse_candidates(reference, current, also=starts)[:cfg.coarse_refine]
+    if cfg.coarse:
+        from tofmap.scan2d.coarse import overlay_score
+    best = None
+    total_iterations = 0
+    for start in starts:
+        pose, iterations, converged = _match_prepared(ref, cur, start, cfg)
+        total_iterations += iterations
+        # several starts: the result that overlays the points best wins (range errors alone
+        # cannot tell a corridor's true match from one slid along it)
+        score = overlay_score(reference, current, pose) if len(starts) > 1 else 0.0
+        if best is None or score < best[3]:
+            best = (pose, iterations, converged, score)
+    pose, iterations, converged, score = best
+    rms, matched, truncated = range_residuals(ref, project(cur, pose, ref), cfg)
+    converged = converged and matched >= cfg.min_matched
+    return Match(pose=pose, iterations=iterations if not cfg.coarse else total_iterations,
+                 time_s=time.perf_counter() - started, residual_m=rms, converged=converged,
+                 info={"matched": matched, "truncated_error_m": truncated, "starts": len(starts)})

@@ -1,0 +1,32 @@
+"""What a scan loader returns: the scans in time order, odometry if any, what was repaired."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tofmap.read.report import ReadReport
+from tofmap.scan2d.scan import Scan
+
+
+@dataclass
+class ScanLog:
+    """Scans (time order) read from ``path``. ``odometry`` is (N, 4) t, x, y, θ (s, m, m, rad)
+    when the log has odometry messages; ``pose_source`` says what the scans' poses are
+    (e.g. "corrected (CARMEN FLASER pose)" or "ground truth"), None when they have none."""
+
+    path: Path
+    format: str
+    scans: list[Scan]
+    odometry: np.ndarray | None = None
+    pose_source: str | None = None
+    report: ReadReport = field(default_factory=ReadReport)
+    notes: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+    @property
+    def has_poses(self) -> bool:
+        return bool(self.scans) and all(s.pose is not None for s in self.scans)
