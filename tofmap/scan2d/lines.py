@@ -110,10 +110,10 @@ def fit_line(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Total-least-squares line of (N, 2) points: centroid, unit normal, RMS orthogonal residual."""
     c = points.mean(axis=0)
     d = points - c
-    return (c, *_tls_normal(d[:, 0] @ d[:, 0], d[:, 0] @ d[:, 1], d[:, 1] @ d[:, 1], len(points)))
+    return (c, *tls_normal(d[:, 0] @ d[:, 0], d[:, 0] @ d[:, 1], d[:, 1] @ d[:, 1], len(points)))
 
 
-def _tls_normal(sxx: float, sxy: float, syy: float, n: int) -> tuple[np.ndarray, float]:
+def tls_normal(sxx: float, sxy: float, syy: float, n: int) -> tuple[np.ndarray, float]:
     """Unit normal of the TLS line from the centred second moments (the 2 × 2 scatter's minor
     eigenvector, in closed form) and the RMS orthogonal residual."""
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)     # direction of the major axis
@@ -136,7 +136,7 @@ class _Moments:
         s = sum(self.sums[b] - self.sums[a] for a, b in ranges)
         n = sum(b - a for a, b in ranges)
         c = s[:2] / n
-        normal, _ = _tls_normal(s[2] - n * c[0] * c[0], s[3] - n * c[0] * c[1], s[4] - n * c[1] * c[1], n)
+        normal, _ = tls_normal(s[2] - n * c[0] * c[0], s[3] - n * c[0] * c[1], s[4] - n * c[1] * c[1], n)
         return c, normal, n
 
     def max_distance(self, ranges: list[tuple[int, int]]) -> float:
@@ -189,7 +189,7 @@ def _merge(moments: _Moments, pieces: list[tuple[int, int]], cfg: LineConfig) ->
         if groups:
             prev = groups[-1]
             last = prev[-1]
-            contiguous = last[1] >= piece[0]
+            contiguous = last[1] > piece[0]       # split pieces share their split point
             if contiguous or np.hypot(*(points[piece[0]] - points[last[1] - 1])) <= cfg.merge_gap_m:
                 joint = prev[:-1] + [(last[0], piece[1])] if contiguous else prev + [piece]
                 if moments.max_distance(joint) <= cfg.split_threshold_m:
