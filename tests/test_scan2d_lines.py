@@ -159,6 +159,22 @@ def test_a_large_motion_is_recovered_from_a_rough_initial_guess():
     assert np.hypot(err[0], err[1]) < 0.01 and abs(wrap_angle(err[2])) < np.radians(0.3)
 
 
+def test_a_clockwise_scan_matches_like_a_counter_clockwise_one():
+    rng = np.random.default_rng(4)
+    delta = np.array([0.6, -0.4, np.radians(35.0)])
+    ref = _scan(REF_POSE, rng)
+    cur = _scan(compose(REF_POSE, delta), rng)
+    initial = delta + [0.1, 0.1, np.radians(5.0)]
+
+    def flip(s):
+        return Scan(s.timestamp, s.angles[::-1].copy(), s.ranges[::-1].copy())
+
+    ccw = match_lines(ref, cur, initial=initial, config=LineConfig(refine=False))
+    cw = match_lines(flip(ref), flip(cur), initial=initial, config=LineConfig(refine=False))
+    assert cw.info["matched"] == ccw.info["matched"] >= 5
+    np.testing.assert_allclose(cw.pose, ccw.pose, atol=2e-3)
+
+
 def test_coarse_search_recovers_the_studys_test_pose_from_zero():
     rng = np.random.default_rng(5)
     delta = np.array([0.45, 0.60, np.radians(45.0)])

@@ -86,6 +86,8 @@ class LineMap:
     def __init__(self, config: LineMapConfig | None = None):
         self.config = config or LineMapConfig()
         self._segments: list[MapSegment] = []
+        # per segment, kept in step with the list for the vectorised correspondence test
+        self._geometry = np.zeros((0, 8))   # start (2), end (2), centroid (2), normal (2)
         self.added = 0      # segments inserted as new
         self.merged = 0     # merges performed (a new segment into the map, or two map segments)
 
@@ -96,13 +98,11 @@ class LineMap:
     def __len__(self) -> int:
         return len(self._segments)
 
-    def _corresponding(self, seg: MapSegment, exclude: int | None = None) -> np.ndarray:
+    def _corresponding(self, seg: MapSegment) -> np.ndarray:
         """Indices of map segments that correspond to ``seg`` (cross distance, direction, offset)."""
-        if not self._segments:
-            return np.zeros(0, dtype=int)
         cfg = self.config
-        p1 = np.array([s.start for s in self._segments])
-        p2 = np.array([s.end for s in self._segments])
+        g = self._geometry
+        p1, p2, centroids, normals = g[:, 0:2], g[:, 2:4], g[:, 4:6], g[:, 6:8]
         X = np.linalg.norm(p2 - p1, axis=1)
         Y = seg.length
         q1, q2 = seg.start, seg.end
@@ -111,31 +111,26 @@ class LineMap:
         c = np.linalg.norm(p1 - q2, axis=1)
         d = np.linalg.norm(p2 - q2, axis=1)
         T = cfg.cross_threshold_m
-        votes = ((a + b < X + T).astype(int) + (c + d < X + T) + (a + c < Y + T) + (b + d < Y + T))
-        normals = np.array([s.normal for s in self._segments])
-        centroids = np.array([s.centroid for s in self._segments])
+        votes = (a + b < X + T).astype(int) + (c + d < X + T) + (a + c < Y + T) + (b + d < Y + T)
         n_new = seg.normal
         angle = np.abs(wrap_angle(2 * (np.arctan2(normals[:, 1], normals[:, 0]) - np.arctan2(n_new[1], n_new[0])))) / 2
         offset = np.maximum(np.abs(np.einsum("ij,ij->i", q1 - centroids, normals)),
                             np.abs(np.einsum("ij,ij->i", q2 - centroids, normals)))
-        ok = (votes >= 2) & (angle <= cfg.max_angle_rad) & (offset <= cfg.max_offset_m)
-        if exclude is not None:
-            ok[exclude] = False
-        return np.flatnonzero(ok)
+        return np.flatnonzero((votes >= 2) & (angle <= cfg.max_angle_rad) & (offset <= cfg.max_offset_m))
 
     def _insert(self, seg: MapSegment) -> None:
         """Merge ``seg`` with every corresponding map segment (repeatedly, as it grows), or add it."""
         hits = self._corresponding(seg)
         if len(hits) == 0:
-            self._segments.append(seg)
             self.added += 1
-            return
         while len(hits):
-            for k in sorted(hits, reverse=True):
-                seg = _combine(self._segments.pop(int(k)), seg)
+            for k in sorted(hits.tolist(), reverse=True):
+                seg = _combine(self._segments.pop(k), seg)
                 self.merged += 1
+            self._geometry = np.delete(self._geometry, hits, axis=0)
             hits = self._corresponding(seg)
         self._segments.append(seg)
+        self._geometry = np.vstack([self._geometry, np.concatenate([seg.start, seg.end, seg.centroid, seg.normal])])
 
     def add(self, segments: list[Segment], pose) -> None:
         """Merge a scan's segments (scanner frame) taken at world pose (x, y, ψ) into the map."""

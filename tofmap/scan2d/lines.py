@@ -246,7 +246,7 @@ def match_segments(ref: list[Segment], cur: list[Segment], index_shift: float, a
                    cfg: LineConfig) -> list[tuple[int, int]]:
     """One-to-one pairs (i_ref, j_cur) of segments given in the same frame (``cur`` already moved
     by the initial guess). ``index_shift``: beams to add to a current start index for the
-    initial guess's rotation; ``angle_step``: rad per beam."""
+    initial guess's rotation; ``angle_step``: rad per beam (signed: negative for clockwise scans)."""
     if not ref or not cur:
         return []
     L_r = np.array([s.length for s in ref])
@@ -259,7 +259,7 @@ def match_segments(ref: list[Segment], cur: list[Segment], index_shift: float, a
     a_c = np.array([s.alpha for s in cur])
     d_len = np.abs(L_r[:, None] - L_c[None, :])
     len_tol = np.maximum(cfg.max_length_diff_m, cfg.max_length_diff_frac * np.maximum(L_r[:, None], L_c[None, :]))
-    d_idx = np.abs(i_r[:, None] - i_c[None, :]) * angle_step
+    d_idx = np.abs(i_r[:, None] - i_c[None, :]) * abs(angle_step)
     d_cen = np.linalg.norm(c_r[:, None, :] - c_c[None, :, :], axis=2)
     # directions compared modulo π: the normal flips when a wall is seen from its other end
     d_dir = np.abs(wrap_angle(2 * (a_r[:, None] - a_c[None, :]))) / 2
@@ -326,7 +326,8 @@ def _closed_form(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, pose, c
 
 
 def _angle_step(scan: Scan) -> float:
-    return float(np.median(np.abs(np.diff(scan.angles)))) if len(scan.angles) > 1 else 1.0
+    """Signed angle per beam (rad)."""
+    return float(np.median(np.diff(scan.angles))) if len(scan.angles) > 1 else 1.0
 
 
 def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_segs, start, cfg: LineConfig):
