@@ -143,10 +143,16 @@ def test_closed_form_stage_alone_recovers_the_transform():
     delta = (0.12, 0.08, -0.07)
     ref = _scan(REF_POSE, rng)
     cur = _scan(compose(REF_POSE, delta), rng)
-    m = match_lines(ref, cur, config=LineConfig(refine=False))
+    m = match_lines(ref, cur, config=LineConfig(refine="off"))
     err = m.pose - np.asarray(delta)
     assert np.hypot(err[0], err[1]) < 0.01 and abs(wrap_angle(err[2])) < np.radians(0.3)
-    assert "icp_pairs" not in m.info and m.info["segment_rms_m"] < 0.02
+    assert "icp_pairs" not in m.info and m.info["segment_rms_m"] < 0.02 and m.converged
+    # "auto" leaves a pose the segments settle alone; "always" refines it by ICP
+    assert not match_lines(ref, cur).info["refined"]
+    always = match_lines(ref, cur, config=LineConfig(refine="always"))
+    assert always.info["refined"] and always.info["icp_pairs"] > 500
+    err = always.pose - np.asarray(delta)
+    assert np.hypot(err[0], err[1]) < 0.01 and abs(wrap_angle(err[2])) < np.radians(0.3)
 
 
 def test_a_large_motion_is_recovered_from_a_rough_initial_guess():
@@ -169,8 +175,8 @@ def test_a_clockwise_scan_matches_like_a_counter_clockwise_one():
     def flip(s):
         return Scan(s.timestamp, s.angles[::-1].copy(), s.ranges[::-1].copy())
 
-    ccw = match_lines(ref, cur, initial=initial, config=LineConfig(refine=False))
-    cw = match_lines(flip(ref), flip(cur), initial=initial, config=LineConfig(refine=False))
+    ccw = match_lines(ref, cur, initial=initial, config=LineConfig(refine="off"))
+    cw = match_lines(flip(ref), flip(cur), initial=initial, config=LineConfig(refine="off"))
     assert cw.info["matched"] == ccw.info["matched"] >= 5
     np.testing.assert_allclose(cw.pose, ccw.pose, atol=2e-3)
 
@@ -213,7 +219,7 @@ def test_a_corridor_leaves_the_segments_unconstrained_and_icp_takes_over():
     ref = _scan((0.0, 0.0, 0.0), rng, walls)
     cur = _scan((0.0, 0.05, 0.02), rng, walls)
     m = match_lines(ref, cur)
-    assert not m.info["segments_constrained"]
+    assert not m.info["segments_constrained"] and m.info["refined"]
     # across the corridor and in yaw the pose is still determined
     assert abs(m.pose[1] - 0.05) < 0.01 and abs(wrap_angle(m.pose[2] - 0.02)) < np.radians(0.3)
 

@@ -21,7 +21,14 @@ Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
    reference lines (least squares), then Umeyama / SVD with each current point paired with
    its foot on the matched reference line, iterated (the foot moves as the pose does) after
    dropping points far off their line;
-4. refined by point-to-point ICP on the whole scans (``tofmap.scan2d.icp2d``).
+4. refined by point-to-point ICP on the whole scans (``tofmap.scan2d.icp2d``) where the
+   segments do not settle the pose (``refine="auto"``: fewer than two matched directions, or
+   matched segments holding less than half the current points), or always (``"always"``).
+   Point-to-point pairs between two samplings of the same wall pull towards zero motion:
+   in the simulated lab room the refinement made single pairs slightly worse and a closed
+   960-scan triangle end 9–17 cm off (with the ICP variants of this branch) instead of
+   2.3 cm; on the cluttered CARMEN scans, where few segments are found, it is what keeps
+   the match.
 With ``config.coarse`` the coarse search (``tofmap.scan2d.coarse``) proposes the
 starting poses when the initial guess may be far off; the start whose result overlays the
 scans best is kept.
@@ -62,10 +69,12 @@ class LineConfig:
     segment_tolerance_rad: float = 1e-5
     max_line_dist_m: float = 0.3         # after the first solve, points farther from their line are dropped
     # refinement
-    #: the refinement stops at 1 mm / 0.006°: the segment stage is already that close, and
-    #: point-to-point pairs between different samplings of a wall pull by about as much
+    #: the refinement stops at 1 mm / 0.006°: the segment stage is usually that close already
     icp: ICPConfig = ICPConfig(max_correspondence_m=0.3, tolerance_m=1e-3, tolerance_rad=1e-4)
-    refine: bool = True
+    #: "auto": ICP only where the segments leave the pose open (fewer than two directions matched)
+    #: or cover less than ``refine_coverage`` of the current points; "always"; "off"
+    refine: str = "auto"
+    refine_coverage: float = 0.5
     coarse: bool = False                 # coarse initial search before matching
 
 
@@ -305,9 +314,11 @@ def _line_alignment(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, turn
 
 def _closed_form(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, pose, cfg: LineConfig):
     """Pose from current points (own frame) and their reference lines: each point paired with its
-    foot on its line, Umeyama, repeated. Returns (pose, iterations, pairs kept, RMS line distance)."""
+    foot on its line, Umeyama, repeated. Returns (pose, iterations, points kept, RMS line
+    distance, converged): converged when the step fell below the tolerance with the kept
+    points still spanning two directions."""
     keep = np.ones(len(src), dtype=bool)
-    it = 0
+    it, converged = 0, False
     for it in range(1, cfg.segment_iterations + 1):
         moved = transform_points(pose, src)
         dist = np.einsum("ij,ij->i", moved, normals) - rhos
@@ -319,10 +330,11 @@ def _closed_form(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, pose, c
         step = rigid_transform(moved[keep], feet[keep])
         pose = compose(step, pose)
         if np.hypot(step[0], step[1]) < cfg.segment_tolerance_m and abs(step[2]) < cfg.segment_tolerance_rad:
+            converged = True
             break
     moved = transform_points(pose, src[keep])
     dist = np.einsum("ij,ij->i", moved, normals[keep]) - rhos[keep]
-    return pose, it, int(keep.sum()), float(np.sqrt(np.mean(dist ** 2)))
+    return pose, it, int(keep.sum()), float(np.sqrt(np.mean(dist ** 2))), converged
 
 
 def _angle_step(scan: Scan) -> float:
@@ -335,7 +347,7 @@ def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_
     moved = [s.transformed(start) for s in cur_segs]
     pairs = match_segments(ref_segs, moved, start[2] / step, step, cfg)
     pose, seg_iters, kept, line_rms = np.asarray(start, dtype=float), 0, 0, float("nan")
-    constrained = False
+    constrained = settled = False
     if len(pairs) >= 2:
         src, normals, rhos = _line_pairs(ref_segs, cur_segs, cur_pts, pairs)
         constrained = _constrained(normals)
@@ -345,14 +357,18 @@ def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_
             w = np.array([cur_segs[j].n_points for _, j in pairs], dtype=float)
             turn = 0.5 * np.arctan2(w @ np.sin(diff), w @ np.cos(diff))
             pose = _line_alignment(src, normals, rhos, turn, pose)
-            pose, seg_iters, kept, line_rms = _closed_form(src, normals, rhos, pose, cfg)
+            pose, seg_iters, kept, line_rms, settled = _closed_form(src, normals, rhos, pose, cfg)
     info = {"matched": len(pairs), "segment_iterations": seg_iters, "segment_points": kept,
             "segment_rms_m": line_rms, "segments_constrained": constrained}
-    if cfg.refine:
+    if cfg.refine not in ("auto", "always", "off"):
+        raise ValueError(f"LineConfig.refine must be 'auto', 'always' or 'off', not {cfg.refine!r}")
+    covered = kept >= cfg.refine_coverage * len(cur_pts)
+    info["refined"] = cfg.refine == "always" or (cfg.refine == "auto" and not (settled and covered))
+    if info["refined"]:
         icp = match_icp(reference, current, initial=pose, config=cfg.icp)
         info["icp_pairs"] = icp.info.get("pairs", 0)
         return icp.pose, seg_iters + icp.iterations, icp.residual_m, icp.converged, info
-    return pose, seg_iters, line_rms, constrained, info
+    return pose, seg_iters, line_rms, settled, info
 
 
 def _overlay_score(tree: cKDTree, cur_pts: np.ndarray, pose, truncate: float) -> float:
