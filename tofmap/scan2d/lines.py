@@ -19,8 +19,8 @@ Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
 3. the rigid transform in closed form from the matched segments: the rotation from the
    pairs' direction differences and the translation that puts the current points on their
    reference lines (least squares), then Umeyama / SVD with each current point paired with
-   its foot on the matched reference line, iterated (the foot moves as the pose does) after
-   dropping points far off their line;
+   its foot on the matched reference line, iterated (the foot moves as the pose does),
+   leaving out points far off their line (an adaptive gate, 3 × the median distance);
 4. refined by point-to-point ICP on the whole scans (``tofmap.scan2d.icp2d``) where the
    segments do not settle the pose (``refine="auto"``: fewer than two matched directions, or
    matched segments holding less than half the current points), or always (``"always"``).
@@ -67,7 +67,10 @@ class LineConfig:
     segment_iterations: int = 60
     segment_tolerance_m: float = 2e-5
     segment_tolerance_rad: float = 1e-5
-    max_line_dist_m: float = 0.3         # after the first solve, points farther from their line are dropped
+    #: after the first solve, points farther from their line than 3 × the median distance (but
+    #: at least ``min_line_gate_m``, at most ``max_line_dist_m``) are left out (mismatched parts)
+    max_line_dist_m: float = 0.3
+    min_line_gate_m: float = 0.03
     # refinement
     #: the refinement stops at 1 mm / 0.006°: the segment stage is usually that close already
     icp: ICPConfig = ICPConfig(max_correspondence_m=0.3, tolerance_m=1e-3, tolerance_rad=1e-4)
@@ -322,8 +325,9 @@ def _closed_form(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, pose, c
     for it in range(1, cfg.segment_iterations + 1):
         moved = transform_points(pose, src)
         dist = np.einsum("ij,ij->i", moved, normals) - rhos
-        if it == 2:   # after the first solve: drop points far off their line (mismatched parts)
-            keep &= np.abs(dist) <= cfg.max_line_dist_m
+        if it >= 2:   # after the first solve: leave out points far off their line (mismatched parts)
+            gate = min(cfg.max_line_dist_m, max(cfg.min_line_gate_m, 3.0 * float(np.median(np.abs(dist)))))
+            keep = np.abs(dist) <= gate
             if keep.sum() < 3 or not _constrained(normals[keep]):
                 break
         feet = moved - dist[:, None] * normals
