@@ -2,9 +2,11 @@
 
 Each iteration pairs every current point (moved by the estimate) with its nearest
 reference point (scipy cKDTree), keeps pairs closer than the correspondence
-distance (and closer than three times the median pair distance, but never
-closer than ``min_correspondence_m``), and solves the rigid transform in closed form (Umeyama / Kabsch by SVD,
-no scale). Stops when the update is below ``tolerance_m`` and ``tolerance_rad``.
+distance, and solves the rigid transform in closed form (Umeyama / Kabsch by SVD,
+no scale). Two stages: until the update is below ``tolerance_m`` and
+``tolerance_rad`` with the fixed gate ``max_correspondence_m`` (a wide basin), then
+again with an adaptive gate, three times the median pair distance but at least
+``min_correspondence_m`` (outliers of partly overlapping scans no longer pull).
 Units: metres, radians; the pose is the current scan's in the reference frame.
 """
 from __future__ import annotations
@@ -24,9 +26,9 @@ class ICPConfig:
 
     max_correspondence_m: float = 0.5   # pairs farther apart than this are never used
     min_correspondence_m: float = 0.05  # the adaptive gate (3 × the median pair distance) stays above this
-    max_iterations: int = 50
-    tolerance_m: float = 1e-4
-    tolerance_rad: float = 1e-5
+    max_iterations: int = 100
+    tolerance_m: float = 5e-4
+    tolerance_rad: float = 1e-4
     min_pairs: int = 20                 # fewer pairs than this: the match has failed
     coarse: bool = False                # coarse initial search (tofmap.scan2d.coarse) before matching
     coarse_refine: int = 2              # best coarse candidates (the initial guess competing) refined
@@ -46,7 +48,7 @@ def rigid_transform(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 def _icp(tree: cKDTree, ref_pts: np.ndarray, cur_pts: np.ndarray, initial, cfg: ICPConfig):
     pose = np.asarray(initial, dtype=float).copy()
-    converged = False
+    converged = adaptive = False
     it = 0
     for it in range(1, cfg.max_iterations + 1):
         moved = transform_points(pose, cur_pts)
@@ -54,12 +56,15 @@ def _icp(tree: cKDTree, ref_pts: np.ndarray, cur_pts: np.ndarray, initial, cfg: 
         ok = np.isfinite(dist)
         if ok.sum() < cfg.min_pairs:
             return pose, it, False
-        ok &= dist <= max(cfg.min_correspondence_m, 3.0 * float(np.median(dist[ok])))
+        if adaptive:
+            ok &= dist <= max(cfg.min_correspondence_m, 3.0 * float(np.median(dist[ok])))
         step = rigid_transform(moved[ok], ref_pts[idx[ok]])
         pose = compose(step, pose)
         if np.hypot(step[0], step[1]) < cfg.tolerance_m and abs(step[2]) < cfg.tolerance_rad:
-            converged = True
-            break
+            if adaptive:
+                converged = True
+                break
+            adaptive = True
     return pose, it, converged
 
 

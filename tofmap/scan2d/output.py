@@ -25,6 +25,18 @@ from tofmap.scan2d.read.log import ScanLog
 from tofmap.trajectory import Trajectory, write_tum
 
 
+def write_line_map(path: Path, scans: list, poses: np.ndarray, trajectory: np.ndarray) -> str:
+    """The key scans' segments merged into a line map (tofmap.scan2d.linemap), as SVG."""
+    from tofmap.scan2d.lines import extract_segments
+    from tofmap.scan2d.linemap import LineMap, write_svg
+
+    line_map = LineMap()
+    for scan, pose in zip(scans, poses):
+        line_map.add(extract_segments(scan.points(), beam_index=np.flatnonzero(scan.valid)), pose)
+    write_svg(path, line_map, trajectory)
+    return path.name
+
+
 def scan_table(log: ScanLog, result: OdometryResult) -> pd.DataFrame:
     """One row per scan: what its match reported (the first scan has no match)."""
     rows = []
@@ -54,9 +66,7 @@ def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolu
     grid = build_grid([log.scans[k] for k in keys], poses[keys], resolution_m=grid_resolution_m)
     files += write_grid(out, grid)
     if result.config.matcher == "lines":
-        from tofmap.scan2d.output_lines import write_line_map
-
-        files.append(write_line_map(out / "lines.svg", [log.scans[k] for k in keys], poses[keys]))
+        files.append(write_line_map(out / "lines.svg", [log.scans[k] for k in keys], poses[keys], poses))
     matched = table.iloc[1:]
     summary = {
         "log": str(log.path), "format": log.format, "scans": len(log), "matcher": result.config.matcher,

@@ -67,19 +67,10 @@ def matcher_function(name: str, coarse: bool) -> Callable[[Scan, Scan, np.ndarra
         cfg = ICPConfig(coarse=coarse)
         return lambda ref, cur, init: match_icp(ref, cur, init, cfg)
     if name == "lines":
-        from tofmap.scan2d.lines import match_lines
+        from tofmap.scan2d.lines import LineConfig, match_lines
 
-        if not coarse:
-            return lambda ref, cur, init: match_lines(ref, cur, init)
-        from tofmap.scan2d.coarse import coarse_candidates
-
-        def coarse_lines(ref, cur, init):
-            started = time.perf_counter()
-            start = coarse_candidates(ref, cur, also=[init])[0]
-            m = match_lines(ref, cur, start)
-            m.time_s = time.perf_counter() - started
-            return m
-        return coarse_lines
+        cfg = LineConfig(coarse=coarse)
+        return lambda ref, cur, init: match_lines(ref, cur, init, cfg)
     raise TofmapError(f"unknown matcher '{name}'; known: {', '.join(MATCHERS)}")
 
 

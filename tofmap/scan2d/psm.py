@@ -20,7 +20,11 @@ As the quadcopter PSM study (after Diosi & Kleeman) describes it:
    the failures (> 20 cm) from 13 % to 3 %); the shift turns the
    projected scan about the reference origin, so ψ and (x, y) are both updated;
 5. alternating 4 and 3 until the translation step |dx| + |dy| < ``tolerance_m`` or
-   ``max_iterations``.
+   ``max_iterations``;
+6. (tofmap's addition, ``fine_orientation``) after convergence ψ is polished in brackets
+   of ¼ and 1/16 of the search step and one more translation step is taken: the
+   study's 1° parabola is biased on the V-shaped error (a few hundredths of a degree per
+   pair, which a trajectory accumulates).
 
 Both scans must have evenly spaced bearings (a laser scanner's, or a binned ToF cut).
 Units: metres, radians; poses (x, y, ψ) as in tofmap.scan2d.scan.
@@ -48,6 +52,7 @@ class PSMConfig:
     search_step_rad: float = np.radians(1.0)
     tolerance_m: float = 0.01         # stop when |dx| + |dy| of a translation step is below this
     max_iterations: int = 30
+    fine_orientation: bool = True     # after convergence: ψ polished in ¼ and 1/16 step brackets, one more translation step
     min_matched: int = 20             # fewer matched bearings than this: the match has failed
     coarse: bool = False              # coarse initial search (tofmap.scan2d.coarse) before matching
     coarse_refine: int = 2            # best coarse candidates (the initial guess competing) refined
@@ -190,6 +195,30 @@ def range_residuals(reference: PolarScan, projected: np.ndarray, config: PSMConf
     return rms, int(ok.sum()), float(truncated.mean()) if len(truncated) else float("inf")
 
 
+def _mean_abs_error(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> float:
+    e = np.abs(reference.ranges - projected)
+    e = e[np.isfinite(e)]
+    if config.truncate_orientation:
+        e = np.minimum(e, config.max_residual_m)
+    return float(e.mean()) if len(e) >= config.min_matched else np.inf
+
+
+def fine_orientation(ref: PolarScan, cur: PolarScan, pose: np.ndarray, config: PSMConfig) -> np.ndarray:
+    """Polish ψ with brackets of ¼ and 1/16 of the search step: the mean absolute error at
+    ±h (the current scan re-projected, turned about the reference origin) and the parabola
+    vertex, clipped to the bracket. The error is V-shaped with unequal slopes near its
+    minimum, so a parabola through 1° samples misplaces the vertex by a few hundredths of
+    a degree; the narrower brackets shrink that bias with them."""
+    for h in (config.search_step_rad / 4, config.search_step_rad / 16):
+        e = [_mean_abs_error(ref, project(cur, _rotate_about_origin(pose, d), ref), config) for d in (-h, 0.0, h)]
+        if not np.all(np.isfinite(e)):
+            break
+        a = e[0] - 2 * e[1] + e[2]
+        d = 0.5 * (e[0] - e[2]) / a * h if a > 0 else (h if e[2] < e[0] else -h)
+        pose = _rotate_about_origin(pose, float(np.clip(d, -h, h)))
+    return pose
+
+
 def _rotate_about_origin(pose: np.ndarray, delta: float) -> np.ndarray:
     c, s = np.cos(delta), np.sin(delta)
     return np.array([c * pose[0] - s * pose[1], s * pose[0] + c * pose[1], pose[2] + delta])
@@ -208,6 +237,11 @@ def _match_prepared(ref: PolarScan, cur: PolarScan, initial, config: PSMConfig) 
         if abs(delta[0]) + abs(delta[1]) < config.tolerance_m:
             converged = True
             break
+    if converged and config.fine_orientation:
+        pose = fine_orientation(ref, cur, pose, config)
+        delta = translation_step(ref, project(cur, pose, ref), config)
+        if delta is not None:
+            pose[:2] += delta
     pose[2] = np.pi - np.mod(np.pi - pose[2], 2 * np.pi)
     return pose, it, converged
 
