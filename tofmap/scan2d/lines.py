@@ -23,7 +23,9 @@ Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
    leaving out points far off their line (an adaptive gate, 3 × the median distance);
 4. refined by point-to-point ICP on the whole scans (``tofmap.scan2d.icp2d``) where the
    segments do not settle the pose (``refine="auto"``: fewer than two matched directions, or
-   matched segments holding less than half the current points), or always (``"always"``).
+   matched segments holding less than half the current points), or always (``"always"``);
+   ICP starts from the segment pose and from the initial guess, and the result that
+   overlays the scans better (truncated nearest-neighbour distance) is kept.
    Point-to-point pairs between two samplings of the same wall pull towards zero motion:
    in the simulated lab room the refinement made single pairs slightly worse and a closed
    960-scan triangle end 9–17 cm off (with the ICP variants of this branch) instead of
@@ -72,8 +74,8 @@ class LineConfig:
     max_line_dist_m: float = 0.3
     min_line_gate_m: float = 0.03
     # refinement
-    #: the refinement stops at 1 mm / 0.006°: the segment stage is usually that close already
-    icp: ICPConfig = ICPConfig(max_correspondence_m=0.3, tolerance_m=1e-3, tolerance_rad=1e-4)
+    #: the ICP baseline's own settings: where it runs, the segments could not settle the pose
+    icp: ICPConfig = ICPConfig()
     #: "auto": ICP only where the segments leave the pose open (fewer than two directions matched)
     #: or cover less than ``refine_coverage`` of the current points; "always"; "off"
     refine: str = "auto"
@@ -369,9 +371,14 @@ def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_
     covered = kept >= cfg.refine_coverage * len(cur_pts)
     info["refined"] = cfg.refine == "always" or (cfg.refine == "auto" and not (settled and covered))
     if info["refined"]:
-        icp = match_icp(reference, current, initial=pose, config=cfg.icp)
+        # from the segment pose and, where the segments moved it, from the start as well
+        # (a few mismatched segments can pull far off): the result overlaying the scans best
+        runs = [match_icp(reference, current, initial=p, config=cfg.icp)
+                for p in ([pose, start] if seg_iters and not np.allclose(pose, start) else [pose])]
+        icp = min(runs, key=lambda m: m.info.get("truncated_error_m", np.inf))
         info["icp_pairs"] = icp.info.get("pairs", 0)
-        return icp.pose, seg_iters + icp.iterations, icp.residual_m, icp.converged, info
+        info["icp_starts"] = len(runs)
+        return icp.pose, seg_iters + sum(m.iterations for m in runs), icp.residual_m, icp.converged, info
     return pose, seg_iters, line_rms, settled, info
 
 
