@@ -112,5 +112,5 @@ def write_scan_text(path: str | Path, scans: list[Scan], comment: str = "") -> N
         da = (a[-1] - a[0]) / (len(a) - 1)
         ranges = " ".join("nan" if not np.isfinite(r) else f"{r:.4f}" for r in s.ranges)
         pose = "" if s.pose is None else f" ; {s.pose[0]:.6f} {s.pose[1]:.6f} {s.pose[2]:.8f}"
-        out.append(f"{s.timestamp:.6f} {a[0]:.9f} {da:.9f} {ranges}{pose}")
+        out.append(f"{s.timestamp:.6f} {a[0]:.15g} {da:.15g} {ranges}{pose}")
     atomic_write_text(path, "\n".join(out) + "\n")
