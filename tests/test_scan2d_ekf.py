@@ -116,8 +116,9 @@ def test_scans_beyond_the_imu_are_predicted_at_constant_velocity_and_counted():
 def test_sigmas_from_matches():
     cfg = Ekf2dConfig()
     ms = [Match(np.zeros(3), 3, 0.001, 0.02, True), Match(np.zeros(3), 3, 0.001, 0.0001, True),
-          Match(np.zeros(3), 30, 0.001, 0.01, False)]
+          Match(np.zeros(3), 30, 0.001, 0.01, False), None]
     s = sigmas_from_matches(ms, cfg)
+    assert s.shape == (4, 2) and np.all(np.isinf(s[3]))
     np.testing.assert_allclose(s[0], [0.02, 0.02 / cfg.yaw_lever_m])
     np.testing.assert_allclose(s[1], [cfg.min_sigma_xy, cfg.min_sigma_xy / cfg.yaw_lever_m])
     assert np.all(np.isinf(s[2]))
@@ -129,3 +130,28 @@ def test_bad_times_are_reported():
     ts[10] = ts[9]
     with pytest.raises(TofmapError, match="scan 10"):
         fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel)
+
+
+def test_matches_against_key_scans_are_fused_as_they_were_made():
+    """A key-scan matcher: scan k matched against the latest key (every 10th scan), with
+    independent noise per match; chained, then fused with the reference indices."""
+    ts, truth, _, sigmas, ti, yaw_rate, accel = _simulate(8)
+    rng = np.random.default_rng(80)
+    keys = np.arange(len(ts)) // 10 * 10
+    reference = np.concatenate([[0], np.where(keys[1:] == np.arange(1, len(ts)), keys[1:] - 10, keys[1:])])
+    matcher = [truth[0]]
+    for k in range(1, len(ts)):
+        r = reference[k]
+        noise = rng.normal(0, [SIGMA_XY, SIGMA_XY, SIGMA_PSI])
+        matcher.append(compose(matcher[r], relative(truth[r], truth[k]) + noise))
+    matcher = np.array(matcher)
+    res = fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel, reference_index=reference)
+    assert res.increments_used == len(ts) - 1 and res.increments_missing == 0
+    assert _rms_yaw(res.states, truth) < 0.5 * _rms_yaw(matcher, truth)
+    # a reference the filter did not keep (not the latest key) is counted, not guessed
+    stale = reference.copy()
+    stale[25] = 0
+    res = fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel, reference_index=stale)
+    assert res.increments_missing == 1
+    with pytest.raises(ValueError, match="earlier scan"):
+        fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel, reference_index=np.arange(len(ts)))

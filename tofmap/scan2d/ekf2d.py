@@ -3,16 +3,22 @@
 Public API::
 
     fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate=None,
-                      accel_xy=None, config=None) -> Ekf2dResult      # .states: (N, 5)
+                      accel_xy=None, config=None, reference_index=None) -> Ekf2dResult  # .states: (N, 5)
     sigmas_from_matches(matches, config=None) -> (N, 2)
 
 - ``times`` (N,) s, increasing: scan timestamps.
 - ``match_poses`` (N, 3): the matcher's trajectory (x, y, ψ) in the world frame (m, m, rad),
-  i.e. the increments of consecutive scans chained from the first pose.
-- ``match_sigmas`` (N, 2): standard deviation of the increment into scan k (row k; row 0
-  unused): translation per axis (m) and yaw (rad). A non-finite row marks a failed match: that
-  increment is not used (the IMU carries the filter over it). ``sigmas_from_matches`` derives
-  the rows from each ``Match``'s residual.
+  i.e. its matches chained from the first pose.
+- ``reference_index`` (N,) ints, optional: the scan each scan was matched against (a key
+  scan, as ``tofmap.scan2d.pipeline`` does; row 0 unused); default k − 1. The measurement of
+  scan k is then its pose relative to that scan, ``relative(match_poses[r], match_poses[k])``,
+  which is the match itself, so matches against one key scan stay independent measurements.
+  A reference other than the latest scan used as one is not kept by the filter: that match is
+  counted as missing.
+- ``match_sigmas`` (N, 2): standard deviation of the match of scan k (row k; row 0 unused):
+  translation per axis (m) and yaw (rad). A non-finite row marks a failed match: it is not
+  used (the IMU carries the filter over it). ``sigmas_from_matches`` derives the rows from
+  each ``Match``'s residual.
 - ``imu_times`` (M,) s, ``yaw_rate`` (M,) rad/s, ``accel_xy`` (M, 2) m/s²: the IMU. Assumption:
   the platform is level (or the caller has levelled the samples by roll and pitch), so the yaw
   rate is dψ/dt (the body z gyro) and ``accel_xy`` is the body-frame horizontal acceleration
@@ -37,12 +43,12 @@ axes. Predicted from one scan to the next at every IMU sample:
 interval with the exact Jacobian of that discrete integration, and white process noise from
 the gyro and accelerometer noise densities and the bias walk.
 
-Measurement: the **increment** between consecutive scans, z_k = (R(ψ_{k−1})ᵀ(p_k − p_{k−1}),
-ψ_k − ψ_{k−1}), with stochastic cloning (the pose at scan k−1 is kept in the state). A scan
-matcher measures exactly this relative motion, and the errors of successive increments are
-independent; the chained absolute pose would instead carry errors that grow and correlate
-from scan to scan, which a filter fed it with a per-scan σ would trust too much. An increment
-whose normalised innovation² exceeds ``gate_chi2`` is rejected (counted).
+Measurement: the **increment** from the reference scan r to scan k, z_k = (R(ψ_r)ᵀ(p_k − p_r),
+ψ_k − ψ_r), with stochastic cloning (the pose at scan r is kept in the state while scans refer
+to it). A scan matcher measures exactly this relative motion, and the errors of its matches
+are independent; the chained absolute pose would instead carry errors that grow and
+correlate from scan to scan, which a filter fed it with a per-scan σ would trust too much.
+An increment whose normalised innovation² exceeds ``gate_chi2`` is rejected (counted).
 """
 from __future__ import annotations
 
@@ -95,16 +101,17 @@ class Ekf2dResult:
     fused: bool                        # False: no IMU, ``states`` is the matcher trajectory
     increments_used: int = 0
     increments_rejected: int = 0       # failed the χ² gate
-    increments_missing: int = 0        # non-finite σ (failed matches)
+    increments_missing: int = 0        # non-finite σ (failed matches) or a reference not kept
     unaided_intervals: int = 0         # scan intervals without IMU samples (constant-velocity prediction)
     info: dict = field(default_factory=dict)
 
 
-def sigmas_from_matches(matches: list[Match], config: Ekf2dConfig | None = None) -> np.ndarray:
-    """(N, 2) increment σ (m, rad) from each match's residual; non-converged matches → inf."""
+def sigmas_from_matches(matches: list[Match | None], config: Ekf2dConfig | None = None) -> np.ndarray:
+    """(N, 2) increment σ (m, rad) from each match's residual; non-converged matches and
+    ``None`` (e.g. the first scan's) → inf."""
     cfg = config or Ekf2dConfig()
-    res = np.array([m.residual_m for m in matches], dtype=float)
-    ok = np.array([m.converged for m in matches]) & np.isfinite(res)
+    res = np.array([np.nan if m is None else m.residual_m for m in matches], dtype=float)
+    ok = np.array([m is not None and m.converged for m in matches], dtype=bool) & np.isfinite(res)
     s_xy = np.where(ok, np.maximum(cfg.min_sigma_xy, cfg.residual_gain * np.nan_to_num(res)), np.inf)
     return np.column_stack([s_xy, s_xy / cfg.yaw_lever_m])
 
@@ -249,7 +256,7 @@ def _world(x) -> np.ndarray:
 
 
 def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate=None, accel_xy=None,
-                      config: Ekf2dConfig | None = None) -> Ekf2dResult:
+                      config: Ekf2dConfig | None = None, reference_index=None) -> Ekf2dResult:
     """Fuse the matcher's increments with the IMU (see the module docstring for units and frames)."""
     cfg = config or Ekf2dConfig()
     times = np.asarray(times, dtype=float)
@@ -259,6 +266,9 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
     omega = None if yaw_rate is None else np.asarray(yaw_rate, dtype=float)
     acc = None if accel_xy is None else np.asarray(accel_xy, dtype=float)
     _check(times, poses, sigmas, imu_t, omega, acc)
+    ref = np.arange(len(times)) - 1 if reference_index is None else np.asarray(reference_index, dtype=int)
+    if ref.shape != times.shape or np.any(ref[1:] < 0) or np.any(ref[1:] >= np.arange(1, len(times))):
+        raise ValueError("reference_index must give, for every scan k ≥ 1, an earlier scan (0 ≤ r < k)")
     if imu_t is None or len(imu_t) == 0 or len(times) == 0:
         return Ekf2dResult(states=_matcher_states(times, poses), fused=False)
 
@@ -269,21 +279,26 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
     cov[B, B] = cfg.init_gyro_bias_std ** 2
     cov[BA, BA] = cfg.init_accel_bias_std ** 2 * np.eye(2)
     x, cov = _clone(x, cov)
+    cloned = 0                                   # the scan whose pose the clone holds
+    is_reference = np.zeros(len(times), dtype=bool)
+    is_reference[ref[1:]] = True
     out = np.empty((len(times), 5))
     out[0] = _world(x)
     used = rejected = missing = unaided = 0
     for k in range(1, len(times)):
         x, cov, aided = _predict(x, cov, times[k - 1], times[k], imu_t, omega, acc, cfg)
         unaided += not aided
-        if np.all(np.isfinite(sigmas[k])) and np.all(np.isfinite(poses[k - 1:k + 1])):
-            z = relative(poses[k - 1], poses[k])
-            x, cov, ok = _update(x, cov, z, sigmas[k], cfg.gate_chi2)
+        r = ref[k]
+        if r == cloned and np.all(np.isfinite(sigmas[k])) and np.all(np.isfinite(poses[[r, k]])):
+            x, cov, ok = _update(x, cov, relative(poses[r], poses[k]), sigmas[k], cfg.gate_chi2)
             used += ok
             rejected += not ok
         else:
             missing += 1
         out[k] = _world(x)
-        x, cov = _clone(x, cov)
+        if is_reference[k]:
+            x, cov = _clone(x, cov)
+            cloned = k
     return Ekf2dResult(states=out, fused=True, increments_used=used, increments_rejected=rejected,
                        increments_missing=missing, unaided_intervals=unaided,
                        info={"gyro_bias_rad_s": float(x[B]), "accel_bias_m_s2": x[BA].tolist()})
