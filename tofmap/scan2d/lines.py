@@ -67,8 +67,8 @@ class LineConfig:
     max_direction_rad: float = np.radians(15.0)
     # closed-form stage
     segment_iterations: int = 60
-    segment_tolerance_m: float = 2e-5
-    segment_tolerance_rad: float = 1e-5
+    segment_tolerance_m: float = 1e-4
+    segment_tolerance_rad: float = 5e-5
     #: after the first solve, points farther from their line than 3 × the median distance (but
     #: at least ``min_line_gate_m``, at most ``max_line_dist_m``) are left out (mismatched parts)
     max_line_dist_m: float = 0.3
@@ -302,8 +302,9 @@ def _line_pairs(ref: list[Segment], cur: list[Segment], cur_pts: np.ndarray, pai
 
 def _constrained(normals: np.ndarray) -> bool:
     """True when the matched lines span two directions (the translation is then determined)."""
-    s = np.linalg.svd(normals.T @ normals / len(normals), compute_uv=False)
-    return s[-1] > 0.02
+    m = normals.T @ normals / len(normals)          # unit normals: trace 1
+    minor = 0.5 * (m[0, 0] + m[1, 1]) - np.hypot(0.5 * (m[0, 0] - m[1, 1]), m[0, 1])
+    return minor > 0.02
 
 
 def _line_alignment(src: np.ndarray, normals: np.ndarray, rhos: np.ndarray, turn: float, pose) -> np.ndarray:
