@@ -5,6 +5,7 @@ panel), Hokuyo-like: 270° in 0.25° steps, Gaussian range noise."""
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -197,20 +198,23 @@ def test_segment_matching_applies_the_criteria():
     corners = [(-1.0, 2.0), (2.0, 2.0), (2.0, 0.5), (3.5, -1.0)]
     segs = extract_segments(_sample_polyline(corners, 0.01, rng, 0.003))
     assert len(segs) == 3
-    same = [s.transformed((0.02, -0.01, 0.01)) for s in segs]
-    assert match_segments(segs, same, 0.0, np.radians(0.25), LineConfig()) == [(0, 0), (1, 1), (2, 2)]
-    # centroid beyond the distance criterion: no pair
-    far = [s.transformed((1.5, 0.0, 0.0)) for s in segs]
-    assert match_segments(segs, far, 0.0, np.radians(0.25), LineConfig(max_centroid_dist_m=1.0)) == []
-    # start indices too far apart (as after an unexplained turn of 30°): no pair
-    shift = np.radians(30.0) / np.radians(0.25)
-    assert match_segments(segs, same, shift, np.radians(0.25), LineConfig()) == []
+    step = np.radians(0.25)
+    # the same segments seen from a pose 2 cm / 0.6° away, with that pose as the guess
+    pose = np.array([0.02, -0.01, 0.01])
+    seen = [s.transformed(relative(pose, np.zeros(3))) for s in segs]
+    assert match_segments(segs, seen, pose, step, LineConfig()) == [(0, 0), (1, 1), (2, 2)]
+    # a guess 1.5 m off moves the centroids beyond the distance criterion: no pair
+    assert match_segments(segs, seen, pose + [1.5, 0.0, 0.0], step, LineConfig(max_centroid_dist_m=1.0)) == []
+    # segments that turned by 30° in the scan order the guess does not explain fail the start-index
+    # criterion (the others hold: same lengths, centroids, and directions after the guess)
+    turned = [replace(s, start_index=s.start_index + int(np.radians(30.0) / step)) for s in seen]
+    assert match_segments(segs, turned, pose, step, LineConfig()) == []
     # a shorter view of the first wall (2.4 of 3 m): paired at the default length tolerance,
     # not at a tight one
     cut = extract_segments(_sample_polyline([(-1.0, 2.0), (1.4, 2.0)], 0.01, rng, 0.003))
-    assert match_segments(cut, segs, 0.0, np.radians(0.25), LineConfig()) == [(0, 0)]
+    assert match_segments(cut, segs, np.zeros(3), step, LineConfig()) == [(0, 0)]
     tight = LineConfig(max_length_diff_m=0.1, max_length_diff_frac=0.1)
-    assert match_segments(cut, segs, 0.0, np.radians(0.25), tight) == []
+    assert match_segments(cut, segs, np.zeros(3), step, tight) == []
 
 
 def test_a_corridor_leaves_the_segments_unconstrained_and_icp_takes_over():

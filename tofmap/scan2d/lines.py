@@ -256,21 +256,22 @@ def _scan_segments(scan: Scan, cfg: LineConfig) -> tuple[np.ndarray, list[Segmen
     return pts, extract_segments(pts, cfg, beam_index=np.flatnonzero(ok))
 
 
-def match_segments(ref: list[Segment], cur: list[Segment], index_shift: float, angle_step: float,
+def match_segments(ref: list[Segment], cur: list[Segment], initial, angle_step: float,
                    cfg: LineConfig) -> list[tuple[int, int]]:
-    """One-to-one pairs (i_ref, j_cur) of segments given in the same frame (``cur`` already moved
-    by the initial guess). ``index_shift``: beams to add to a current start index for the
-    initial guess's rotation; ``angle_step``: rad per beam (signed: negative for clockwise scans)."""
+    """One-to-one pairs (i_ref, j_cur) of reference and current segments (each in its scan's
+    frame), compared after moving the current ones by ``initial`` (x, y, ψ); the start indices
+    are compared after shifting the current ones by ψ / ``angle_step`` beams (rad per beam,
+    signed: negative for clockwise scans)."""
     if not ref or not cur:
         return []
     L_r = np.array([s.length for s in ref])
     L_c = np.array([s.length for s in cur])
     i_r = np.array([s.start_index for s in ref], dtype=float)
-    i_c = np.array([s.start_index for s in cur], dtype=float) + index_shift
+    i_c = np.array([s.start_index for s in cur], dtype=float) + initial[2] / angle_step
     c_r = np.array([s.centroid for s in ref])
-    c_c = np.array([s.centroid for s in cur])
+    c_c = transform_points(initial, np.array([s.centroid for s in cur]))
     a_r = np.array([s.alpha for s in ref])
-    a_c = np.array([s.alpha for s in cur])
+    a_c = np.array([s.alpha for s in cur]) + initial[2]
     d_len = np.abs(L_r[:, None] - L_c[None, :])
     len_tol = np.maximum(cfg.max_length_diff_m, cfg.max_length_diff_frac * np.maximum(L_r[:, None], L_c[None, :]))
     d_idx = np.abs(i_r[:, None] - i_c[None, :]) * abs(angle_step)
@@ -350,9 +351,7 @@ def _angle_step(scan: Scan) -> float:
 
 
 def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_segs, start, cfg: LineConfig):
-    step = _angle_step(reference)
-    moved = [s.transformed(start) for s in cur_segs]
-    pairs = match_segments(ref_segs, moved, start[2] / step, step, cfg)
+    pairs = match_segments(ref_segs, cur_segs, start, _angle_step(reference), cfg)
     pose, seg_iters, kept, line_rms = np.asarray(start, dtype=float), 0, 0, float("nan")
     constrained = settled = False
     if len(pairs) >= 2:
@@ -360,7 +359,7 @@ def _from_start(reference: Scan, current: Scan, ref_pts, ref_segs, cur_pts, cur_
         constrained = _constrained(normals)
         if constrained:
             # directions compared modulo π, weighted by point count
-            diff = 2 * np.array([ref_segs[i].alpha - moved[j].alpha for i, j in pairs])
+            diff = 2 * np.array([ref_segs[i].alpha - cur_segs[j].alpha - start[2] for i, j in pairs])
             w = np.array([cur_segs[j].n_points for _, j in pairs], dtype=float)
             turn = 0.5 * np.arctan2(w @ np.sin(diff), w @ np.cos(diff))
             pose = _line_alignment(src, normals, rhos, turn, pose)
