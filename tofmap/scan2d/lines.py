@@ -213,18 +213,39 @@ def _merge(moments: _Moments, pieces: list[tuple[int, int]], cfg: LineConfig) ->
     return groups
 
 
-def _segment(moments: _Moments, ranges: list[tuple[int, int]], beam_index: np.ndarray) -> Segment:
-    c, n, count = moments.line(ranges)
-    rho = float(n @ c)
-    if rho < 0:
-        n, rho = -n, -rho
-    d = np.array([-n[1], n[0]])
-    first, last = ranges[0][0], ranges[-1][1] - 1
-    start = c + ((moments.points[first] - c) @ d) * d
-    end = c + ((moments.points[last] - c) @ d) * d
-    return Segment(start=start, end=end, rho=rho, alpha=float(np.arctan2(n[1], n[0])), first=first, last=last,
-                   start_index=int(beam_index[first]), n_points=count, centroid=c,
-                   length=float(np.hypot(*(end - start))))
+def _segments(moments: _Moments, groups: list[list[tuple[int, int]]], beam_index: np.ndarray,
+              cfg: LineConfig) -> list[Segment]:
+    """TLS segments of the merged groups (all at once from the prefix sums), keeping those with
+    enough points and length."""
+    counts = np.array([sum(b - a for a, b in g) for g in groups])
+    groups = [g for g, n in zip(groups, counts) if n >= cfg.min_points]
+    if not groups:
+        return []
+    counts = counts[counts >= cfg.min_points].astype(float)
+    sums = moments.sums
+    s = np.array([sum(sums[b] - sums[a] for a, b in g) for g in groups])
+    c = s[:, :2] / counts[:, None]
+    sxx = s[:, 2] - counts * c[:, 0] ** 2
+    sxy = s[:, 3] - counts * c[:, 0] * c[:, 1]
+    syy = s[:, 4] - counts * c[:, 1] ** 2
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)           # major-axis direction
+    d = np.column_stack([np.cos(theta), np.sin(theta)])
+    n = np.column_stack([-d[:, 1], d[:, 0]])
+    rho = np.einsum("ij,ij->i", n, c)
+    flip = rho < 0
+    n[flip], rho[flip] = -n[flip], -rho[flip]
+    d = np.column_stack([-n[:, 1], n[:, 0]])
+    first = np.array([g[0][0] for g in groups])
+    last = np.array([g[-1][1] - 1 for g in groups])
+    p = moments.points
+    start = c + np.einsum("ij,ij->i", p[first] - c, d)[:, None] * d
+    end = c + np.einsum("ij,ij->i", p[last] - c, d)[:, None] * d
+    length = np.linalg.norm(end - start, axis=1)
+    alpha = np.arctan2(n[:, 1], n[:, 0])
+    return [Segment(start=start[k], end=end[k], rho=float(rho[k]), alpha=float(alpha[k]), first=int(first[k]),
+                    last=int(last[k]), start_index=int(beam_index[first[k]]), n_points=int(counts[k]),
+                    centroid=c[k], length=float(length[k]))
+            for k in np.flatnonzero(length >= cfg.min_length_m)]
 
 
 def extract_segments(points: np.ndarray, config: LineConfig | None = None,
@@ -240,14 +261,7 @@ def extract_segments(points: np.ndarray, config: LineConfig | None = None,
         return []
     pieces = [p for lo, hi in _runs(points, cfg) for p in _split(points, lo, hi, cfg)]
     moments = _Moments(points)
-    segments = []
-    for ranges in _merge(moments, pieces, cfg):
-        if sum(b - a for a, b in ranges) < cfg.min_points:
-            continue
-        seg = _segment(moments, ranges, beam_index)
-        if seg.length >= cfg.min_length_m:
-            segments.append(seg)
-    return segments
+    return _segments(moments, _merge(moments, pieces, cfg), beam_index, cfg)
 
 
 def _scan_segments(scan: Scan, cfg: LineConfig) -> tuple[np.ndarray, list[Segment]]:
