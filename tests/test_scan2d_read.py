@@ -229,3 +229,27 @@ def test_tof_recording_without_navdata_is_an_error(tmp_path, tof_recording):
     (copy / "navdata.txt").unlink()
     with pytest.raises(TofmapError, match="no navdata"):
         read_scans(copy, format="tof")
+
+
+def test_cli_ekf_fuses_the_navdata_imu(tmp_path, tof_recording, capsys):
+    import json
+
+    from tofmap.cli import main
+
+    log = read_scans(tof_recording)
+    assert log.imu is not None and len(log.imu.t) > 10 * len(log)
+    turning = (log.imu.t > log.scans[20].timestamp) & (log.imu.t < log.scans[30].timestamp)
+    assert np.degrees(np.median(log.imu.yaw_rate[turning])) == pytest.approx(5.0, abs=0.5)   # the rig's 5 °/s
+    out = tmp_path / "ekf"
+    main(["scan2d", str(tof_recording), "-o", str(out), "--matcher", "psm", "--ekf"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ekf"]["fused"] and summary["ekf"]["increments_used"] == len(log) - 1
+    against = summary["against_logged_poses"]
+    assert against["rpe_consecutive"]["rot_rmse_deg"] < against["matcher_only_rpe_consecutive"]["rot_rmse_deg"]
+    assert (out / "trajectory_matcher.tum").exists()
+    capsys.readouterr()
+    text = tmp_path / "s.txt"
+    text.write_text("0.0 -0.5 0.1 1.0 1.0 1.0\n0.1 -0.5 0.1 1.0 1.0 1.0\n")
+    with pytest.raises(SystemExit):
+        main(["scan2d", str(text), "-o", str(tmp_path / "o"), "--ekf"])
+    assert "--ekf needs IMU samples" in capsys.readouterr().err

@@ -252,7 +252,8 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
 @click.option("--odom-noise", default=None, metavar="SIGMA_XY_M,SIGMA_YAW_DEG",
               help="Use the logged poses' motion plus Gaussian noise of this σ per scan as the odometry prior.")
 @click.option("--coarse", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
-              help="Coarse initial search (direction/position histograms); auto: when there is no odometry prior.")
+              help="Coarse initial search (direction histograms, then a correlative translation search); "
+                   "auto: when there is no odometry prior.")
 @click.option("--no-keyscan", is_flag=True, help="Match every scan against its predecessor, not the key scan.")
 @click.option("--key-translation", type=click.FloatRange(min=0), default=0.3, show_default=True,
               help="New key scan after this much translation, m.")
@@ -266,11 +267,13 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
               help="ToF: half-height of the horizontal band cut from each frame, m.")
 @click.option("--bearing-step", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True,
               help="ToF: bearing bin of the cut scan, degrees.")
+@click.option("--ekf", is_flag=True, help="Fuse the matches with the log's IMU yaw rate and acceleration "
+              "(ToF recordings: their navdata).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the odometry-prior noise.")
 @click.option("--lenient", is_flag=True, help="Skip and count malformed lines instead of stopping at the first.")
 def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, coarse: str,
            no_keyscan: bool, key_translation: float, key_rotation: float, grid_resolution: float,
-           max_range: float | None, band: float, bearing_step: float, seed: int, lenient: bool):
+           max_range: float | None, band: float, bearing_step: float, ekf: bool, seed: int, lenient: bool):
     """Planar odometry and map from the 2D laser scans in LOG (or scans cut from a ToF recording)."""
     import math
 
@@ -295,7 +298,8 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
         options.update(band_m=band, angle_step_rad=math.radians(bearing_step), progress=True)
     scans = read_scans(log, fmt, **options)
     cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
-                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, coarse=coarse, seed=seed)
+                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, coarse=coarse, seed=seed,
+                         ekf=ekf)
     result = run_odometry(scans, cfg, progress=True)
     summary = write_run(out, scans, result, grid_resolution_m=grid_resolution)
     for line in format_summary(summary):

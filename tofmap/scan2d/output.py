@@ -1,6 +1,7 @@
 """What ``tofmap scan2d`` writes into OUT, and its printed summary.
 
-- ``trajectory.tum``: the scans' world poses (z = 0, yaw about +z), world ← scanner;
+- ``trajectory.tum``: the scans' world poses (z = 0, yaw about +z), world ← scanner
+  (with ``--ekf`` the fused ones; ``trajectory_matcher.tum`` the matcher's alone);
 - ``map.pgm`` + ``map.yaml`` (ROS map_server) and ``map.png``: occupancy grid of the key scans;
 - ``lines.svg`` (``--matcher lines``): the merged line map (tofmap.scan2d.linemap);
 - ``scans.csv``: per scan t, pose, iterations, time, residual, converged, key flag;
@@ -59,6 +60,11 @@ def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolu
                       Rotation.from_euler("z", poses[:, 2:3]))
     write_tum(out / "trajectory.tum", traj, comment=f"tofmap scan2d {result.config.matcher}: world <- scanner, z = 0")
     files.append("trajectory.tum")
+    if result.config.ekf:
+        write_tum(out / "trajectory_matcher.tum", Trajectory(traj.t, np.column_stack(
+            [result.matcher_poses[:, :2], np.zeros(len(poses))]), Rotation.from_euler("z", result.matcher_poses[:, 2:3])),
+            comment=f"tofmap scan2d {result.config.matcher} before the EKF: world <- scanner, z = 0")
+        files.append("trajectory_matcher.tum")
     table = scan_table(log, result)
     atomic_write_text(out / "scans.csv", table.to_csv(index=False, float_format="%.6g"))
     files.append("scans.csv")
@@ -75,7 +81,9 @@ def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolu
                     "odom_noise": None if result.config.odom_noise is None else
                     {"sigma_xy_m": result.config.odom_noise[0],
                      "sigma_yaw_deg": float(np.degrees(result.config.odom_noise[1]))},
-                    "coarse_search": result.config.uses_coarse(), "seed": result.config.seed},
+                    "coarse_search": result.config.uses_coarse(), "seed": result.config.seed,
+                    "ekf": result.config.ekf},
+        "ekf": result.ekf,
         "key_scans": int(len(keys)),
         "not_converged": int((~matched["converged"]).sum()),
         "iterations_mean": float(matched["iterations"].mean()),
@@ -93,6 +101,8 @@ def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolu
         summary["against_logged_poses"] = {"poses": log.pose_source, "rpe_consecutive": rpe_summary(poses, ref),
                                            "end_error": {"dx_m": float(err[0]), "dy_m": float(err[1]),
                                                          "dyaw_deg": float(np.degrees(err[2]))}}
+        if result.config.ekf:
+            summary["against_logged_poses"]["matcher_only_rpe_consecutive"] = rpe_summary(result.matcher_poses, ref)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -6,8 +6,10 @@ from the key scan exceeds ``key_translation_m`` or ``key_rotation_rad`` (with
 ``keyscan=False``, every scan is the next one's reference). The matcher's initial
 guess is the previous pose (constant position), or with ``odom_noise`` the logged
 poses' motion plus Gaussian noise of the stated σ per scan step (a stand-in for
-wheel or IMU odometry). ``coarse="auto"`` runs the coarse initial search
-(tofmap.scan2d.coarse) when there is no odometry prior.
+wheel or IMU odometry); a match that did not converge then gives way to the prior's
+pose (counted). ``coarse="auto"`` runs the coarse initial search
+(tofmap.scan2d.coarse) when there is no odometry prior. With ``ekf`` the chained
+matches are fused with the log's IMU by tofmap.scan2d.ekf2d (``fuse_with_imu``).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ class OdometryConfig:
     odom_noise: tuple[float, float] | None = None   # σ (m per axis, rad) of the prior's step, or no prior
     coarse: str = "auto"                            # "auto" (when there is no prior), "on", "off"
     seed: int = 0
+    ekf: bool = False                               # fuse the matches with the log's IMU (tofmap.scan2d.ekf2d)
 
     def uses_coarse(self) -> bool:
         return self.coarse == "on" or (self.coarse == "auto" and self.odom_noise is None)
@@ -43,15 +46,18 @@ class OdometryConfig:
 
 @dataclass
 class OdometryResult:
-    """World poses (N, 3) of the scans, one Match per scan (None for the first), key flags."""
+    """World poses (N, 3) of the scans (the EKF's with ``config.ekf``, else the matcher's),
+    the matcher's own chained poses, one Match per scan (None for the first), key flags."""
 
     poses: np.ndarray
+    matcher_poses: np.ndarray
     matches: list[Match | None]
     is_key: np.ndarray
     priors: np.ndarray | None
     config: OdometryConfig
     elapsed_s: float
     notes: list[str] = field(default_factory=list)
+    ekf: dict | None = None                          # what the filter did (counts), with config.ekf
 
 
 def matcher_function(name: str, coarse: bool) -> Callable[[Scan, Scan, np.ndarray], Match]:
@@ -93,6 +99,9 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
     cfg = config or OdometryConfig()
     if len(log) < 2:
         raise TofmapError("a scan log needs at least 2 scans", path=log.path)
+    if cfg.ekf and (log.imu is None or not len(log.imu.t)):
+        raise TofmapError(f"--ekf needs IMU samples; a {log.format} log has none (ToF recordings bring their "
+                          "navdata's)", path=log.path)
     match = matcher_function(cfg.matcher, cfg.uses_coarse())
     priors = noisy_priors(log, cfg.odom_noise, cfg.seed) if cfg.odom_noise is not None else None
     n = len(log)
@@ -107,7 +116,7 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
     for k in tqdm(range(1, n), desc=f"scan2d {cfg.matcher}", unit="scan", disable=not progress):
         guess = poses[k - 1] if priors is None else compose(poses[k - 1], priors[k])
         m = match(log.scans[key], log.scans[k], relative(poses[key], guess))
-        poses[k] = compose(poses[key], m.pose)
+        poses[k] = compose(poses[key], m.pose) if m.converged or priors is None else guess
         matches.append(m)
         moved = relative(poses[key], poses[k])
         if not cfg.keyscan or np.hypot(moved[0], moved[1]) > cfg.key_translation_m \
@@ -117,5 +126,28 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
     notes = []
     failed = sum(1 for m in matches[1:] if not m.converged)
     if failed:
-        notes.append(f"{failed} of {n - 1} matches did not converge (their pose is used; see scans.csv)")
-    return OdometryResult(poses, matches, is_key, priors, cfg, time.perf_counter() - started, notes)
+        used = "the prior's pose is used instead" if priors is not None else "their pose is used"
+        notes.append(f"{failed} of {n - 1} matches did not converge ({used}; see scans.csv)")
+    result = OdometryResult(poses, poses.copy(), matches, is_key, priors, cfg, time.perf_counter() - started, notes)
+    if cfg.ekf:
+        fuse_with_imu(log, result)
+    return result
+
+
+def fuse_with_imu(log: ScanLog, result: OdometryResult) -> None:
+    """Replace ``result.poses`` by the EKF's fusion of the matched increments with the log's
+    IMU (tofmap.scan2d.ekf2d.fuse_scan_matches; σ of each increment from its match's
+    residual, ``sigmas_from_matches``). The increments are those of consecutive scans of
+    the chained trajectory; with key scans, increments that share a key scan share its
+    match error, which the filter treats as independent."""
+    from tofmap.scan2d.ekf2d import fuse_scan_matches, sigmas_from_matches
+
+    sigmas = np.vstack([np.full((1, 2), np.nan), sigmas_from_matches(result.matches[1:])])
+    times = np.array([s.timestamp for s in log.scans])
+    fused = fuse_scan_matches(times, result.matcher_poses, sigmas, log.imu.t, log.imu.yaw_rate, log.imu.accel_xy)
+    result.poses = fused.states[:, :3].copy()
+    result.ekf = {"fused": bool(fused.fused), "increments_used": fused.increments_used,
+                  "increments_rejected": fused.increments_rejected, "increments_missing": fused.increments_missing,
+                  "unaided_intervals": fused.unaided_intervals}
+    if fused.increments_rejected:
+        result.notes.append(f"EKF: {fused.increments_rejected} increments failed the χ² gate (not used)")

@@ -11,10 +11,22 @@ from tofmap.scan2d.scan import Scan
 
 
 @dataclass
+class ImuSamples:
+    """Planar IMU samples on the scans' clock: ``t`` (M,) s, ``yaw_rate`` (M,) rad/s (dψ/dt),
+    ``accel_xy`` (M, 2) m/s², horizontal acceleration in the level frame that turns with
+    the heading (gravity removed), as tofmap.scan2d.ekf2d expects."""
+
+    t: np.ndarray
+    yaw_rate: np.ndarray
+    accel_xy: np.ndarray
+
+
+@dataclass
 class ScanLog:
     """Scans (time order) read from ``path``. ``odometry`` is (N, 4) t, x, y, θ (s, m, m, rad)
     when the log has odometry messages; ``pose_source`` says what the scans' poses are
-    (e.g. "corrected (CARMEN FLASER pose)" or "ground truth"), None when they have none."""
+    (e.g. "corrected (CARMEN FLASER pose)" or "ground truth"), None when they have none;
+    ``imu`` holds IMU samples when the source has them (ToF recordings' navdata)."""
 
     path: Path
     format: str
@@ -23,6 +35,7 @@ class ScanLog:
     pose_source: str | None = None
     report: ReadReport = field(default_factory=ReadReport)
     notes: list[str] = field(default_factory=list)
+    imu: ImuSamples | None = None
 
     def __len__(self) -> int:
         return len(self.scans)

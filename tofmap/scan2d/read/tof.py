@@ -12,6 +12,7 @@ NaN. The scan frame S is V: x forward (the body's heading), y left.
 
 The scan's ``pose`` is the ground truth (x, y, yaw) at the frame time when the
 recording has one (docs/conventions.md clocks: navdata time = camera time − offset).
+The log's ``imu`` is the navdata's gyro and accelerometer made planar (``planar_imu``).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from tqdm import tqdm
 
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.scan2d.read.log import ScanLog
+from tofmap.scan2d.read.log import ImuSamples, ScanLog
 from tofmap.scan2d.scan import Scan
 
 DEFAULT_BAND_M = 0.05
@@ -104,7 +105,21 @@ def read_tof_scans(path: str | Path, band_m: float = DEFAULT_BAND_M,
         raise TofmapError("no frame is covered by the navigation", path=path)
     notes = [f"band ±{band_m * 100:g} cm around the camera height, bearings every {np.degrees(angle_step_rad):g}°"
              f" over ±{np.degrees(half):.1f}°, levelled by the {nav.method} navigation's roll and pitch"]
-    return ScanLog(path, "tof", scans, None, "ground truth" if gt_poses is not None else None, report, notes)
+    return ScanLog(path, "tof", scans, None, "ground truth" if gt_poses is not None else None, report, notes,
+                   planar_imu(nav, offset))
+
+
+def planar_imu(nav, camera_offset_s: float) -> ImuSamples:
+    """The navigation's bias-corrected gyro and accelerometer as planar IMU samples on the
+    camera clock: yaw rate ψ̇ = (sin φ·ω_y + cos φ·ω_z)/cos θ (ZYX Euler rates) and the
+    specific force levelled by T = Ry(θ)·Rx(φ), whose horizontal part is the acceleration
+    in the level heading frame (gravity acts along z only there)."""
+    euler = nav.rotations().as_euler("ZYX")
+    pitch, roll = euler[:, 1], euler[:, 2]
+    w = nav.inputs.gyro
+    yaw_rate = (np.sin(roll) * w[:, 1] + np.cos(roll) * w[:, 2]) / np.cos(pitch)
+    f_level = Rotation.from_euler("YX", np.column_stack([pitch, roll])).apply(nav.inputs.accel)
+    return ImuSamples(nav.inputs.t + camera_offset_s, yaw_rate, f_level[:, :2])
 
 
 def _ground_truth_poses(rec, offset: float) -> np.ndarray | None:
