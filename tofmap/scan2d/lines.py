@@ -31,9 +31,10 @@ Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
    960-scan triangle end 9–17 cm off (with the ICP variants of this branch) instead of
    2.3 cm; on the cluttered CARMEN scans, where few segments are found, it is what keeps
    the match.
-With ``config.coarse`` the coarse search (``tofmap.scan2d.coarse``) proposes the
-starting poses when the initial guess may be far off; the start whose result overlays the
-scans best is kept.
+With ``config.coarse`` the coarse search (``tofmap.scan2d.coarse``) proposes starting
+poses (the initial guess competing) when the guess may be far off; each goes through the
+segment stage, and the one whose result overlays the scans best (truncated
+nearest-neighbour distance) is matched in full.
 """
 from __future__ import annotations
 
@@ -414,14 +415,17 @@ def match_lines(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config:
         from tofmap.scan2d.coarse import coarse_candidates
 
         starts = coarse_candidates(reference, current, also=starts)
-    best = None
-    tree = cKDTree(ref_pts) if len(starts) > 1 else None
-    for start in starts:
-        result = _from_start(reference, current, ref_pts, ref_segs, cur_pts, cur_segs, start, cfg)
-        score = _overlay_score(tree, cur_pts, result[0], cfg.icp.truncate_m) if tree is not None else 0.0
-        if best is None or score < best[0]:
-            best = (score, result)
-    pose, iterations, residual, converged, info = best[1]
+    start = starts[0]
+    if len(starts) > 1:
+        # each start through the segment stage only; the one overlaying the scans best goes on
+        tree = cKDTree(ref_pts)
+        segment_only = replace(cfg, refine="off")
+        scores = [_overlay_score(tree, cur_pts, _from_start(reference, current, ref_pts, ref_segs, cur_pts,
+                                                             cur_segs, s, segment_only)[0], cfg.icp.truncate_m)
+                  for s in starts]
+        start = starts[int(np.argmin(scores))]
+    pose, iterations, residual, converged, info = _from_start(reference, current, ref_pts, ref_segs, cur_pts,
+                                                              cur_segs, start, cfg)
     pose = np.array([pose[0], pose[1], float(wrap_angle(pose[2]))])
     info.update(segments_ref=len(ref_segs), segments_cur=len(cur_segs), starts=len(starts))
     return Match(pose=pose, iterations=int(iterations), time_s=time.perf_counter() - started,
