@@ -8,8 +8,10 @@ Public API::
 Extraction runs in scan order over the valid points of one scan (scanner frame, metres):
 break where consecutive points jump apart; in each run split recursively at the point
 farthest from the chord while it lies beyond ``split_threshold_m``; merge neighbouring
-pieces whose joint total-least-squares line keeps every point within that threshold; fit
-every segment by total least squares (PCA); keep segments with enough points and length.
+pieces (also across a break no wider than ``merge_gap_m``) whose joint total-least-squares
+line keeps every point within that threshold; fit every segment by total least squares
+(the scatter's minor eigenvector, from prefix sums); keep segments with enough points and
+length.
 
 Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
 1. both scans' segments; the current ones moved by ``initial``;
@@ -27,10 +29,10 @@ Matching (the current scan's pose in the reference frame, (x, y, ψ) m, m, rad):
    ICP starts from the segment pose and from the initial guess, and the result that
    overlays the scans better (truncated nearest-neighbour distance) is kept.
    Point-to-point pairs between two samplings of the same wall pull towards zero motion:
-   in the simulated lab room the refinement made single pairs slightly worse and a closed
-   960-scan triangle end 9–17 cm off (with the ICP variants of this branch) instead of
-   2.3 cm; on the cluttered CARMEN scans, where few segments are found, it is what keeps
-   the match.
+   in the simulated lab room refining every pair made single pairs slightly worse, and a
+   closed 960-scan triangle chained scan to scan ended 9–30 cm / up to 8.5° off (across
+   this branch's ICP variants) instead of 0.8 cm / 0.14°; on the cluttered CARMEN scans,
+   where few segments are found, the refinement is what keeps the match.
 With ``config.coarse`` the coarse search (``tofmap.scan2d.coarse``) proposes starting
 poses (the initial guess competing) when the guess may be far off; each goes through the
 segment stage, and the one whose result overlays the scans best (truncated
@@ -102,12 +104,6 @@ class Segment:
     n_points: int
     centroid: np.ndarray
     length: float
-
-    @property
-    def direction(self) -> np.ndarray:
-        """Unit vector from start to end."""
-        return (self.end - self.start) / self.length if self.length > 0 else np.array([-np.sin(self.alpha),
-                                                                                          np.cos(self.alpha)])
 
     def transformed(self, pose) -> "Segment":
         """The segment moved by pose (x, y, ψ): into the frame in which that pose is given."""
