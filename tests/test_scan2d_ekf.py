@@ -104,6 +104,17 @@ def test_a_blunder_is_gated_and_a_failed_match_is_bridged_by_the_imu():
     assert np.max(np.abs(res.states[:, :2] - clean.states[:, :2])) < 0.05
 
 
+def test_non_finite_imu_samples_are_left_out_and_counted():
+    ts, truth, matcher, sigmas, ti, yaw_rate, accel = _simulate(9)
+    clean = fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel)
+    yaw_rate, accel = yaw_rate.copy(), accel.copy()
+    yaw_rate[100] = np.nan
+    accel[2000, 1] = np.inf
+    res = fuse_scan_matches(ts, matcher, sigmas, ti, yaw_rate, accel)
+    assert res.imu_samples_dropped == 2 and np.all(np.isfinite(res.states))
+    assert np.max(np.abs(res.states[:, :2] - clean.states[:, :2])) < 0.01
+
+
 def test_scans_beyond_the_imu_are_predicted_at_constant_velocity_and_counted():
     ts, truth, matcher, sigmas, ti, yaw_rate, accel = _simulate(6)
     keep = ti < DURATION / 2

@@ -26,7 +26,8 @@ Public API::
   (``imu_times`` None or empty) the matcher trajectory is returned unfiltered, with velocities
   from its finite differences.
 - Returns ``Ekf2dResult``: ``states`` (N, 5) = (x, y, ψ, vx, vy) per scan, world frame, SI
-  (the filtered estimate at each scan's time), plus counts of what was used and skipped.
+  (the filtered estimate at each scan's time), plus counts of what was used and skipped
+  (IMU samples with a non-finite value are left out and counted).
 
 Model. State (x, y, ψ, v_B, b_ω, b_a): world position, yaw, the velocity in **body** axes, a
 gyro bias b_ω (rad/s; without it a consumer gyro's bias would turn every fused increment) and
@@ -60,7 +61,7 @@ from tofmap.errors import TofmapError
 from tofmap.scan2d.scan import Match, relative, wrap_angle
 
 # state layout: pose (x, y, ψ), body-frame velocity, gyro bias, accelerometer bias (body x, y);
-# then the clone of the previous pose
+# then the clone of the reference scan's pose
 P, PSI, V, B, BA = slice(0, 2), 2, slice(3, 5), 5, slice(6, 8)
 POSE, CLONE = slice(0, 3), slice(8, 11)
 N_AUG = 11
@@ -103,6 +104,7 @@ class Ekf2dResult:
     increments_rejected: int = 0       # failed the χ² gate
     increments_missing: int = 0        # non-finite σ (failed matches) or a reference not kept
     unaided_intervals: int = 0         # scan intervals without IMU samples (constant-velocity prediction)
+    imu_samples_dropped: int = 0       # IMU samples with a non-finite value, left out
     info: dict = field(default_factory=dict)
 
 
@@ -134,7 +136,7 @@ def _check(times, poses, sigmas, imu_times, yaw_rate, accel_xy):
         if yaw_rate is None or accel_xy is None or yaw_rate.shape != imu_times.shape \
                 or accel_xy.shape != (len(imu_times), 2):
             raise ValueError("imu_times (M,), yaw_rate (M,) and accel_xy (M, 2) must all be given and agree")
-        if not np.all(np.diff(imu_times) > 0):
+        if np.any(np.diff(imu_times) <= 0):
             k = int(np.flatnonzero(np.diff(imu_times) <= 0)[0]) + 1
             raise TofmapError(f"IMU times must increase (sample {k})", field="imu_times")
 
@@ -266,11 +268,16 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
     omega = None if yaw_rate is None else np.asarray(yaw_rate, dtype=float)
     acc = None if accel_xy is None else np.asarray(accel_xy, dtype=float)
     _check(times, poses, sigmas, imu_t, omega, acc)
+    dropped = 0
+    if imu_t is not None and len(imu_t):
+        finite = np.isfinite(imu_t) & np.isfinite(omega) & np.all(np.isfinite(acc), axis=1)
+        dropped = int(np.sum(~finite))
+        imu_t, omega, acc = imu_t[finite], omega[finite], acc[finite]
     ref = np.arange(len(times)) - 1 if reference_index is None else np.asarray(reference_index, dtype=int)
     if ref.shape != times.shape or np.any(ref[1:] < 0) or np.any(ref[1:] >= np.arange(1, len(times))):
         raise ValueError("reference_index must give, for every scan k ≥ 1, an earlier scan (0 ≤ r < k)")
     if imu_t is None or len(imu_t) == 0 or len(times) == 0:
-        return Ekf2dResult(states=_matcher_states(times, poses), fused=False)
+        return Ekf2dResult(states=_matcher_states(times, poses), fused=False, imu_samples_dropped=dropped)
 
     x = np.zeros(N_AUG)
     x[POSE] = poses[0]
@@ -300,5 +307,5 @@ def fuse_scan_matches(times, match_poses, match_sigmas, imu_times=None, yaw_rate
             x, cov = _clone(x, cov)
             cloned = k
     return Ekf2dResult(states=out, fused=True, increments_used=used, increments_rejected=rejected,
-                       increments_missing=missing, unaided_intervals=unaided,
+                       increments_missing=missing, unaided_intervals=unaided, imu_samples_dropped=dropped,
                        info={"gyro_bias_rad_s": float(x[B]), "accel_bias_m_s2": x[BA].tolist()})
