@@ -124,17 +124,16 @@ def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
                        & (ap[1:] > ap[:-1]) & (ap[1:] - ap[:-1] < np.pi))
     n = len(reference.ranges)
     a0, da = reference.angle_min, reference.angle_step
-    lo = np.maximum(np.ceil((ap[j] - a0) / da), 0).astype(int)
-    hi = np.minimum(np.floor((ap[j + 1] - a0) / da), n - 1).astype(int)
-    counts = np.maximum(hi - lo + 1, 0)
+    a_lo, a_hi, r_lo = ap[j], ap[j + 1], rp[j]
+    slope = (rp[j + 1] - r_lo) / (a_hi - a_lo)             # dr/dξ along each pair
+    lo = np.maximum(np.ceil((a_lo - a0) / da), 0).astype(np.int64)
+    counts = np.maximum(np.minimum(np.floor((a_hi - a0) / da), n - 1).astype(np.int64) - lo + 1, 0)
     out = np.full(n, np.inf)
     total = int(counts.sum())
     if total:
         pair = np.repeat(np.arange(len(j)), counts)
-        k = lo[pair] + np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
-        jj = j[pair]
-        f = (a0 + k * da - ap[jj]) / (ap[jj + 1] - ap[jj])
-        np.minimum.at(out, k, rp[jj] + f * (rp[jj + 1] - rp[jj]))
+        k = np.arange(total) - (np.cumsum(counts) - counts - lo)[pair]
+        np.minimum.at(out, k, r_lo[pair] + slope[pair] * (a0 + k * da - a_lo[pair]))
     out[~np.isfinite(out)] = np.nan
     return out
 
