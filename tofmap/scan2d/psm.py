@@ -67,6 +67,7 @@ class PolarScan:
     region: np.ndarray
     angle_min: float
     angle_step: float
+    xy: np.ndarray              # (2, n) the filtered returns as points, scanner frame (NaN where empty)
 
     @property
     def valid(self) -> np.ndarray:
@@ -108,16 +109,18 @@ def prepare(scan: Scan, config: PSMConfig) -> PolarScan:
         raise ValueError("PSM needs evenly spaced, increasing bearings")
     r = np.where(scan.valid, scan.ranges, np.nan).astype(float)
     r = median_filter(r, config.median_window)
-    return PolarScan(r, a, segment_regions(r, config.max_diff_m), float(a[0]), float(step))
+    return PolarScan(r, a, segment_regions(r, config.max_diff_m), float(a[0]), float(step),
+                     np.vstack([r * np.cos(a), r * np.sin(a)]))
 
 
 def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
     """The current scan seen from the reference origin, at the reference bearings:
     ranges (n_ref,) with NaN where no region of the current scan covers the bearing."""
     x, y, psi = pose
-    r, xi = current.ranges, current.angles
-    px = r * np.cos(xi + psi) + x
-    py = r * np.sin(xi + psi) + y
+    c, s = np.cos(psi), np.sin(psi)
+    qx, qy = current.xy
+    px = c * qx - s * qy + x                # = r cos(ξ + ψ) + x
+    py = s * qx + c * qy + y                # = r sin(ξ + ψ) + y
     rp = np.hypot(px, py)
     ap = np.arctan2(py, px)
     j = np.flatnonzero(np.isfinite(rp[:-1]) & np.isfinite(rp[1:]) & (current.region[:-1] == current.region[1:])
