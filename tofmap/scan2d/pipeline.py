@@ -53,6 +53,7 @@ class OdometryResult:
     matcher_poses: np.ndarray
     matches: list[Match | None]
     is_key: np.ndarray
+    references: np.ndarray                           # (N,) the scan each scan was matched against (row 0: 0)
     priors: np.ndarray | None
     config: OdometryConfig
     elapsed_s: float
@@ -111,11 +112,13 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
     matches: list[Match | None] = [None]
     is_key = np.zeros(n, bool)
     is_key[0] = True
+    references = np.zeros(n, dtype=int)
     key = 0
     started = time.perf_counter()
     for k in tqdm(range(1, n), desc=f"scan2d {cfg.matcher}", unit="scan", disable=not progress):
         guess = poses[k - 1] if priors is None else compose(poses[k - 1], priors[k])
         m = match(log.scans[key], log.scans[k], relative(poses[key], guess))
+        references[k] = key
         poses[k] = compose(poses[key], m.pose) if m.converged or priors is None else guess
         matches.append(m)
         moved = relative(poses[key], poses[k])
@@ -128,26 +131,26 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
     if failed:
         used = "the prior's pose is used instead" if priors is not None else "their pose is used"
         notes.append(f"{failed} of {n - 1} matches did not converge ({used}; see scans.csv)")
-    result = OdometryResult(poses, poses.copy(), matches, is_key, priors, cfg, time.perf_counter() - started, notes)
+    result = OdometryResult(poses, poses.copy(), matches, is_key, references, priors, cfg,
+                            time.perf_counter() - started, notes)
     if cfg.ekf:
         fuse_with_imu(log, result)
     return result
 
 
 def fuse_with_imu(log: ScanLog, result: OdometryResult) -> None:
-    """Replace ``result.poses`` by the EKF's fusion of the matched increments with the log's
-    IMU (tofmap.scan2d.ekf2d.fuse_scan_matches; σ of each increment from its match's
-    residual, ``sigmas_from_matches``). The increments are those of consecutive scans of
-    the chained trajectory; with key scans, increments that share a key scan share its
-    match error, which the filter treats as independent."""
+    """Replace ``result.poses`` by the EKF's fusion of the matches with the log's IMU
+    (tofmap.scan2d.ekf2d.fuse_scan_matches; each scan's match against its key scan is the
+    measurement, ``reference_index``; σ from the match's residual, ``sigmas_from_matches``;
+    non-converged matches are not used)."""
     from tofmap.scan2d.ekf2d import fuse_scan_matches, sigmas_from_matches
 
-    sigmas = np.vstack([np.full((1, 2), np.nan), sigmas_from_matches(result.matches[1:])])
     times = np.array([s.timestamp for s in log.scans])
-    fused = fuse_scan_matches(times, result.matcher_poses, sigmas, log.imu.t, log.imu.yaw_rate, log.imu.accel_xy)
+    fused = fuse_scan_matches(times, result.matcher_poses, sigmas_from_matches(result.matches), log.imu.t,
+                              log.imu.yaw_rate, log.imu.accel_xy, reference_index=result.references)
     result.poses = fused.states[:, :3].copy()
     result.ekf = {"fused": bool(fused.fused), "increments_used": fused.increments_used,
                   "increments_rejected": fused.increments_rejected, "increments_missing": fused.increments_missing,
                   "unaided_intervals": fused.unaided_intervals}
     if fused.increments_rejected:
-        result.notes.append(f"EKF: {fused.increments_rejected} increments failed the χ² gate (not used)")
+        result.notes.append(f"EKF: {fused.increments_rejected} matches failed the χ² gate (not used)")
