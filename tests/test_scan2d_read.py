@@ -15,7 +15,7 @@ from tofmap.errors import TofmapError
 from tofmap.scan2d.icp2d import match_icp
 from tofmap.scan2d.psm import match_psm
 from tofmap.scan2d.read import detect_format, read_scans
-from tofmap.scan2d.read.carmen import carmen_angles, read_carmen
+from tofmap.scan2d.read.carmen import read_carmen
 from tofmap.scan2d.read.text import read_scan_text, write_scan_text
 from tofmap.scan2d.read.tof import cut_scan, level_rotation
 from tofmap.scan2d.scan import relative
