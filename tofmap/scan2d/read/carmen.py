@@ -22,7 +22,7 @@ import numpy as np
 
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.scan2d.read.log import ScanLog
+from tofmap.scan2d.read.log import ScanLog, is_number
 from tofmap.scan2d.scan import Scan
 
 MAX_RANGE_REPEATS = 10
@@ -108,7 +108,7 @@ def _flaser(parts: list[str], path: Path, line: int) -> tuple[float, np.ndarray,
     try:
         ranges = np.array(parts[2:2 + n], dtype=float)
     except ValueError:
-        bad = next(k for k, v in enumerate(parts[2:2 + n]) if not _is_number(v))
+        bad = next(k for k, v in enumerate(parts[2:2 + n]) if not is_number(v))
         raise TofmapError(f"range '{parts[2 + bad]}' is not a number", path=path, line=line,
                           field=f"range {bad + 1}") from None
     names = ("x", "y", "theta")
@@ -125,11 +125,3 @@ def _odom(parts: list[str], path: Path, line: int) -> tuple[float, float, float,
                           path=path, line=line)
     x, y, th = (_float(parts[k], path, line, n) for k, n in ((1, "x"), (2, "y"), (3, "theta")))
     return _float(parts[7], path, line, "ipc_timestamp"), x, y, th
-
-
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return False

@@ -43,3 +43,12 @@ class ScanLog:
     @property
     def has_poses(self) -> bool:
         return bool(self.scans) and all(s.pose is not None for s in self.scans)
+
+
+def is_number(v: str) -> bool:
+    """Whether a log field parses as a float (to name the first bad field of a line)."""
+    try:
+        float(v)
+        return True
+    except ValueError:
+        return False

@@ -19,7 +19,7 @@ import numpy as np
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.scan2d.read.log import ScanLog
+from tofmap.scan2d.read.log import ScanLog, is_number
 from tofmap.scan2d.scan import Scan
 
 HEADER = "# tofmap scan2d text: timestamp angle_min angle_increment r1 … rn [; x y theta]  (s, rad, rad, m)"
@@ -29,16 +29,8 @@ def _numbers(fields: list[str], path: Path, line: int, names) -> np.ndarray:
     try:
         return np.array(fields, dtype=float)
     except ValueError:
-        k = next(k for k, v in enumerate(fields) if not _is_number(v))
+        k = next(k for k, v in enumerate(fields) if not is_number(v))
         raise TofmapError(f"'{fields[k]}' is not a number", path=path, line=line, field=names(k)) from None
-
-
-def _is_number(v: str) -> bool:
-    try:
-        float(v)
-        return True
-    except ValueError:
-        return False
 
 
 def read_scan_text(path: str | Path, lenient: bool = False) -> ScanLog:
