@@ -20,7 +20,7 @@ def demo_run(method: int = 4, mesh: str = "tsdf", scene: bool = True) -> Path:
     """A run folder of data/demo by ``method`` (write_run), evaluated against the
     ground truth and (``scene``) scene.ply (evaluation.json with ``map``). Treat it as read-only:
     tests that change a run copy it first."""
-    from tofmap.evaluation.run import evaluate_run
+    from tofmap.evaluation.run import evaluate_against_recording
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, register_recording, write_run
@@ -30,9 +30,7 @@ def demo_run(method: int = 4, mesh: str = "tsdf", scene: bool = True) -> Path:
     rec = open_recording(DEMO)
     cfg, map_cfg = RegistrationConfig(method=method), MapConfig(mesh=mesh)
     write_run(out, register_recording(rec, cfg, map_cfg, progress=False), rec, cfg, map_cfg, started)
-    evaluate_run(out, rec.ground_truth, gt_frame="body", T_body_camera=rec.camera.T_body_camera,
-                 time_offset=rec.camera_offset_s, plot=False, scene=DEMO / "scene.ply" if scene else None,
-                 fov_deg=tuple(rec.camera.fov_deg), range_m=tuple(rec.camera.range_m))
+    evaluate_against_recording(out, rec, plot=False, scene="auto" if scene else None)
     return out
 
 

@@ -44,6 +44,40 @@ def test_load_run_names_the_one_missing_file_and_bad_json(tmp_path):
         tofmap.load_run(out2)
 
 
+def _broken_run(tmp_path, name, edit):
+    out = copy_run(demo_run(), tmp_path / name)
+    edit(out)
+    return out
+
+
+def test_load_run_rejects_malformed_files_naming_the_file_and_the_fault(tmp_path):
+    frames = pd.read_csv(demo_run() / "frames.csv")
+    evaluation = json.loads((demo_run() / "evaluation.json").read_text())
+    cases = {
+        "evaluation.json": [  # (what is written, what the error says)
+            (json.dumps([1, 2]), "a JSON list, expected an object"),
+            (json.dumps(evaluation | {"ate_rmse_m": "big"}), "not a number"),
+            (json.dumps({k: v for k, v in evaluation.items() if k != "frames_evaluated"}), "'frames_evaluated' missing"),
+            (json.dumps(evaluation | {"map": {"accuracy_mean_m": 0.02}}), "'map' lacks accuracy_median_m"),
+            (json.dumps(evaluation | {"map": [0.02]}), "field 'map' is not an object"),
+        ],
+        "frames.csv": [
+            (",".join(frames.columns) + "\n", "a header but no rows"),
+            ("", "not a readable CSV table"),
+            (frames.drop(columns=["icp_accepted", "fitness"]).to_csv(index=False),
+             "column(s) fitness, icp_accepted missing"),
+        ],
+        "nav_states.csv": [("t,roll\n1,0\n", "column(s) x, y, z, qx, qy, qz, qw missing")],
+        "summary.json": [(json.dumps(["method", 4]), "not a tofmap run summary")],
+    }
+    for k, (name, variants) in enumerate(cases.items()):
+        for i, (text, says) in enumerate(variants):
+            out = _broken_run(tmp_path, f"{k}_{i}", lambda o: (o / name).write_text(text))
+            with pytest.raises(TofmapError) as exc:
+                tofmap.load_run(out)
+            assert str(exc.value).startswith(f"{out / name}: ") and says in str(exc.value), (name, str(exc.value))
+
+
 def test_load_run_reads_every_part_typed():
     out = demo_run()
     run = tofmap.load_run(out)

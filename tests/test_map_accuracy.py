@@ -13,6 +13,8 @@ from scipy.spatial.transform import Rotation
 from demo_runs import DEMO, ROOT, copy_run, demo_run
 from tofmap.evaluation.map_accuracy import (evaluate_map, map_accuracy, raycasting_scene, sample_surface,
                                             visible_mask)
+from tofmap.errors import TofmapError
+from tofmap.evaluation.run import format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.trajectory import Trajectory
 
@@ -127,6 +129,31 @@ def test_evaluate_map_puts_the_map_into_the_scene_by_the_first_pose():
     assert res["accuracy_mean_m"] == pytest.approx(0.01, abs=1e-5) and res["completeness_2cm"] > 0.999
 
 
+def test_a_scene_nothing_of_which_is_visible_is_an_error_naming_it(tmp_path):
+    """The wrong scene.ply (here: the floor 100 m away from the true camera) has no visible
+    surface, so completeness is undefined: evaluate_map says so instead of scoring it."""
+    gt = Trajectory.from_matrices([0.0, 1.0], np.repeat(looking_down(), 2, axis=0))
+    write_point_cloud(tmp_path / "map.ply", o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        np.random.default_rng(0).uniform(-1, 1, (500, 3)) * [1, 1, 0])))
+    o3d.io.write_triangle_mesh(str(tmp_path / "scene.ply"), floor().translate([100.0, 0.0, 0.0]))
+    assert map_accuracy(np.zeros((1, 3)), floor().translate([100.0, 0, 0]), gt.matrices(), FOV,
+                        RANGE)["completeness_5cm"] is None  # the low-level measure: undefined, not 0
+    with pytest.raises(TofmapError, match="no part of scene.ply is visible from the true poses") as exc:
+        evaluate_map(tmp_path / "map.ply", tmp_path / "scene.ply", gt, gt, FOV, RANGE)
+    assert str(tmp_path / "scene.ply") in str(exc.value) and "this recording's scene?" in str(exc.value)
+
+
+def test_format_evaluation_shows_undefined_completeness_as_n_a():
+    d = {"ate": {"alignment": {"method": "se3"}, "rmse": 0.1, "mean": 0.1, "median": 0.1, "max": 0.1},
+         "rpe": {"delta": 1, "delta_unit": "frames", "translation": {"rmse": 0.01}, "rotation": {"rmse": 0.1}},
+         "drift": {"drift_percent": None, "path_length_m": 0.1, "end_error_m": 0.1},
+         "compared": {"association": {"mode": "interpolate", "max_dt_s": 0.02}},
+         "frames_evaluated": 2, "frames_estimated": 2, "plot": None,
+         "map": {"accuracy_mean_m": 0.02, "accuracy_p90_m": 0.04, "completeness_2cm": None, "completeness_5cm": None}}
+    line = next(x for x in format_evaluation(d) if x.startswith("map against the scene"))
+    assert "completeness n/a within 2 cm, n/a within 5 cm" in line
+
+
 @pytest.mark.slow
 def test_cli_evaluate_scene_writes_map_accuracy(tmp_path):
     out = copy_run(demo_run(method=1, mesh="none", scene=False), tmp_path / "run")
@@ -140,3 +167,8 @@ def test_cli_evaluate_scene_writes_map_accuracy(tmp_path):
     assert m["surface_samples_visible"] > 10_000 and m["alignment"] == "first"
     r = subprocess.run(cli + ["--scene", str(tmp_path / "none.ply")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "scene mesh not found" in r.stderr and "Traceback" not in r.stderr
+    elsewhere = tmp_path / "elsewhere.ply"  # another recording's scene: nothing of it in view
+    o3d.io.write_triangle_mesh(str(elsewhere), o3d.io.read_triangle_mesh(str(DEMO / "scene.ply")).translate([50, 0, 0]))
+    r = subprocess.run(cli + ["--scene", str(elsewhere), "--no-plot"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert f"{elsewhere}: no part of elsewhere.ply is visible from the true poses" in r.stderr

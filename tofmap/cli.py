@@ -199,60 +199,13 @@ def evaluate(out: Path, gt_path: Path | None, gt_frame: str, time_offset: float 
              scene: Path | None):
     """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift
     (and, with --scene, the map against the true surface)."""
-    from tofmap.evaluation.run import evaluate_run, format_evaluation
-    from tofmap.read.recording import open_recording
+    from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 
-    if not (out / "trajectory.tum").exists():
-        raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
-    camera = None
-    if gt_path is None:
-        gt_path = _recording_ground_truth(out)
-    if gt_frame == "auto":
-        try:
-            head = "".join(line for line in gt_path.read_text().splitlines()[:5] if line.startswith("#"))
-        except OSError as exc:
-            raise TofmapError(f"cannot read the ground truth: {exc.strerror}", path=gt_path) from None
-        gt_frame = "body" if "world <- body" in head else "camera"
-    T_body_camera = None
-    offset = 0.0
-    summary_path = out / "summary.json"
-    if summary_path.exists():
-        try:
-            summary = json.loads(summary_path.read_text())
-            rec_path = Path(summary["recording"])
-            used_offset = summary["config"]["time_offset_s"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise TofmapError(f"not a tofmap register summary ({exc})", path=summary_path) from None
-        if rec_path.exists():
-            rec = open_recording(rec_path)
-            T_body_camera, offset, camera = rec.camera.T_body_camera, rec.camera_offset_s, rec.camera
-        else:
-            click.echo(f"note: the recording {rec_path} is not there: default camera mounting, clock offset 0 s",
-                       err=True)
-        if used_offset is not None:  # the offset the registration was run with
-            offset = used_offset
-    if time_offset is not None:
-        offset = time_offset
-    view = {} if camera is None else {"fov_deg": tuple(camera.fov_deg), "range_m": tuple(camera.range_m)}
-    result = evaluate_run(out, gt_path, gt_frame=gt_frame, T_body_camera=T_body_camera, time_offset=offset,
-                          plot=not no_plot, scene=scene, **view)
+    result = evaluate_against_recording(out, ground_truth=gt_path, gt_frame=gt_frame, time_offset=time_offset,
+                                        scene=scene, plot=not no_plot)
     for line in format_evaluation(result):
         click.echo(line)
     click.echo(f"wrote {out}/evaluation.json" + ("" if no_plot else f", {out}/trajectory_top.png"))
-
-
-def _recording_ground_truth(out: Path) -> Path:
-    """The ground-truth file of the recording run OUT was made from (summary.json names it)."""
-    try:
-        rec_path = Path(json.loads((out / "summary.json").read_text())["recording"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise TofmapError(f"cannot tell the run's recording from summary.json ({exc}): give --ground-truth",
-                          path=out) from None
-    for name in ("groundtruth.tum", "groundtruth.txt"):
-        if (rec_path / name).exists():
-            return rec_path / name
-    raise TofmapError("the run's recording has no groundtruth.tum or groundtruth.txt: give --ground-truth",
-                      path=rec_path)
 
 
 @cli.command()

@@ -12,7 +12,7 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.atomic import atomic_write_text
-from tofmap.evaluation.run import evaluate_run, format_evaluation
+from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.inspect.report import write_report
 from tofmap.read.info import format_summary, summarise
@@ -67,12 +67,8 @@ def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
     yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), out)
     if rec.ground_truth is not None:
         yield ""
-        gt_frame = "body" if (Path(rec.path) / "groundtruth.tum").exists() else "camera"
-        scene = Path(rec.path) / "scene.ply"  # simulated recordings: the true surface, for the map's accuracy
-        evaluation = evaluate_run(out, rec.ground_truth, gt_frame=gt_frame, T_body_camera=rec.camera.T_body_camera,
-                                  time_offset=rec.camera_offset_s, scene=scene if scene.exists() else None,
-                                  fov_deg=tuple(rec.camera.fov_deg), range_m=tuple(rec.camera.range_m))
-        yield from format_evaluation(evaluation)
+        # the recording's ground truth, and its scene.ply (simulations) for the map's accuracy
+        yield from format_evaluation(evaluate_against_recording(out, rec))
         write_point_cloud(out / "groundtruth_map.ply", ground_truth_map(rec))
         yield "wrote groundtruth_map.ply: the frames placed by the ground truth, to compare with map.ply"
     yield ""

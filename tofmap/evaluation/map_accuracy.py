@@ -140,7 +140,8 @@ def evaluate_map(map_path: str | Path, scene_path: str | Path, est: Trajectory, 
     """Map accuracy of the point cloud ``map_path`` against the mesh ``scene_path``.
     ``est`` and ``gt`` are matched camera trajectories (T_WC, as ``associate`` returns
     them): the map is put into the scene frame by their first-pose alignment, and the
-    true poses ``gt`` decide what was visible."""
+    true poses ``gt`` decide what was visible. TofmapError where nothing of the scene is
+    visible from them (not the recording's scene, or a wrong field of view or range)."""
     map_path, scene_path = Path(map_path), Path(scene_path)
     if not map_path.exists():
         raise TofmapError("no map to evaluate: the run wrote no map.ply", path=map_path)
@@ -154,5 +155,9 @@ def evaluate_map(map_path: str | Path, scene_path: str | Path, est: Trajectory, 
         raise TofmapError("the map has no points", path=map_path)
     T = first_pose_alignment(est.matrices()[0], gt.matrices()[0])
     result = map_accuracy(align_map(points, T), mesh, gt.matrices(), fov_deg, range_m)
+    if result["surface_samples_visible"] == 0:
+        raise TofmapError(f"no part of {scene_path.name} is visible from the true poses (field of view "
+                          f"{fov_deg[0]:g}° × {fov_deg[1]:g}°, range {range_m[0]:g}–{range_m[1]:g} m): is it this "
+                          "recording's scene?", path=scene_path)
     return result | {"map": str(map_path), "scene": str(scene_path), "alignment": "first",
                      "T_scene_map": T.tolist(), "fov_deg": list(fov_deg), "range_m": list(range_m)}

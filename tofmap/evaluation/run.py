@@ -4,6 +4,10 @@ Compares camera poses T_WC: the estimate ``OUT/trajectory.tum`` (world ← camer
 clock) against a ground-truth TUM file of camera poses, or of body poses T_WB
 (simulated recordings' ``groundtruth.tum``, navdata clock) turned into camera poses
 T_WC = T_WB · T_BC. Writes ``OUT/evaluation.json`` and ``OUT/trajectory_top.png``.
+
+``evaluate_against_recording`` takes everything from the run's recording (its ground
+truth file, what that tracks, the mounting, the clock offset, scene.ply); ``evaluate_run``
+takes each explicitly.
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ from tofmap.errors import TofmapError
 from tofmap.evaluation.map_accuracy import evaluate_map
 from tofmap.evaluation.plots import plot_trajectory_top
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate, drift_percent, end_point_error, rpe
-from tofmap.read.recording import DEFAULT_T_BODY_CAMERA
+from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, Recording, open_recording
 from tofmap.trajectory import Trajectory, read_tum
 
 EVALUATION_FILE = "evaluation.json"
@@ -35,7 +39,8 @@ def _body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
 def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_name: str = "trajectory.tum",
                  gt_frame: str = "camera", T_body_camera=None, time_offset: float = 0.0, plot: bool = True,
                  mode: str = "interpolate", max_dt: float = 0.02, scene: str | Path | None = None,
-                 fov_deg: tuple[float, float] = (62.0, 45.0), range_m: tuple[float, float] = (0.1, 4.0)) -> dict:
+                 fov_deg: tuple[float, float] = (62.0, 45.0), range_m: tuple[float, float] = (0.1, 4.0),
+                 notes: list[str] | None = None) -> dict:
     """ATE (SE(3)-aligned), RPE (1 frame) and drift (first-pose aligned) of
     ``out/est_name`` against ``ground_truth``; writes ``out/evaluation.json`` (and
     ``out/trajectory_top.png`` if ``plot``) and returns the same dict.
@@ -47,7 +52,8 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
     ``mode``, ``max_dt`` (s): the association, see ``associate``. ``scene``: a mesh of
     the true surface (simulated recordings' scene.ply): adds ``map``, the accuracy and
     completeness of ``out/map.ply`` (``tofmap.evaluation.map_accuracy``; the camera's
-    field of view ``fov_deg`` and range ``range_m`` decide what it could see)."""
+    field of view ``fov_deg`` and range ``range_m`` decide what it could see). ``notes``:
+    lines stored with the result (``notes``) and printed by ``format_evaluation``."""
     out = Path(out)
     est_path = out / est_name
     est = read_tum(est_path)
@@ -102,6 +108,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         "drift": {"alignment": "first", "end_error_m": end_point_error(est_m, gt_m, align="first"),
                   "path_length_m": path_length, "drift_percent": drift},
         "plot": None,
+        "notes": list(notes or []),
     }
     if scene is not None:
         d["map"] = evaluate_map(out / "map.ply", scene, est_m, gt_m, fov_deg, range_m)
@@ -114,6 +121,89 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         d["plot"] = PLOT_FILE
     atomic_write_text(out / EVALUATION_FILE, json.dumps(d, indent=2) + "\n")
     return d
+
+
+def ground_truth_file(rec: Recording) -> Path | None:
+    """The recording's ground-truth file: ``recording.toml``'s ``[ground_truth] file``, else
+    ``groundtruth.tum`` or ``groundtruth.txt`` beside it (as ``open_recording`` reads it); None
+    without one."""
+    folder = Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent
+    name = rec.meta.get("ground_truth", {}).get("file")
+    return next((folder / n for n in ([name] if name else ["groundtruth.tum", "groundtruth.txt"])
+                 if (folder / n).is_file()), None)
+
+
+def ground_truth_frame(gt_path: str | Path) -> str:
+    """What a TUM ground truth tracks: "body" where its header (the first 5 lines' comments)
+    says ``world <- body`` (tofmap's simulations), else "camera" (TUM RGB-D)."""
+    try:
+        with open(gt_path, encoding="utf-8", errors="replace") as f:
+            head = "".join(line for _, line in zip(range(5), f) if line.startswith("#"))
+    except OSError as exc:
+        raise TofmapError(f"cannot read the ground truth: {exc.strerror}", path=gt_path) from None
+    return "body" if "world <- body" in head else "camera"
+
+
+def _run_summary(out: Path) -> dict | None:
+    path = out / "summary.json"
+    if not path.exists():
+        return None
+    try:
+        s = json.loads(path.read_text())
+        return {"recording": Path(s["recording"]), "time_offset_s": (s.get("config") or {}).get("time_offset_s")}
+    except (ValueError, KeyError, TypeError) as exc:
+        raise TofmapError(f"not a tofmap register summary ({exc})", path=path) from None
+
+
+def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | None = None,
+                               ground_truth: str | Path | None = None, gt_frame: str = "auto",
+                               time_offset: float | None = None, scene: str | Path | None = "auto",
+                               plot: bool = True) -> dict:
+    """``evaluate_run`` of the run folder ``out`` against its recording ``rec`` (default: the
+    one ``out/summary.json`` names), everything taken from the recording unless given:
+
+    - ``ground_truth``: ``ground_truth_file(rec)``; ``gt_frame`` "auto": ``ground_truth_frame``;
+    - the mounting T_body_camera and the camera's field of view and range: ``rec.camera``;
+    - ``time_offset`` (camera − ground-truth clock, s): the offset the registration used
+      (``summary.json`` ``config.time_offset_s``), else the recording's known offset;
+    - ``scene`` "auto": the recording's ``scene.ply`` where there is one (simulations); None: no
+      map accuracy; a path: that mesh.
+
+    Where the recording is gone, the default mounting and offset 0 s are used and said in
+    the result's ``notes`` (also in evaluation.json)."""
+    out = Path(out)
+    if not (out / "trajectory.tum").exists():
+        raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
+    summary = _run_summary(out)
+    notes = []
+    if rec is None and summary is not None:
+        if summary["recording"].exists():
+            rec = open_recording(summary["recording"])
+        else:
+            notes.append(f"the recording {summary['recording']} is not there: default camera mounting, "
+                         "clock offset 0 s")
+    elif rec is not None and not isinstance(rec, Recording):
+        rec = open_recording(rec)
+    if ground_truth is None:
+        if rec is None:
+            raise TofmapError("cannot tell the run's recording (no summary.json, or its recording is gone): give "
+                              "the ground truth", path=out)
+        ground_truth = ground_truth_file(rec)
+        if ground_truth is None:
+            raise TofmapError("the run's recording has no ground truth (recording.toml [ground_truth] file, "
+                              "groundtruth.tum or groundtruth.txt): give it", path=rec.path)
+    if gt_frame == "auto":
+        gt_frame = ground_truth_frame(ground_truth)
+    if time_offset is None:
+        used = summary["time_offset_s"] if summary is not None else None
+        time_offset = used if used is not None else (rec.camera_offset_s if rec is not None else 0.0)
+    if isinstance(scene, str) and scene == "auto":
+        folder = None if rec is None else (Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent)
+        scene = folder / "scene.ply" if folder is not None and (folder / "scene.ply").exists() else None
+    view = {} if rec is None else {"T_body_camera": rec.camera.T_body_camera, "fov_deg": tuple(rec.camera.fov_deg),
+                                   "range_m": tuple(rec.camera.range_m)}
+    return evaluate_run(out, ground_truth, gt_frame=gt_frame, time_offset=time_offset, plot=plot, scene=scene,
+                        notes=notes, **view)
 
 
 def format_evaluation(d: dict) -> list[str]:
@@ -135,10 +225,12 @@ def format_evaluation(d: dict) -> list[str]:
     ]
     m = d.get("map")
     if m:
+        pct = lambda v: "n/a" if v is None else f"{v * 100:.1f} %"  # noqa: E731 (None: nothing visible)
         lines.append(f"map against the scene (first-pose aligned): accuracy mean {m['accuracy_mean_m'] * 100:.2f} cm, "
                      f"90th percentile {m['accuracy_p90_m'] * 100:.2f} cm; completeness "
-                     f"{m['completeness_2cm'] * 100:.1f} % within 2 cm, {m['completeness_5cm'] * 100:.1f} % within "
+                     f"{pct(m['completeness_2cm'])} within 2 cm, {pct(m['completeness_5cm'])} within "
                      f"5 cm of the visible surface")
+    lines += [f"note: {n}" for n in d.get("notes", [])]
     lines += [
         f"wrote {EVALUATION_FILE}" + (f", {d['plot']}" if d["plot"] else ""),
     ]

@@ -25,6 +25,13 @@ from tofmap.evaluation.trajectory import align_trajectory, associate
 from tofmap.trajectory import Trajectory, read_tum
 
 REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
+#: frames.csv columns the plots and the report read (``tofmap.registration.methods.frame_row``)
+FRAME_COLUMNS = ("frame", "t", "source", "fitness", "rmse_m", "icp_accepted", "degenerate_directions", "nav_covered")
+#: nav_states.csv columns the attitude plot reads (``tofmap.nav.outputs.write_states``)
+NAV_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
+#: evaluation.json ``map`` fields the report shows (``tofmap.evaluation.map_accuracy``)
+MAP_FIELDS = ("accuracy_mean_m", "accuracy_median_m", "accuracy_p90_m", "completeness_2cm", "completeness_5cm",
+              "surface_samples_visible", "alignment", "scene")
 PLOTS_DIR = "plots"
 
 
@@ -87,12 +94,26 @@ class Evaluation:
 
     @classmethod
     def from_dict(cls, d: dict, path: Path) -> "Evaluation":
+        if not isinstance(d, dict):
+            raise TofmapError(f"not a tofmap evaluation (a JSON {type(d).__name__}, expected an object)", path=path)
         try:
-            return cls(ate_rmse_m=d["ate_rmse_m"], rpe_trans_rmse_m=d["rpe_trans_rmse_m"],
-                       rpe_rot_rmse_deg=d["rpe_rot_rmse_deg"], drift_percent=d.get("drift_percent"),
-                       frames_evaluated=d["frames_evaluated"], map=d.get("map"), raw=d)
+            drift = d.get("drift_percent")
+            ev = cls(ate_rmse_m=float(d["ate_rmse_m"]), rpe_trans_rmse_m=float(d["rpe_trans_rmse_m"]),
+                     rpe_rot_rmse_deg=float(d["rpe_rot_rmse_deg"]),
+                     drift_percent=None if drift is None else float(drift),
+                     frames_evaluated=int(d["frames_evaluated"]), map=d.get("map"), raw=d)
         except KeyError as exc:
             raise TofmapError(f"not a tofmap evaluation (field {exc} missing)", path=path) from None
+        except (TypeError, ValueError) as exc:
+            raise TofmapError(f"not a tofmap evaluation (a field is not a number: {exc})", path=path) from None
+        if ev.map is not None:
+            if not isinstance(ev.map, dict):
+                raise TofmapError("not a tofmap evaluation: field 'map' is not an object", path=path)
+            missing = [k for k in MAP_FIELDS if k not in ev.map]
+            if missing:
+                raise TofmapError(f"not a tofmap evaluation: 'map' lacks {', '.join(missing)} (write it again with "
+                                  "`tofmap evaluate OUT --scene scene.ply`)", path=path)
+        return ev
 
 
 def _read_json(path: Path) -> dict:
@@ -102,11 +123,19 @@ def _read_json(path: Path) -> dict:
         raise TofmapError(f"not valid JSON: {exc}", path=path) from None
 
 
-def _read_csv(path: Path) -> pd.DataFrame:
+def _read_csv(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFrame:
+    """The table at ``path``; TofmapError unless it parses, has ``columns`` and ≥ 1 row."""
     try:
-        return pd.read_csv(path)
-    except (ValueError, pd.errors.ParserError) as exc:
+        table = pd.read_csv(path)
+    except (ValueError, pd.errors.ParserError) as exc:  # EmptyDataError is a ValueError
         raise TofmapError(f"not a readable CSV table: {exc}", path=path) from None
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise TofmapError(f"column(s) {', '.join(missing)} missing (a tofmap table has {', '.join(columns)})",
+                          path=path)
+    if table.empty:
+        raise TofmapError("the table has a header but no rows", path=path)
+    return table
 
 
 def trajectory_table(traj: Trajectory) -> pd.DataFrame:
@@ -114,18 +143,6 @@ def trajectory_table(traj: Trajectory) -> pd.DataFrame:
     q = traj.rotations.as_quat()
     return pd.DataFrame({"t": traj.t, "x": traj.positions[:, 0], "y": traj.positions[:, 1],
                          "z": traj.positions[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
-
-
-def ground_truth_frame(rec) -> str:
-    """What the recording's ground truth tracks: "body" where its file's header says
-    ``world <- body`` (tofmap's simulations), else "camera" (TUM RGB-D)."""
-    gt_name = rec.meta.get("ground_truth", {}).get("file")
-    folder = Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent
-    for name in [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]:
-        if (folder / name).exists():
-            head = "".join(ln for ln in (folder / name).read_text().splitlines()[:5] if ln.startswith("#"))
-            return "body" if "world <- body" in head else "camera"
-    return "camera"
 
 
 @dataclass
@@ -206,11 +223,14 @@ class Run:
 
     @cached_property
     def _matched(self) -> tuple[Trajectory, Trajectory] | None:
+        from tofmap.evaluation.run import ground_truth_file, ground_truth_frame
+
         rec = self.recording
         if rec is None or rec.ground_truth is None:
             return None
         gt = rec.ground_truth
-        if ground_truth_frame(rec) == "body":
+        gt_file = ground_truth_file(rec)
+        if gt_file is not None and ground_truth_frame(gt_file) == "body":
             gt = Trajectory.from_matrices(gt.t, gt.matrices() @ self.T_body_camera)
         est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
         return (est_m, gt_m) if len(est_m) >= 2 else None
@@ -314,7 +334,9 @@ class Run:
 
 def load_run(out: str | Path) -> Run:
     """Read the run folder ``out``; TofmapError naming the folder and the missing
-    file(s) if it is not one."""
+    file(s) if it is not one, or the file and what is wrong with it (frames.csv without
+    rows or the columns of ``FRAME_COLUMNS``, an evaluation.json that is not a tofmap
+    evaluation, …)."""
     out = Path(out)
     if not out.is_dir():
         raise TofmapError("not a folder (expected a run's output folder from `tofmap register`)", path=out)
@@ -323,8 +345,8 @@ def load_run(out: str | Path) -> Run:
         raise TofmapError(f"not a tofmap run folder: {', '.join(missing)} missing (a run from `tofmap register` "
                           f"holds {', '.join(REQUIRED)})", path=out)
     summary = Summary.from_dict(_read_json(out / "summary.json"), out / "summary.json")
-    frames = _read_csv(out / "frames.csv")
-    nav = _read_csv(out / "nav_states.csv") if (out / "nav_states.csv").exists() else None
+    frames = _read_csv(out / "frames.csv", FRAME_COLUMNS)
+    nav = _read_csv(out / "nav_states.csv", NAV_COLUMNS) if (out / "nav_states.csv").exists() else None
     ev_path = out / "evaluation.json"
     evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
     info = _read_json(out / "info.json") if (out / "info.json").exists() else None
