@@ -1,5 +1,6 @@
 """Registration runs of the bundled recording, made once per test session and shared by
-the inspection tests (test_inspect, test_report, test_map_accuracy): each takes ~5 s."""
+the inspection tests (test_inspect, test_report, test_map_accuracy, test_notebook): each
+takes ~5 s."""
 from __future__ import annotations
 
 import atexit
@@ -16,21 +17,21 @@ atexit.register(shutil.rmtree, _WORK, ignore_errors=True)
 
 
 @cache
-def demo_run(method: int = 4, mesh: str = "tsdf", scene: bool = True) -> Path:
-    """A run folder of data/demo by ``method`` (write_run), evaluated against the
-    ground truth and (``scene``) scene.ply (evaluation.json with ``map``). Treat it as read-only:
-    tests that change a run copy it first."""
+def demo_run(method: int = 4) -> Path:
+    """A run folder of data/demo by ``method`` (write_run; the TSDF mesh for method 4 only,
+    as examples/inspect.ipynb makes them), evaluated against the ground truth and scene.ply
+    (evaluation.json with ``map``). Treat it as read-only: tests that change a run copy it first."""
     from tofmap.evaluation.run import evaluate_against_recording
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, register_recording, write_run
 
     started = time.perf_counter()
-    out = _WORK / f"method{method}_{mesh}_{scene}"
+    out = _WORK / f"method{method}"
     rec = open_recording(DEMO)
-    cfg, map_cfg = RegistrationConfig(method=method), MapConfig(mesh=mesh)
+    cfg, map_cfg = RegistrationConfig(method=method), MapConfig(mesh="tsdf" if method == 4 else "none")
     write_run(out, register_recording(rec, cfg, map_cfg, progress=False), rec, cfg, map_cfg, started)
-    evaluate_against_recording(out, rec, plot=False, scene="auto" if scene else None)
+    evaluate_against_recording(out, rec, plot=False)  # scene.ply found in the recording
     return out
 
 

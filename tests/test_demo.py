@@ -39,3 +39,12 @@ def test_demo_end_to_end(tmp_path):
     assert summary["method"] == 4 and summary["frames"] == 80
     evaluation = json.loads((out / "evaluation.json").read_text())
     assert evaluation["frames_evaluated"] == 80 and evaluation["rpe_rot_rmse_deg"] < 0.5
+    # the map against the bundled scene.ply, found by the demo itself
+    m = evaluation["map"]
+    assert m["scene"] == str(ROOT / "data/demo/scene.ply") and 0 < m["accuracy_mean_m"] < 0.05
+    assert 0.5 < m["completeness_5cm"] <= 1.0
+    # the HTML report, its path printed (the render is switched off in tests: conftest.py)
+    report = out / "report.html"
+    assert f"wrote the report {report} (open it in a browser)" in r.stdout
+    page = report.read_text()
+    assert page.count("data:image/png;base64,") >= 5 and "Map against the scene" in page

@@ -123,7 +123,7 @@ def test_run_without_recording_has_no_ground_truth_plots(tmp_path):
 
 @pytest.mark.slow
 def test_every_plot_is_a_png_of_its_size(tmp_path):
-    run = tofmap.load_run(demo_run())
+    run = tofmap.load_run(copy_run(demo_run(), tmp_path / "run"))  # the default place below is written into
     sizes = {"plot_trajectory": (600, 1300), "plot_attitude": (1000, 1100), "plot_filter": (450, 1000),
              "plot_registration": (800, 1300), "plot_map": (600, 1300)}
     for name, shape in sizes.items():
@@ -137,10 +137,13 @@ def test_every_plot_is_a_png_of_its_size(tmp_path):
 
 
 def test_compare_runs_table_and_overlay(tmp_path):
-    runs = [tofmap.load_run(demo_run()), demo_run(method=1, mesh="none", scene=False)]
+    m1 = copy_run(demo_run(method=1), tmp_path / "m1")  # evaluated without the scene:
+    ev1 = json.loads((m1 / "evaluation.json").read_text())
+    del ev1["map"]
+    (m1 / "evaluation.json").write_text(json.dumps(ev1))
+    runs = [tofmap.load_run(demo_run()), m1]
     cmp = tofmap.compare_runs(runs)
     assert list(cmp.table["method"]) == [4, 1]
-    ev1 = json.loads((demo_run(method=1, mesh="none", scene=False) / "evaluation.json").read_text())
     assert cmp.table["ATE RMSE m"].iloc[1] == ev1["ate_rmse_m"]
     assert cmp.table["complete 5 cm"].iloc[0] == runs[0].evaluation.map["completeness_5cm"]
     assert pd.isna(cmp.table["complete 5 cm"].iloc[1])  # evaluated without the scene
@@ -151,22 +154,28 @@ def test_compare_runs_table_and_overlay(tmp_path):
 
 def test_perspective_render_falls_back_with_a_logged_reason(tmp_path, caplog, monkeypatch):
     cloud = demo_run() / "map.ply"
+    png, reason = render.render_perspective(cloud, tmp_path / "r.png")  # TOFMAP_RENDER=0 (conftest)
+    assert png is None and reason == "switched off (TOFMAP_RENDER=0)" and not (tmp_path / "r.png").exists()
+    monkeypatch.delenv(render.SWITCH)
     monkeypatch.setattr(render, "TIMEOUT_S", 0.01)
     with caplog.at_level(logging.WARNING, logger="tofmap.inspect.render"):
         png, reason = render.render_perspective(cloud, tmp_path / "r.png")
     assert png is None and "did not finish within 0.01 s" in reason and reason in caplog.text
-    monkeypatch.undo()
+    monkeypatch.setattr(render, "TIMEOUT_S", 120.0)
     (tmp_path / "empty.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
     png, reason = render.render_perspective(tmp_path / "empty.ply", tmp_path / "r.png")
     assert png is None and "no points to render" in reason and not (tmp_path / "r.png").exists()
 
 
 @pytest.mark.slow
-def test_perspective_render_draws_the_map_where_the_renderer_works(tmp_path):
+def test_perspective_render_draws_the_map_where_the_renderer_works(tmp_path, monkeypatch):
+    """The one test that runs the real renderer (the others switch it off: conftest.py)."""
+    monkeypatch.delenv(render.SWITCH)
     png, reason = render.render_perspective(demo_run() / "map.ply", tmp_path / "r.png")
     if png is None:
         pytest.skip(f"open3d's offscreen renderer does not work on this machine: {reason}")
     img = imread(png)
     assert img.shape[:2] == (render.HEIGHT, render.WIDTH)
+    np.testing.assert_allclose(img[0, 0, :3], 1.0, atol=0.01)  # white: no tone mapping (post-processing off)
     background = np.all(np.abs(img[..., :3] - img[0, 0, :3]) < 0.02, axis=-1)
     assert 0.02 < 1 - background.mean() < 0.9  # the map covers part of the picture

@@ -156,7 +156,8 @@ def test_format_evaluation_shows_undefined_completeness_as_n_a():
 
 @pytest.mark.slow
 def test_cli_evaluate_scene_writes_map_accuracy(tmp_path):
-    out = copy_run(demo_run(method=1, mesh="none", scene=False), tmp_path / "run")
+    out = copy_run(demo_run(method=1), tmp_path / "run")
+    (out / "evaluation.json").unlink()  # written again by the CLI below
     cli = [sys.executable, str(ROOT / "cli.py"), "evaluate", str(out)]
     r = subprocess.run(cli + ["--scene", str(DEMO / "scene.ply"), "--no-plot"], capture_output=True, text=True,
                        timeout=300)

@@ -33,8 +33,8 @@ def test_report_embeds_every_plot_and_references_nothing_outside(report):
     assert embedded == {p.read_bytes() for p in pngs}  # the same PNGs that are in OUT/plots
     assert all(b.startswith(b"\x89PNG\r\n\x1a\n") for b in embedded)
     assert not re.search(r'(src|href)="(?!data:)', page)  # readable offline: no link to a file or the web
-    if len(pngs) == 5:
-        assert "perspective render: open3d&#x27;s offscreen renderer" in page  # the fallback says why
+    if len(pngs) == 5:  # the tests switch the render off (conftest.py): the report says so
+        assert "perspective render: switched off (TOFMAP_RENDER=0)" in page
 
 
 def test_report_holds_the_summary_evaluation_and_tables(report):
@@ -51,6 +51,7 @@ def test_report_holds_the_summary_evaluation_and_tables(report):
 
 def test_report_without_renderer_still_written_with_the_reason(tmp_path, monkeypatch):
     out = copy_run(demo_run(), tmp_path / "run")
+    monkeypatch.delenv(render.SWITCH)
     monkeypatch.setattr(render, "TIMEOUT_S", 0.01)
     page = write_report(out).read_text()
     assert len(IMG.findall(page)) == 5

@@ -8,6 +8,9 @@ falls back to ``(None, reason)`` — logged — wherever it fails.
 
 The camera looks at the cloud's centre from above one corner of its bounding box
 (world frame, z up); points are coloured by height.
+
+``TOFMAP_RENDER=0`` in the environment switches the render off (``(None, reason)`` at
+once): for tests and batch runs that do not need the picture.
 """
 from __future__ import annotations
 
@@ -26,13 +29,21 @@ log = logging.getLogger(__name__)
 WIDTH, HEIGHT = 1000, 700     # px
 TIMEOUT_S = 120.0
 ANSI = re.compile(r"\x1b\[[0-9;]*m")  # open3d colours its messages
+SWITCH = "TOFMAP_RENDER"               # environment variable: 0 / false / no / off switch the render off
+
+
+def render_enabled() -> bool:
+    """False where the environment variable ``TOFMAP_RENDER`` is 0, false, no or off."""
+    return os.environ.get(SWITCH, "1").strip().lower() not in ("0", "false", "no", "off")
 
 
 def render_perspective(cloud_path: str | Path, png_path: str | Path, width: int = WIDTH, height: int = HEIGHT,
                        timeout_s: float | None = None) -> tuple[Path | None, str]:
     """Render the point cloud file ``cloud_path`` (PLY/PCD, metres) to ``png_path``
     within ``timeout_s`` (default ``TIMEOUT_S``). Returns (path, "") or, where it cannot
-    render here, (None, the reason)."""
+    render here or it is switched off (``TOFMAP_RENDER=0``), (None, the reason)."""
+    if not render_enabled():
+        return None, f"switched off ({SWITCH}={os.environ[SWITCH]})"
     timeout_s = TIMEOUT_S if timeout_s is None else timeout_s
     cmd = [sys.executable, "-m", "tofmap.inspect.render", str(cloud_path), str(png_path), str(width), str(height)]
     package_root = str(Path(__file__).resolve().parents[2])  # the child imports this tofmap
@@ -67,6 +78,7 @@ def _render(cloud_path: Path, png_path: Path, width: int, height: int) -> None:
     material = o3d.visualization.rendering.MaterialRecord()
     material.shader = "defaultUnlit"
     material.point_size = 2.0
+    renderer.scene.view.set_post_processing(False)  # else tone mapping greys the white background and the colours
     renderer.scene.set_background([1.0, 1.0, 1.0, 1.0])
     renderer.scene.add_geometry("map", cloud, material)
     box = cloud.get_axis_aligned_bounding_box()

@@ -322,13 +322,17 @@ class Run:
 
     def render_map(self, path=None) -> tuple[PlotFile | None, str]:
         """A perspective render of map.ply (open3d's offscreen renderer, in a child
-        process); (None, reason) where it cannot render here."""
+        process); (None, reason) where it cannot render here. Without ``path``, a render
+        already in ``OUT/plots/`` that is newer than map.ply is reused."""
         from tofmap.inspect.render import render_perspective
 
         p = self._optional("map.ply")
         if p is None:
             return None, "no map.ply"
-        png, reason = render_perspective(p, self._plot_path(path, "map_render.png"))
+        png_path = self._plot_path(path, "map_render.png")
+        if path is None and png_path.exists() and png_path.stat().st_mtime >= p.stat().st_mtime:
+            return PlotFile(png_path), ""
+        png, reason = render_perspective(p, png_path)
         return (PlotFile(png) if png else None), reason
 
 
