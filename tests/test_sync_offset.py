@@ -130,6 +130,7 @@ def test_cli_register_estimates_applies_and_records_the_offset(tmp_path):
     assert est["observable"] and abs(est["offset_s"] - 0.045) < 0.005 and 0 < est["sigma_s"] < 0.005
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["time_offset_s"] == est["offset_s"]  # applied
+    assert "time_offset.json" in summary["files"] and f"wrote {out}/: " in r.stdout
     note = next(n for n in summary["notes"] if n.startswith("clock offset estimated and applied"))
     assert f"{est['offset_s'] * 1e3:+.1f} ± {est['sigma_s'] * 1e3:.1f} ms" in note
 
@@ -146,7 +147,8 @@ def test_cli_sync_on_a_still_recording_reports_not_observable(tmp_path):
     r = run_cli("sync", folder)
     assert r.returncode == 0, r.stderr
     assert "not observable" in r.stdout and "barely rotates" in r.stdout
-    r = run_cli("sync", folder, "--json")
+    r = run_cli("sync", folder, "--json", "--knn-k", "5", "--knn-radius", "0.05")  # register's denoising options
+    assert r.returncode == 0, r.stderr
     est = json.loads(r.stdout)
     assert est["observable"] is False and est["offset_s"] is None and est["rms_rate_deg_s"] < 1.0
 

@@ -82,6 +82,20 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"]]))
 
 
+def _knn_options(f):
+    f = click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
+                     help="KNN denoising radius T, m.")(f)
+    return click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
+                        help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")(f)
+
+
+def _frames_config(cfg, knn_k: int, knn_radius: float):
+    """``cfg`` (a RegistrationConfig) with the KNN denoising of --knn-k/--knn-radius."""
+    from dataclasses import replace
+
+    return replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
+
+
 @cli.command()
 @click.argument("rec", type=REC)
 @click.option("-o", "--out", type=REC, required=True, help="Output folder for the model.")
@@ -100,10 +114,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @click.option("--estimate-time-offset", is_flag=True,
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
-@click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
-              help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")
-@click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
-              help="KNN denoising radius T, m.")
+@_knn_options
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
               help="Map voxel size, m.")
 @click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
@@ -118,7 +129,6 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
              mesh: str, nav_method: str, calibration_path: Path | None, fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
-    from dataclasses import replace
 
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
@@ -132,31 +142,21 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
                              time_offset_s=time_offset)
-    cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
+    cfg = _frames_config(cfg, knn_k, knn_radius)
     map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
-    estimate = None
     if estimate_time_offset:
-        from tofmap.sync_offset import estimate_time_offset as estimate_offset, format_time_offset, offset_note
+        from tofmap.sync_offset import format_time_offset, register_with_estimated_offset
 
-        estimate = estimate_offset(recording, registration=cfg, nav_config=NavConfig(method=nav_method),
-                                   calibration=calibration, progress=True)
+        estimate, summary = register_with_estimated_offset(recording, out, cfg, map_cfg, NavConfig(method=nav_method),
+                                                           calibration, started)
         for line in format_time_offset(estimate):
             click.echo(line)
-        if estimate.observable:
-            cfg = replace(cfg, time_offset_s=estimate.offset_s)
-    run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
-    if estimate is not None:
-        run.notes.append(offset_note(estimate))
-    summary = write_run(out, run, recording, cfg, map_cfg, started)
-    if estimate is not None:
-        from tofmap.sync_offset import write_time_offset
-
-        write_time_offset(out / "time_offset.json", estimate)
+    else:
+        run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
+        summary = write_run(out, run, recording, cfg, map_cfg, started)
     for line in format_run_summary(summary, out):
         click.echo(line)
-    if estimate is not None:
-        click.echo(f"wrote {out}/time_offset.json")
 
 
 @cli.command()
@@ -165,20 +165,23 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
               help="Search the known offset ± this, s.")
 @click.option("--window", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="Rotations are compared over windows this long, s.")
+@_knn_options
 @_calibration_option
 @_format_option
 @_lenient_option
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def sync(rec: Path, max_lag: float, window: float, calibration_path: Path | None, fmt: str | None, lenient: bool,
-         as_json: bool):
+def sync(rec: Path, max_lag: float, window: float, knn_k: int, knn_radius: float, calibration_path: Path | None,
+         fmt: str | None, lenient: bool, as_json: bool):
     """Estimate REC's camera − navdata clock offset (gyro against ICP odometry); report only."""
     from tofmap.nav.calibration import Calibration
     from tofmap.read.recording import open_recording
+    from tofmap.registration.methods import RegistrationConfig
     from tofmap.sync_offset import TimeOffsetConfig, estimate_time_offset, format_time_offset
 
     recording = open_recording(rec, format=fmt, lenient=lenient)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     est = estimate_time_offset(recording, config=TimeOffsetConfig(window_s=window, max_lag_s=max_lag),
+                               registration=_frames_config(RegistrationConfig(), knn_k, knn_radius),
                                calibration=calibration, progress=True)
     click.echo(json.dumps(est.to_dict(), indent=2) if as_json else "\n".join(format_time_offset(est)))
 
