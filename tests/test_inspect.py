@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 
 import numpy as np
 import pandas as pd
@@ -134,6 +135,26 @@ def test_every_plot_is_a_png_of_its_size(tmp_path):
         assert img.shape[:2] == shape, name
         assert img[..., :3].std() > 0.05, f"{name} is blank"
     assert run.plot_trajectory().path == run.path / "plots" / "trajectory.png"  # the default place
+
+
+def test_attitude_plot_says_when_the_navigation_does_not_cover_the_frames(tmp_path, monkeypatch):
+    import tofmap.nav.plots
+
+    drawn = {}
+
+    def capture(t, sources, truth, path, align=None, title=None):
+        drawn.update(sources=set(sources), title=title)
+        return path
+
+    monkeypatch.setattr(tofmap.nav.plots, "plot_attitude_vs_truth", capture)
+    out = copy_run(demo_run(), tmp_path / "run")
+    tofmap.load_run(out).plot_attitude(tmp_path / "a.png")
+    assert drawn["sources"] == {"registration", "navigation"} and "not drawn" not in drawn["title"]
+    nav = pd.read_csv(out / "nav_states.csv")
+    nav.iloc[: len(nav) // 2].to_csv(out / "nav_states.csv", index=False)  # the navigation stops half-way
+    tofmap.load_run(out).plot_attitude(tmp_path / "a.png")
+    assert drawn["sources"] == {"registration"}
+    assert re.search(r"navigation not drawn: nav_states\.csv covers \d+ of 80 frames", drawn["title"])
 
 
 def test_compare_runs_table_and_overlay(tmp_path):

@@ -271,8 +271,8 @@ class Run:
 
     def plot_attitude(self, path=None) -> PlotFile | None:
         """Body roll, pitch and yaw of the registration (and of the navigation, where
-        nav_states.csv is there) against the ground truth at the frame times; None
-        without a ground truth."""
+        nav_states.csv is there and covers every frame; the title says when it does not)
+        against the ground truth at the frame times; None without a ground truth."""
         from tofmap.evaluation.attitude import align
         from tofmap.nav.plots import plot_attitude_vs_truth
         from tofmap.sync import nav_poses_at
@@ -283,14 +283,16 @@ class Run:
         r_cb = Rotation.from_matrix(self.T_body_camera[:3, :3]).inv()
         truth = gt_m.rotations * r_cb
         sources = {"registration": est_m.rotations * r_cb}
+        title = f"{self.name}: body attitude vs ground truth (aligned)"
         if self.nav_states is not None:
             T_wb, covered = nav_poses_at(self.nav_states, est_m.t, self.time_offset_s)
             if covered.all():
                 sources["navigation"] = Rotation.from_matrix(T_wb[:, :3, :3])
+            else:
+                title += f"\nnavigation not drawn: nav_states.csv covers {int(covered.sum())} of {len(covered)} frames"
         a, b = align(sources["registration"], truth, with_body_offset=False)
         return PlotFile(plot_attitude_vs_truth(est_m.t, sources, truth, self._plot_path(path, "attitude.png"),
-                                               align=(a, b), title=f"{self.name}: body attitude vs ground truth "
-                                                                   "(aligned)"))
+                                               align=(a, b), title=title))
 
     def plot_filter(self, path=None) -> PlotFile | None:
         """The recording's firmware roll before and after the navigation's filters
