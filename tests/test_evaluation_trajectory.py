@@ -329,3 +329,46 @@ def test_matches_evo_tum_fr1_xyz():
     est = transformed(noisy(sub, seed=5, sigma_m=0.005, sigma_deg=0.3), R_KNOWN, T_KNOWN)
     ev = _compare_with_evo(est, gt)
     assert ev["ate_se3"]["rmse"] > 0.005
+
+
+# ---------------------------------------------------------------- evaluate_against_recording
+def test_ground_truth_file_and_frame_come_from_the_recording(tmp_path):
+    from types import SimpleNamespace
+
+    from tofmap.evaluation.run import ground_truth_file, ground_truth_frame
+
+    (tmp_path / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n")
+    (tmp_path / "truth.tum").write_text("# ground truth: world <- body\n")
+    rec = SimpleNamespace(path=tmp_path, meta={})
+    assert ground_truth_file(rec) == tmp_path / "groundtruth.txt"
+    assert ground_truth_frame(tmp_path / "groundtruth.txt") == "camera"
+    rec.meta = {"ground_truth": {"file": "truth.tum"}}  # recording.toml [ground_truth] file wins
+    assert ground_truth_file(rec) == tmp_path / "truth.tum" and ground_truth_frame(tmp_path / "truth.tum") == "body"
+    rec.meta = {"ground_truth": {"file": "gone.tum"}}
+    assert ground_truth_file(rec) is None
+    with pytest.raises(TofmapError, match="cannot read the ground truth"):
+        ground_truth_frame(tmp_path / "gone.tum")
+
+
+def test_evaluate_against_recording_takes_everything_from_the_run_s_recording(tmp_path):
+    from demo_runs import DEMO, copy_run, demo_run
+    from tofmap.evaluation.run import evaluate_against_recording
+    from tofmap.read.recording import open_recording
+
+    out = copy_run(demo_run(method=1), tmp_path / "run")
+    stored = json.loads((out / "evaluation.json").read_text())
+    d = evaluate_against_recording(out, scene=None, plot=False)  # the recording from summary.json
+    rec = open_recording(DEMO)
+    assert d["compared"]["ground_truth"] == str(DEMO / "groundtruth.tum")
+    assert d["compared"]["ground_truth_frame"] == "body" and d["compared"]["time_offset_s"] == rec.camera_offset_s
+    np.testing.assert_allclose(d["compared"]["T_body_camera"], rec.camera.T_body_camera)
+    assert d["ate_rmse_m"] == stored["ate_rmse_m"] and "map" not in d and d["notes"] == []
+    # the recording moved away: the ground truth must be given; default mounting, offset 0, said so
+    s = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").write_text(json.dumps(s | {"recording": str(tmp_path / "gone")}))
+    with pytest.raises(TofmapError, match="cannot tell the run's recording"):
+        evaluate_against_recording(out, plot=False)
+    d = evaluate_against_recording(out, ground_truth=DEMO / "groundtruth.tum", plot=False)
+    assert d["compared"]["time_offset_s"] == 0.0 and d["compared"]["ground_truth_frame"] == "body"
+    assert d["notes"] == [f"the recording {tmp_path / 'gone'} is not there: default camera mounting, clock offset 0 s"]
+    assert f"note: {d['notes'][0]}" in format_evaluation(d)
