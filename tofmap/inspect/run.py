@@ -25,6 +25,13 @@ from tofmap.evaluation.trajectory import align_trajectory, associate
 from tofmap.trajectory import Trajectory, read_tum
 
 REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
+#: frames.csv columns the plots and the report read (``tofmap.registration.methods.frame_row``)
+FRAME_COLUMNS = ("frame", "t", "source", "fitness", "rmse_m", "icp_accepted", "degenerate_directions", "nav_covered")
+#: nav_states.csv columns the attitude plot reads (``tofmap.nav.outputs.write_states``)
+NAV_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
+#: evaluation.json ``map`` fields the report shows (``tofmap.evaluation.map_accuracy``)
+MAP_FIELDS = ("accuracy_mean_m", "accuracy_median_m", "accuracy_p90_m", "completeness_2cm", "completeness_5cm",
+              "surface_samples_visible", "alignment", "scene")
 PLOTS_DIR = "plots"
 
 
@@ -87,12 +94,26 @@ class Evaluation:
 
     @classmethod
     def from_dict(cls, d: dict, path: Path) -> "Evaluation":
+        if not isinstance(d, dict):
+            raise TofmapError(f"not a tofmap evaluation (a JSON {type(d).__name__}, expected an object)", path=path)
         try:
-            return cls(ate_rmse_m=d["ate_rmse_m"], rpe_trans_rmse_m=d["rpe_trans_rmse_m"],
-                       rpe_rot_rmse_deg=d["rpe_rot_rmse_deg"], drift_percent=d.get("drift_percent"),
-                       frames_evaluated=d["frames_evaluated"], map=d.get("map"), raw=d)
+            drift = d.get("drift_percent")
+            ev = cls(ate_rmse_m=float(d["ate_rmse_m"]), rpe_trans_rmse_m=float(d["rpe_trans_rmse_m"]),
+                     rpe_rot_rmse_deg=float(d["rpe_rot_rmse_deg"]),
+                     drift_percent=None if drift is None else float(drift),
+                     frames_evaluated=int(d["frames_evaluated"]), map=d.get("map"), raw=d)
         except KeyError as exc:
             raise TofmapError(f"not a tofmap evaluation (field {exc} missing)", path=path) from None
+        except (TypeError, ValueError) as exc:
+            raise TofmapError(f"not a tofmap evaluation (a field is not a number: {exc})", path=path) from None
+        if ev.map is not None:
+            if not isinstance(ev.map, dict):
+                raise TofmapError("not a tofmap evaluation: field 'map' is not an object", path=path)
+            missing = [k for k in MAP_FIELDS if k not in ev.map]
+            if missing:
+                raise TofmapError(f"not a tofmap evaluation: 'map' lacks {', '.join(missing)} (write it again with "
+                                  "`tofmap evaluate OUT --scene scene.ply`)", path=path)
+        return ev
 
 
 def _read_json(path: Path) -> dict:
@@ -102,11 +123,19 @@ def _read_json(path: Path) -> dict:
         raise TofmapError(f"not valid JSON: {exc}", path=path) from None
 
 
-def _read_csv(path: Path) -> pd.DataFrame:
+def _read_csv(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFrame:
+    """The table at ``path``; TofmapError unless it parses, has ``columns`` and ≥ 1 row."""
     try:
-        return pd.read_csv(path)
-    except (ValueError, pd.errors.ParserError) as exc:
+        table = pd.read_csv(path)
+    except (ValueError, pd.errors.ParserError) as exc:  # EmptyDataError is a ValueError
         raise TofmapError(f"not a readable CSV table: {exc}", path=path) from None
+    missing = [c for c in columns if c not in table.columns]
+    if missing:
+        raise TofmapError(f"column(s) {', '.join(missing)} missing (a tofmap table has {', '.join(columns)})",
+                          path=path)
+    if table.empty:
+        raise TofmapError("the table has a header but no rows", path=path)
+    return table
 
 
 def trajectory_table(traj: Trajectory) -> pd.DataFrame:
@@ -114,18 +143,6 @@ def trajectory_table(traj: Trajectory) -> pd.DataFrame:
     q = traj.rotations.as_quat()
     return pd.DataFrame({"t": traj.t, "x": traj.positions[:, 0], "y": traj.positions[:, 1],
                          "z": traj.positions[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
-
-
-def ground_truth_frame(rec) -> str:
-    """What the recording's ground truth tracks: "body" where its file's header says
-    ``world <- body`` (tofmap's simulations), else "camera" (TUM RGB-D)."""
-    gt_name = rec.meta.get("ground_truth", {}).get("file")
-    folder = Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent
-    for name in [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]:
-        if (folder / name).exists():
-            head = "".join(ln for ln in (folder / name).read_text().splitlines()[:5] if ln.startswith("#"))
-            return "body" if "world <- body" in head else "camera"
-    return "camera"
 
 
 @dataclass
@@ -206,11 +223,14 @@ class Run:
 
     @cached_property
     def _matched(self) -> tuple[Trajectory, Trajectory] | None:
+        from tofmap.evaluation.run import ground_truth_file, ground_truth_frame
+
         rec = self.recording
         if rec is None or rec.ground_truth is None:
             return None
         gt = rec.ground_truth
-        if ground_truth_frame(rec) == "body":
+        gt_file = ground_truth_file(rec)
+        if gt_file is not None and ground_truth_frame(gt_file) == "body":
             gt = Trajectory.from_matrices(gt.t, gt.matrices() @ self.T_body_camera)
         est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
         return (est_m, gt_m) if len(est_m) >= 2 else None
@@ -251,8 +271,8 @@ class Run:
 
     def plot_attitude(self, path=None) -> PlotFile | None:
         """Body roll, pitch and yaw of the registration (and of the navigation, where
-        nav_states.csv is there) against the ground truth at the frame times; None
-        without a ground truth."""
+        nav_states.csv is there and covers every frame; the title says when it does not)
+        against the ground truth at the frame times; None without a ground truth."""
         from tofmap.evaluation.attitude import align
         from tofmap.nav.plots import plot_attitude_vs_truth
         from tofmap.sync import nav_poses_at
@@ -263,14 +283,16 @@ class Run:
         r_cb = Rotation.from_matrix(self.T_body_camera[:3, :3]).inv()
         truth = gt_m.rotations * r_cb
         sources = {"registration": est_m.rotations * r_cb}
+        title = f"{self.name}: body attitude vs ground truth (aligned)"
         if self.nav_states is not None:
             T_wb, covered = nav_poses_at(self.nav_states, est_m.t, self.time_offset_s)
             if covered.all():
                 sources["navigation"] = Rotation.from_matrix(T_wb[:, :3, :3])
+            else:
+                title += f"\nnavigation not drawn: nav_states.csv covers {int(covered.sum())} of {len(covered)} frames"
         a, b = align(sources["registration"], truth, with_body_offset=False)
         return PlotFile(plot_attitude_vs_truth(est_m.t, sources, truth, self._plot_path(path, "attitude.png"),
-                                               align=(a, b), title=f"{self.name}: body attitude vs ground truth "
-                                                                   "(aligned)"))
+                                               align=(a, b), title=title))
 
     def plot_filter(self, path=None) -> PlotFile | None:
         """The recording's firmware roll before and after the navigation's filters
@@ -302,19 +324,25 @@ class Run:
 
     def render_map(self, path=None) -> tuple[PlotFile | None, str]:
         """A perspective render of map.ply (open3d's offscreen renderer, in a child
-        process); (None, reason) where it cannot render here."""
+        process); (None, reason) where it cannot render here. Without ``path``, a render
+        already in ``OUT/plots/`` that is newer than map.ply is reused."""
         from tofmap.inspect.render import render_perspective
 
         p = self._optional("map.ply")
         if p is None:
             return None, "no map.ply"
-        png, reason = render_perspective(p, self._plot_path(path, "map_render.png"))
+        png_path = self._plot_path(path, "map_render.png")
+        if path is None and png_path.exists() and png_path.stat().st_mtime >= p.stat().st_mtime:
+            return PlotFile(png_path), ""
+        png, reason = render_perspective(p, png_path)
         return (PlotFile(png) if png else None), reason
 
 
 def load_run(out: str | Path) -> Run:
     """Read the run folder ``out``; TofmapError naming the folder and the missing
-    file(s) if it is not one."""
+    file(s) if it is not one, or the file and what is wrong with it (frames.csv without
+    rows or the columns of ``FRAME_COLUMNS``, an evaluation.json that is not a tofmap
+    evaluation, …)."""
     out = Path(out)
     if not out.is_dir():
         raise TofmapError("not a folder (expected a run's output folder from `tofmap register`)", path=out)
@@ -323,8 +351,8 @@ def load_run(out: str | Path) -> Run:
         raise TofmapError(f"not a tofmap run folder: {', '.join(missing)} missing (a run from `tofmap register` "
                           f"holds {', '.join(REQUIRED)})", path=out)
     summary = Summary.from_dict(_read_json(out / "summary.json"), out / "summary.json")
-    frames = _read_csv(out / "frames.csv")
-    nav = _read_csv(out / "nav_states.csv") if (out / "nav_states.csv").exists() else None
+    frames = _read_csv(out / "frames.csv", FRAME_COLUMNS)
+    nav = _read_csv(out / "nav_states.csv", NAV_COLUMNS) if (out / "nav_states.csv").exists() else None
     ev_path = out / "evaluation.json"
     evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
     info = _read_json(out / "info.json") if (out / "info.json").exists() else None
