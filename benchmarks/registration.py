@@ -7,18 +7,17 @@ Default set (simulated into a temporary folder in this run, seeds fixed and prin
 ``workspace`` (555 frames), ``hallway`` (900), ``flight`` (390); the real TUM RGB-D
 frames ``../shared/data/tum_fr1_xyz_a`` (relative to the repository; skipped with a
 reason if absent) at native 640 × 480 and resampled to 224 × 171; and a memory test:
-method 3 on 300 and on 3,000 frames (the same 300 workspace frames listed over and
-over, forward and backward, with increasing timestamps — a memory test only, its
-accuracy is not evaluated). Recordings named on the command line (any layout with a
+method 4 (the default) on a 3,000-frame workspace recording — the same room and turn
+after a 519 s still period instead of 30 s — against the 555-frame ``workspace``. Recordings named on the command line (any layout with a
 ground truth) replace the default set.
 
 Every cell is one subprocess (``python benchmarks/registration.py _run SPEC``), so
 that time and peak RSS are per run. Per recording:
 
 * methods 1–4 (``register_recording`` + ``write_run``, ``MapConfig(mesh="none")``)
-  where the recording has navigation in body axes; otherwise method 3 only (TUM has
-  an accelerometer in camera axes and no gyro; method 4 with the accelerometer's
-  roll/pitch as prior is not built and its cell says so);
+  where the recording has navigation in body axes; otherwise method 3 and, with an
+  accelerometer (TUM: camera axes, no gyro), method 4 with the accelerometer's tilt
+  as its only prior (``tofmap.nav.tilt``);
 * KISS-ICP alone (``tofmap.registration.kiss.kiss_register`` on the raw frames: KISS-ICP
   does its own range crop and voxelisation), no navigation;
 * open3d frame-to-frame point-to-plane ICP: ``tofmap.frames.prepare`` (same
@@ -59,8 +58,9 @@ REPO = Path(__file__).resolve().parents[1]
 TUM_DEFAULT = REPO.parent / "shared" / "data" / "tum_fr1_xyz_a"
 SEEDS = {"workspace": 1, "hallway": 2, "flight": 3}
 QUICK_FRAMES = {"workspace": 60, "hallway": 60, "flight": 60}
+#: the memory test's long workspace: (frames, still period s); full and --quick
+MEMORY_LONG = {False: (3000, 519.0), True: (200, 32.0)}
 TUM_SIZE = (224, 171)
-TUM_M4_NA = "n/a: needs a navigation prior from a camera-frame accelerometer, not built"
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
 
@@ -150,16 +150,21 @@ def run_one(spec: dict) -> None:
         from tofmap.export import write_point_cloud
         from tofmap.frames.prepare import prepare_frame
         from tofmap.mapping.voxel_map import VoxelMap
-        from tofmap.registration.pipeline import MapConfig
+        from tofmap.registration.pipeline import MapConfig, tsdf_for
 
         rec = _open(spec)
         traj, idx = camera_trajectory(rec)
-        cfg, vmap = RegistrationConfig(), VoxelMap(MapConfig().voxel_m)
+        cfg, map_cfg = RegistrationConfig(), MapConfig(map=spec.get("map", "tsdf"))
+        tsdf = tsdf_for(rec, cfg, map_cfg) if map_cfg.map == "tsdf" else None
+        vmap = VoxelMap(map_cfg.voxel_m)
         for i, T in zip(idx, traj.matrices()):
-            pts = prepare_frame(rec.frames[int(i)], cfg.frames).points
-            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
+            p = prepare_frame(rec.frames[int(i)], cfg.frames)
+            if tsdf is not None:
+                tsdf.integrate(p.xyz, T)
+            else:
+                vmap.integrate(p.points @ T[:3, :3].T + T[:3, 3])
         out.mkdir(parents=True, exist_ok=True)
-        write_point_cloud(out / "map.ply", vmap.to_open3d())
+        write_point_cloud(out / "map.ply", tsdf.point_cloud() if tsdf is not None else vmap.to_open3d())
         _write_summary(out, rec, "ground truth", traj.t, traj.matrices(), started)
     elif kind == "open3d":
         rec = _open(spec)
@@ -177,6 +182,16 @@ def _simulate(name: str, work: Path, quick: bool) -> Path:
     return simulate(name, work / name, seed=SEEDS[name], **kw)
 
 
+def _simulate_long_workspace(work: Path, quick: bool) -> Path:
+    """The memory test's long recording: the workspace's room and turn after a longer
+    still period (same seed)."""
+    from tofmap.sim import simulate
+
+    frames, still = MEMORY_LONG[quick]
+    return simulate("workspace", work / f"workspace_{frames}", seed=SEEDS["workspace"], frames=frames,
+                    still_s=still)
+
+
 def _tum_subset(src: Path, dst: Path, n: int) -> Path:
     """A TUM folder with the first n depth images (symlinks), for --quick."""
     dst.mkdir(parents=True)
@@ -185,29 +200,6 @@ def _tum_subset(src: Path, dst: Path, n: int) -> Path:
     for name in ("depth", "groundtruth.txt", "accelerometer.txt", "recording.toml"):
         if (src / name).exists():
             os.symlink((src / name).resolve(), dst / name)
-    return dst
-
-
-def _memory_recording(ws: Path, dst: Path, distinct: int, total: int) -> Path:
-    """Frames 0..distinct−1 of a simulated recording listed ping-pong (0…n−1, n−2…1, 0…)
-    up to ``total`` lines with timestamps increasing at the original frame period;
-    the .npz files are symlinks."""
-    from tofmap.read.frames_npz import read_frame_index
-
-    times, names = read_frame_index(ws / "frames" / "frames.txt")
-    if distinct > len(names):
-        raise ValueError(f"{ws} has {len(names)} frames, need {distinct}")
-    (dst / "frames").mkdir(parents=True)
-    for name in names[:distinct]:
-        os.symlink((ws / "frames" / name).resolve(), dst / "frames" / name)
-    for name in ("recording.toml", "navdata.txt"):
-        os.symlink((ws / name).resolve(), dst / name)
-    cycle = list(range(distinct)) + list(range(distinct - 2, 0, -1))
-    order = [cycle[k % len(cycle)] for k in range(total)]
-    period = float(np.median(np.diff(times)))
-    lines = ["# t[s] file  (memory test: the same frames, ping-pong)"]
-    lines += [f"{times[0] + k * period:.6f} {names[i]}" for k, i in enumerate(order)]
-    (dst / "frames" / "frames.txt").write_text("\n".join(lines) + "\n")
     return dst
 
 
@@ -348,8 +340,9 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
                         walls = wall_planarity(out / "map.ply", ev["T_align"])
                         row["walls"] = walls
                         row["walls_max"] = float(np.nanmax(list(walls.values())))
-                if label == "GT poses":
-                    row["note"] = "reference: map from the true poses, same preprocessing and voxels"
+                if label.startswith("GT poses"):
+                    row["note"] = ("reference: map from the true poses, same preprocessing and "
+                                   + ("voxel map" if spec.get("map") == "voxel" else "TSDF map"))
                 if s.get("icp_failed"):
                     row["note"] = f"ICP failed on {s['icp_failed']} frames"
                 if isinstance(s.get("sources"), dict) and s.get("icp_rejected"):
@@ -417,16 +410,17 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
                          + ", ".join(f"{k} {100 * v:.1f} cm" for k, v in w.items())
                          + f" -> {verdict(bool(np.nanmax(list(w.values())) < 0.02))}")
     for rec in [r for r in recs if r["name"].startswith("tum")]:
-        m3 = _get(rows, rec["name"], "method 3")
-        if not m3 or m3.get("ate") is None:
-            lines.append(f"{rec['name']}: method 3 has no result -> n/a")
-            continue
         base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in ("KISS-ICP", "open3d f2f")
                 and x.get("ate") is not None]
-        below = all(m3["ate"] < b["ate"] for b in base) and len(base) == 2
-        lines.append(f"{rec['name']}: method 3 ATE {m3['ate'] * 100:.2f} cm below every baseline ("
-                     + ", ".join(f"{b['method']} {b['ate'] * 100:.2f} cm" for b in base)
-                     + f") and < 2.5 cm -> {verdict(below and m3['ate'] < 0.025)}")
+        for label in ("method 4", "method 3"):
+            m = _get(rows, rec["name"], label)
+            if not m or m.get("ate") is None:
+                lines.append(f"{rec['name']}: {label} has no result -> n/a")
+                continue
+            below = all(m["ate"] < b["ate"] for b in base) and len(base) == 2
+            lines.append(f"{rec['name']}: {label} ATE {m['ate'] * 100:.2f} cm below every baseline ("
+                         + ", ".join(f"{b['method']} {b['ate'] * 100:.2f} cm" for b in base)
+                         + f") and < 2.5 cm -> {verdict(below and m['ate'] < 0.025)}")
     small = [x for x in rows if x.get("size") == "224×171" and x["method"].startswith("method") and "fps" in x
              and not x["recording"].startswith("memory")]
     if small:
@@ -448,13 +442,13 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
         lines.append(f"{rec['name']}: {main['method']} ≥ 2× KISS-ICP's frames/s at equal or better ATE: "
                      f"{main['fps']:.1f} vs {kiss['fps']:.1f} frames/s ({main['fps'] / kiss['fps']:.1f}×), ATE "
                      f"{main['ate']:.4f} vs {kiss['ate']:.4f} m -> {verdict(ok)}")
-    mem = [x for x in rows if x["recording"].startswith("memory") and "rss" in x]
-    if len(mem) == 2:
-        a, b = sorted(mem, key=lambda x: x["frames"])
+    a = _get(rows, "workspace", "method 4")
+    b = next((x for x in rows if x["recording"].startswith("memory") and "rss" in x), None)
+    if a and b and "rss" in a:
         ok = b["rss"] <= 1.10 * a["rss"]
-        lines.append(f"peak memory flat in recording length (method 3, {a['frames']} vs {b['frames']} frames, "
-                     f"memory test only): {a['rss']:.0f} vs {b['rss']:.0f} MB ({b['rss'] / a['rss']:.2f}×; "
-                     f"flat = within 10 %) -> {verdict(ok)}")
+        lines.append(f"peak memory flat in recording length (method 4, workspace {a['frames']} vs "
+                     f"{b['frames']} frames, same room and turn): {a['rss']:.0f} vs {b['rss']:.0f} MB "
+                     f"({b['rss'] / a['rss']:.2f}×; flat = within 10 %) -> {verdict(ok)}")
     return lines
 
 
@@ -464,8 +458,8 @@ def _cells(with_nav: bool, tum: bool = False) -> list[tuple[str, object]]:
         cells += [(f"method {m}", {"kind": "tofmap", "method": m}) for m in (1, 2, 3, 4)]
     else:
         cells += [("method 3", {"kind": "tofmap", "method": 3})]
-        if tum:
-            cells += [("method 4", TUM_M4_NA)]
+        if tum:  # an accelerometer: method 4 with its tilt as the prior
+            cells += [("method 4", {"kind": "tofmap", "method": 4})]
     cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
     return cells
 
@@ -494,8 +488,8 @@ def build_set(args, work: Path, log=print) -> list[dict]:
     log(f"simulation took {time.perf_counter() - t0:.0f} s")
     for name in ("workspace", "hallway", "flight"):
         cells = _cells(True)
-        if name == "workspace":  # the planarity a map from the true poses has (same preprocessing, voxels)
-            cells.append(("GT poses", {"kind": "gtmap"}))
+        if name == "workspace":  # the planarity a map from the true poses has (same preprocessing, map)
+            cells += [("GT poses", {"kind": "gtmap"}), ("GT poses voxel", {"kind": "gtmap", "map": "voxel"})]
         recs.append({"name": name, "path": paths[name], "size": "224×171", "cells": cells,
                      "walls": name == "workspace"})
     tum = Path(args.tum)
@@ -507,11 +501,10 @@ def build_set(args, work: Path, log=print) -> list[dict]:
                      "cells": _cells(False, tum=True)})
     else:
         log(f"skipped TUM: {tum} not found (expected depth.txt there)")
-    distinct, total = (50, 200) if args.quick else (300, 3000)
-    for n in (distinct, total):
-        p = _memory_recording(paths["workspace"], work / f"memory_{n}", min(distinct, n), n)
-        recs.append({"name": f"memory {n}", "path": p, "size": "224×171", "evaluate": False,
-                     "cells": [("method 3", {"kind": "tofmap", "method": 3})]})
+    long_ws = _simulate_long_workspace(work, args.quick)
+    log(f"simulated the memory test's long workspace -> {long_ws}")
+    recs.append({"name": f"memory {MEMORY_LONG[args.quick][0]}", "path": long_ws, "size": "224×171",
+                 "evaluate": False, "cells": [("method 4", {"kind": "tofmap", "method": 4})]})
     return recs
 
 

@@ -257,3 +257,58 @@ def test_write_mesh_refuses_empty_meshes_and_unknown_formats(tmp_path, plane_mes
     with pytest.raises(TofmapError, match="'.stl'"):
         write_mesh(tmp_path / "model.stl", plane_mesh)
     assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------- fused point map
+def plane_rms(p: np.ndarray) -> float:
+    """RMS distance (m) of points from their least-squares plane."""
+    c = p - p.mean(axis=0)
+    return float(np.sqrt(np.mean((c @ np.linalg.svd(c, full_matrices=False)[2][2]) ** 2)))
+
+
+def test_tsdf_map_fuses_range_noise_that_a_voxel_map_keeps():
+    """A wall 3 m away seen 30 times with 1.5 cm range noise (a Pico Flexx at 3 m): the
+    voxel means keep the noise's spread across voxels, the TSDF's surface averages it."""
+    n, d = np.array([1.0, 0.0, 0.0]), 3.0
+    rng = np.random.default_rng(0)
+    vm = VoxelMap(0.02)
+    tsdf = TsdfMesher(FX, FY, CX, CY, W, H, voxel_length=0.03, sdf_trunc=0.09)
+    for k in range(30):
+        T = camera_pose([0.0, 0.02 * (k % 5), 1.2 + 0.01 * (k % 3)], 0.05 * np.sin(k))
+        xyz = render(T, [(n, d)])
+        r = np.linalg.norm(xyz, axis=-1, keepdims=True)
+        xyz = (xyz * (1 + rng.normal(0, 0.015, r.shape) / r)).astype(np.float32)  # noise along the ray
+        vm.integrate(to_world(xyz, T))
+        tsdf.integrate(xyz, T)
+    inner = lambda p: p[(np.abs(p[:, 1]) < 0.8) & (np.abs(p[:, 2] - 1.2) < 0.6) & (np.abs(p[:, 0] - d) < 0.1)]
+    raw, fused = plane_rms(inner(vm.points())), plane_rms(inner(np.asarray(tsdf.point_cloud().points)))
+    assert raw > 0.015                     # measured 2.2 cm: the slab of voxels the noise fills
+    assert fused < 0.2 * raw and fused < 0.004  # measured 0.18 cm
+
+
+def test_tsdf_map_of_the_simulated_workspace_is_closer_to_the_scene(workspace):
+    rec, views = workspace
+    tsdf, vm = TsdfMesher.for_camera(rec.camera, voxel_length=0.03, sdf_trunc=0.09), VoxelMap(0.02)
+    for xyz, T in views:
+        tsdf.integrate(xyz, T)
+        vm.integrate(to_world(xyz, T))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(rec.path / "scene.ply"))))
+    dist = lambda p: scene.compute_distance(o3d.core.Tensor(np.asarray(p, np.float32))).numpy()
+    d_tsdf, d_vox = dist(tsdf.point_cloud().points), dist(vm.points())
+    # measured 90th percentiles 0.9 cm (TSDF) and 2.9 cm (voxel means) from the scene's surface
+    assert np.percentile(d_tsdf, 90) < 0.5 * np.percentile(d_vox, 90) and np.percentile(d_tsdf, 90) < 0.015
+
+
+def test_tsdf_takes_frames_thinned_by_a_pixel_stride():
+    from tofmap.frames.prepare import pixel_stride
+
+    assert pixel_stride((171, 224), 224 * 171) == 1 and pixel_stride((480, 640), 224 * 171) == 3
+    # native intrinsics of an image three times as large; stride 3 gives this module's camera
+    mesher = TsdfMesher(3 * FX, 3 * FY, 3 * CX, 3 * CY, 3 * W, 3 * H, voxel_length=0.03, sdf_trunc=0.09, stride=3)
+    assert (mesher.width, mesher.height) == (W, H)
+    np.testing.assert_allclose(mesher.intrinsic.numpy()[:2, :3], [[FX, 0, CX], [0, FY, CY]])
+    T = camera_pose([0.0, 0.0, 1.2], 0.0)
+    mesher.integrate(render(T, [(np.array([1.0, 0.0, 0.0]), 2.0)]), T)
+    p = np.asarray(mesher.point_cloud().points)
+    assert len(p) > 1000 and np.abs(p[:, 0] - 2.0).max() < 0.01

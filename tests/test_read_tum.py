@@ -129,7 +129,9 @@ def test_accelerometer_findings(tmp_path):
     path.write_text("# accelerometer data\n# timestamp ax ay az\n" + "\n".join(rows) + "\n")
     nav = read_tum_accelerometer(path)
     assert list(nav.table.columns) == ["t", "ax", "ay", "az"] and nav.units["ay"] == "m/s2"
-    assert nav.table["ay"].iloc[0] == -9.8 and nav.lines[0] == 3
+    # Kinect axes (x left, y up, z forward) turned into the camera's (x right, y down, z forward)
+    assert nav.table["ay"].iloc[0] == 9.8 and nav.table["ax"].iloc[0] == -0.1 and nav.table["az"].iloc[0] == 0.2
+    assert nav.lines[0] == 3 and nav.axes == "camera"
     assert nav.report.count("navdata", "duplicate timestamps") == 1
     assert nav.report.count("navdata", "timestamps going backwards") == 1
     assert 18 in nav.report.findings[("navdata", "gaps")].positions
@@ -178,5 +180,14 @@ def test_fr1_xyz_frames_overlap_under_ground_truth():
 def test_fr1_xyz_accelerometer():
     nav = read_tum_accelerometer(FR1 / "accelerometer.txt")
     assert abs(len(nav.table) - 7635) < 10
-    norm = np.linalg.norm(nav.table[["ax", "ay", "az"]].to_numpy(), axis=1)
+    f = nav.table[["ax", "ay", "az"]].to_numpy()
+    norm = np.linalg.norm(f, axis=1)
     assert norm.mean() == pytest.approx(9.81, abs=0.2)
+    # the specific force points up: along the ground truth's world z seen from the camera
+    gt = read_tum_groundtruth(FR1 / "groundtruth.txt")
+    t = nav.table["t"].to_numpy()
+    inside = (t > gt.t[0]) & (t < gt.t[-1])
+    up = gt.interpolate(t[inside]).rotations.inv().apply([0.0, 0.0, 1.0])
+    mean_f = f[inside].mean(axis=0) / np.linalg.norm(f[inside].mean(axis=0))
+    angle = np.degrees(np.arccos(mean_f @ up.mean(axis=0) / np.linalg.norm(up.mean(axis=0))))
+    assert angle < 12.0  # measured 9°: the Kinect accelerometer's bias / mounting against the mocap's z

@@ -198,7 +198,7 @@ def test_kiss_icp_backend_with_navigation_prior(flight):
     run = register_recording(flight, RegistrationConfig(method=4, backend="kiss-icp"), MapConfig(mesh="none"),
                              progress=False)
     assert np.isfinite(run.trajectory.matrices()).all() and len(run.frames) == len(flight.frames)
-    assert set(run.frames["source"]) == {"kiss-icp (navigation prior)"} and len(run.voxel_map) > 1000
+    assert set(run.frames["source"]) == {"kiss-icp (navigation prior)"} and len(run.map_cloud().points) > 1000
     from tofmap.errors import TofmapError
 
     with pytest.raises(TofmapError, match="serves methods 3 and 4"):
@@ -241,9 +241,12 @@ def test_icp_with_nothing_to_register_against_returns_the_prior():
     assert not res.accepted and np.allclose(res.T, pose([0, 0, 0.1], [1, 2, 3]))
 
 
-@pytest.mark.parametrize("layout", ["npy-stack", "cloud"])
+@pytest.mark.parametrize("layout", ["npy-stack", "mat", "cloud"])
 def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
-    """The same frames as a memory-mapped stack and as unorganised PLY clouds register alike."""
+    """The same frames as a memory-mapped stack, a Royale-style .mat stack and as
+    unorganised PLY clouds register alike."""
+    import scipy.io
+
     from tofmap.read.frames_npz import write_frame_index
     from tofmap.read.frames_stack import write_npy_stack
 
@@ -253,6 +256,10 @@ def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
     folder.mkdir()
     if layout == "npy-stack":
         write_npy_stack(folder, times, np.stack([f.xyz for f in frames]))
+    elif layout == "mat":  # X, Y, Z as H × W × N, NaN-free: invalid pixels are Z = 0 as Royale writes them
+        xyz = np.nan_to_num(np.stack([f.xyz for f in frames], axis=-1), nan=0.0)
+        scipy.io.savemat(folder / "frames.mat", {"X": xyz[:, :, 0], "Y": xyz[:, :, 1], "Z": xyz[:, :, 2],
+                                                 "t": times})
     else:
         names = []
         for f in frames:
@@ -265,4 +272,5 @@ def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
     # the rig stands still in these frames (noiseless): ICP must not invent motion
     P = run.trajectory.matrices()
     dt, dr = rel_error(P[0], P[-1])
-    assert dt < 0.01 and dr < 0.2 and len(run.voxel_map) > 1000
+    assert dt < 0.01 and dr < 0.2 and len(run.map_cloud().points) > 1000
+    assert (run.voxel_map is None) == (layout != "cloud")  # organised frames: the TSDF map

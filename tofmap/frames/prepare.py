@@ -1,6 +1,14 @@
 """Frame preparation for registration: range and confidence filtering, KNN denoising,
 normals, voxel downsampling. Everything in the camera frame C, metres.
 
+Organised frames larger than the pipeline needs are thinned first by a pixel stride
+(every s-th row and column): registration uses 5,000 source points and a 5 cm voxel
+cloud, the map 2 cm voxels, and every pixel-window parameter here (KNN window, edge
+test, grid normals) was set for the Pico Flexx's 224 × 171 = 38,304 pixels — so a
+frame keeps at most ``max_pixels`` (that count) pixels: a 640 × 480 Kinect frame is
+read at stride 3 (213 × 160; a pixel then spans 5.8 mm per metre of range, finer than
+both voxel sizes up to 3.4 m).
+
 KNN denoising is the study's: a point is removed when it has fewer than k neighbours
 within T metres. On organised frames the neighbours are searched in the pixel window
 around each point (vectorised over the image; a ToF pixel's 3-D neighbours within
@@ -10,6 +18,7 @@ neighbour distance ≤ T).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +32,9 @@ from tofmap.read.frames import Frame
 class FramePrepConfig:
     """Settings of ``prepare_frame`` (metres; confidence in [0, 1])."""
 
+    #: organised frames with more pixels are thinned by an integer pixel stride to at most this
+    #: many (the Pico Flexx's 224 × 171; see the module docstring)
+    max_pixels: int = 224 * 171
     min_range_m: float = 0.1
     max_range_m: float = 4.0
     min_confidence: float = 0.05
@@ -139,10 +151,33 @@ def organised_normals(xyz: np.ndarray) -> np.ndarray:
     return n
 
 
+def pixel_stride(shape: tuple[int, int], max_pixels: int) -> int:
+    """The smallest integer stride s with ceil(H/s)·ceil(W/s) ≤ ``max_pixels``."""
+    h, w = shape
+    s = max(1, math.ceil(math.sqrt(h * w / max_pixels)))
+    while math.ceil(h / s) * math.ceil(w / s) > max_pixels:
+        s += 1
+    return s
+
+
+def thinned(frame: Frame, stride: int) -> Frame:
+    """Every ``stride``-th row and column of an organised frame."""
+    if stride == 1:
+        return frame
+    cut = np.s_[::stride, ::stride]
+    return Frame(frame.index, frame.t, frame.xyz[cut], None if frame.confidence is None else frame.confidence[cut],
+                 None if frame.amplitude is None else frame.amplitude[cut], frame.organised)
+
+
 def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
-    """Filter, denoise, downsample and attach normals."""
+    """Thin (large organised frames), filter, denoise, downsample and attach normals."""
     if frame.organised:
+        stride = pixel_stride(frame.shape, cfg.max_pixels)
+        native = frame.shape[0] * frame.shape[1]
+        frame = thinned(frame, stride)
         keep, removed = range_confidence_mask(frame, cfg)
+        if stride > 1:
+            removed["pixel stride"] = native - frame.shape[0] * frame.shape[1]
         if cfg.edge_jump_m > 0:
             edge = keep & depth_edge_mask(frame.xyz, cfg.edge_jump_m, cfg.edge_jump_rel)
             removed["depth edge"] = int(edge.sum())

@@ -23,7 +23,11 @@ class TsdfMesher:
     """
 
     def __init__(self, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-                 voxel_length: float = 0.02, sdf_trunc: float = 0.08, depth_max: float = 4.0):
+                 voxel_length: float = 0.02, sdf_trunc: float = 0.08, depth_max: float = 4.0, stride: int = 1):
+        """``stride``: the frames come thinned to every stride-th row and column
+        (``tofmap.frames.prepare.thinned``); intrinsics and size are the native ones."""
+        fx, fy, cx, cy = fx / stride, fy / stride, cx / stride, cy / stride
+        width, height = -(-int(width) // stride), -(-int(height) // stride)
         self.width, self.height = int(width), int(height)
         self.depth_max = float(depth_max)
         self.trunc_voxels = float(sdf_trunc) / float(voxel_length)
@@ -64,6 +68,17 @@ class TsdfMesher:
             return o3d.geometry.TriangleMesh()
         mesh.compute_vertex_normals()
         return mesh
+
+
+    def point_cloud(self, min_observations: int = 1) -> o3d.geometry.PointCloud:
+        """The surface points (zero crossings of the fused TSDF, interpolated between
+        voxels) of the voxels observed in at least ``min_observations`` frames, with
+        normals (world frame, m); empty when nothing was reconstructed."""
+        try:
+            cloud = self.grid.extract_point_cloud(weight_threshold=min_observations - 0.5).to_legacy()
+        except RuntimeError:  # open3d 0.20 raises on an empty grid
+            return o3d.geometry.PointCloud()
+        return cloud
 
 
 def poisson_mesh(cloud: o3d.geometry.PointCloud, depth: int = 9, trim_quantile: float = 0.02,

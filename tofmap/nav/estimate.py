@@ -65,12 +65,16 @@ class NavResult:
     """Fused states and what went into them. ``states`` columns: t (s), roll, pitch,
     yaw (rad, ZYX), qx qy qz qw (R_WB), vx vy vz (m/s, world), x y z (m, world),
     segment (gap-free stretch). ``sources`` holds the single-source attitudes
-    (gyro, accel_mag, firmware, where present) and the fused one at the same times."""
+    (gyro, accel_mag, firmware, where present) and the fused one at the same times.
+    ``known`` names the components the estimate has ("tilt": roll and pitch, "yaw",
+    "position"); an accelerometer-only estimate (``tofmap.nav.tilt``) knows only the
+    tilt, its other columns are placeholders (yaw arbitrary, velocity and position NaN)."""
 
     states: pd.DataFrame
     sources: dict[str, Rotation]
     inputs: NavInputs
     method: str
+    known: tuple[str, ...] = ("tilt", "yaw", "position")
 
     def rotations(self) -> Rotation:
         return Rotation.from_quat(self.states[["qx", "qy", "qz", "qw"]].to_numpy())

@@ -155,11 +155,22 @@ class TumDepthFrames(FrameSource):
         return Frame(i, float(self.timestamps[i]), rays * z[..., None])
 
 
+#: Kinect accelerometer axes K → camera optical axes C (x right, y down, z forward):
+#: a 180° turn about the optical axis, f_C = (−a_x, −a_y, a_z). The file holds the
+#: Kinect's specific force in its device axes (x left, y up, z forward: libfreenect's
+#: ``freenect_get_mks_accel``, published by ROS kinect_aux). Checked on fr1_xyz against
+#: the ground truth's up direction seen from the camera (R_WCᵀ·z_W), 0.5 Hz low-pass:
+#: correlations of the three components +0.46 / +0.95 / +0.94 with this turn; reading
+#: the file as camera axes makes "up" point down the image (y) instead.
+KINECT_TO_CAMERA = np.diag([-1.0, -1.0, 1.0])
+
+
 def read_tum_accelerometer(path: str | Path, lenient: bool = False) -> NavData:
     """Read TUM ``accelerometer.txt`` (``timestamp ax ay az``, s and m/s², '#' comments).
 
-    The values stay in the file's frame: the Kinect accelerometer in the **camera**
-    frame C (x right, y down, z forward), not the body frame of conventions.md.
+    The values are returned in the **camera** frame C (x right, y down, z forward;
+    turned from the Kinect's device axes by ``KINECT_TO_CAMERA``), as the specific
+    force (at rest: +1 g up); not the body frame of conventions.md (``axes="camera"``).
     Columns ``t ax ay az``. Malformed lines are errors naming the line, or with
     ``lenient`` skipped and counted; time order problems and gaps are reported.
     """
@@ -191,7 +202,9 @@ def read_tum_accelerometer(path: str | Path, lenient: bool = False) -> NavData:
             continue
         rows.append(values)
         line_numbers.append(lineno)
-    table = pd.DataFrame(np.asarray(rows, dtype=np.float64).reshape(-1, 4), columns=names)
+    values = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    values[:, 1:] = values[:, 1:] @ KINECT_TO_CAMERA.T
+    table = pd.DataFrame(values, columns=names)
     lines = np.asarray(line_numbers, dtype=np.int64)
     table, lines = check_time(table, lines, path, lenient, report)
     if len(table) == 0:

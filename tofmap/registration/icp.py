@@ -8,6 +8,14 @@ for a direction every normal points along) is degenerate: there the result keeps
 prior (Zhang, Kaess & Singh, "On degeneracy of optimization-based state estimation
 problems", ICRA 2016 — solution remapping). A wall and a floor leave the translation
 along both unconstrained; a corridor, the translation along its axis.
+
+A prior with its own information Λ (for example an accelerometer's tilt: information
+on the rotation about the world's horizontal axes only) is fused with the ICP result
+by weighted least squares in the same linearised coordinates: with ICP's information
+H / σ² (σ the inlier RMSE, the usual point-to-plane covariance σ²·H⁻¹; it ignores
+correlated map errors, so it is optimistic and the prior's weight a lower bound),
+ξ = (H/σ² + Λ)⁻¹ · (H/σ²) · ξ_ICP, ξ measured from the prior; directions neither
+constrains keep the prior.
 """
 from __future__ import annotations
 
@@ -75,14 +83,23 @@ def _from_twist(xi: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
     return T
 
 
+#: information standing for "known exactly" (1/rad², 1/m²): a prior component kept as it is
+EXACT_INFORMATION = 1e12
+
+
 def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior: np.ndarray,
-        cfg: IcpConfig, keep_prior_where_degenerate: bool = True, keep_prior_rotation: bool = False) -> IcpResult:
+        cfg: IcpConfig, keep_prior_where_degenerate: bool = True, keep_prior_rotation: bool = False,
+        prior_information: np.ndarray | None = None) -> IcpResult:
     """Register ``source`` to ``target`` (which needs normals) from ``prior`` (4 × 4,
     source → target). Directions the geometry cannot constrain keep the prior when
     ``keep_prior_where_degenerate``; with ``keep_prior_rotation`` the result keeps the
     prior's rotation and takes from ICP only the translation that best fits it (the
-    linearised constrained optimum v = v_ICP + H_vv⁻¹·H_vω·ω_ICP). A result failing
-    fitness or RMSE is the prior."""
+    linearised constrained optimum v = v_ICP + H_vv⁻¹·H_vω·ω_ICP). With
+    ``prior_information`` (6 × 6, of the rotation ω about the target's axes, 1/rad², and
+    the translation v of the source's centroid, 1/m²) the prior and ICP are fused by
+    their information instead (module docstring; with ``keep_prior_where_degenerate``
+    weakly constrained directions keep the prior, else ICP's result stands there
+    unless the prior informs them). A result failing fitness or RMSE is the prior."""
     if len(source.points) < 10 or len(target.points) < 10 or not target.has_normals():
         # nothing to register against (e.g. a blank or covered frame): the prior, rejected
         return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
@@ -103,6 +120,17 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
     if not accepted:
         return IcpResult(prior.copy(), float(result.fitness), float(result.inlier_rmse), lam_n, int(weak.sum()),
                          False, vec[:, weak].T)
+    if prior_information is not None:
+        xi = _twist(T @ np.linalg.inv(prior), c, length)
+        scale = np.r_[np.full(3, 1.0 / length), np.ones(3)]           # (ω, v) -> (ω·L, v)
+        lam_prior = scale[:, None] * np.asarray(prior_information, dtype=float) * scale[None, :]
+        h_icp = H / max(float(result.inlier_rmse), 1e-3) ** 2
+        weak_dirs = vec[:, weak] if keep_prior_where_degenerate else np.zeros((6, 0))
+        a = h_icp + lam_prior + EXACT_INFORMATION * (weak_dirs @ weak_dirs.T)
+        x = np.linalg.solve(a, h_icp @ xi)
+        T = _from_twist(x, c, length) @ prior
+        return IcpResult(T, float(result.fitness), float(result.inlier_rmse), lam_n, int(weak.sum()), True,
+                         vec[:, weak].T)
     if keep_prior_rotation:
         xi = _twist(T @ np.linalg.inv(prior), c, length)
         h_vv, h_vw = H[3:, 3:], H[3:, :3]

@@ -11,6 +11,12 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
 - Method 4, navigation then ICP: ICP from T_k−1·(N_k−1⁻¹·N_k); where the geometry
   cannot constrain a direction the navigation's motion is kept there, and a result
   failing the fitness/RMSE checks is replaced by the navigation's (flagged).
+  With a partial navigation prior (per-frame information on some components only,
+  e.g. an accelerometer's tilt: ``tofmap.nav.tilt``) method 4 starts ICP from the
+  constant-velocity guess moved to the prior in the components it knows, and fuses
+  ICP's result with the prior by their information (``tilt_prior``: "fuse"), keeps
+  the prior's components exactly ("keep"), or uses the prior for the guess only
+  ("guess"); the other components come from ICP as in method 3.
 ICP registers each frame to a local map of the last frames (world coordinates).
 """
 from __future__ import annotations
@@ -24,7 +30,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation, Slerp
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
-from tofmap.registration.icp import IcpConfig, IcpResult, icp
+from tofmap.registration.icp import EXACT_INFORMATION, IcpConfig, IcpResult, icp
 
 METHODS = (1, 2, 3, 4)
 
@@ -39,12 +45,19 @@ class RegistrationConfig:
     segment: int = 100                 # frames per segment; segments are stitched by ICP
     stitch: bool = True
     local_map_frames: int = 10
+    #: the local map's frames are spaced this far apart in time (s): 10 frames span 2 s
+    #: whatever the camera's rate (every frame at the Pico Flexx's 5 Hz, every 6th at a
+    #: Kinect's 30 Hz — ten consecutive 30 Hz frames would span only 0.33 s of nearly one view)
+    local_map_spacing_s: float = 0.2
     local_map_voxel_m: float = 0.05
     stitch_voxel_m: float = 0.1        # segment clouds are voxelised this coarsely for stitching
     #: method 4: keep the navigation's rotation and let ICP correct the translation (the
     #: navigation's attitude is far better than its position, and than frame-to-map ICP's
     #: rotation on noisy ToF frames: see docs/registration.md); False lets ICP refine both
     nav_rotation: bool = True
+    #: method 4 with a partial prior (accelerometer tilt): "fuse" by information, "keep" the
+    #: prior's components exactly, or "guess" (initial guess only)
+    tilt_prior: str = "fuse"
     time_offset_s: float | None = None  # camera − navdata clock; None: the recording's known offset
     max_sync_gap_s: float = 0.05
     frames: FramePrepConfig = field(default_factory=FramePrepConfig)
@@ -109,10 +122,20 @@ class Registrar:
     Memory holds two segments of prepared frames at most."""
 
     def __init__(self, cfg: RegistrationConfig, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
-                 on_final: Callable[[list[PreparedFrame], np.ndarray], None]):
+                 on_final: Callable[[list[PreparedFrame], np.ndarray], None],
+                 nav_information: np.ndarray | None = None):
+        """``nav_information``: (N, 6, 6) information of each navigation camera pose in
+        the world's rotation (1/rad²) and translation (1/m²) components, for a partial
+        prior (method 4 only); None: a full navigation solution (methods 1, 2, 4)."""
         if cfg.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}")
+        if nav_information is not None and cfg.method != 4:
+            raise ValueError("a partial navigation prior serves method 4 only")
+        if cfg.tilt_prior not in ("fuse", "keep", "guess"):
+            raise ValueError(f"tilt_prior must be fuse, keep or guess, not {cfg.tilt_prior!r}")
         self.cfg = cfg
+        self.nav_information = nav_information
+        self.keyframe_every = 1                 # set by ``set_frame_period``
         self.uses_nav = cfg.method in (1, 2, 4)
         if self.uses_nav and nav_T_WC is None:
             raise ValueError(f"method {cfg.method} needs navigation poses")
@@ -133,9 +156,16 @@ class Registrar:
         row["segment"] = k // self.cfg.segment
         self.poses.append(T)
         self.rows.append(row)
-        self.local.add(k, frame.cloud, T)
+        if k % self.keyframe_every == 0:
+            self.local.add(k, frame.cloud, T)
         self.current.append(frame)
         self.current_idx.append(k)
+
+    def set_frame_period(self, period_s: float) -> None:
+        """Space the local map's frames ``cfg.local_map_spacing_s`` apart for frames
+        ``period_s`` apart (every n-th frame, n ≥ 1)."""
+        if np.isfinite(period_s) and period_s > 0:
+            self.keyframe_every = max(1, int(round(self.cfg.local_map_spacing_s / period_s)))
 
     def finish(self) -> np.ndarray:
         """Close the last segment; the final poses (N, 4, 4)."""
@@ -164,7 +194,7 @@ class Registrar:
             [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
             [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
             self.cfg.icp, self.cfg.stitch_voxel_m, weight,
-            keep_rotation=self.cfg.method == 4 and self.cfg.nav_rotation)
+            keep_rotation=self.cfg.method == 4 and self.cfg.nav_rotation and self.nav_information is None)
         report["segment_start_frame"] = self.current_idx[0]
         self.stitches.append(report)
         if report["accepted"]:
@@ -197,6 +227,14 @@ class Registrar:
             res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
+        elif self.nav_information is not None:  # method 4, partial prior
+            info = self._prior_information(self.nav_information[k])
+            guess = _towards(cv, nav[k], info)
+            # the prior knows only some components: elsewhere ICP decides, as in method 3
+            res = icp(frame.source, self.local.cloud(), guess, cfg.icp, keep_prior_where_degenerate=False,
+                      prior_information=info)
+            T = res.T
+            source = "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
         else:  # method 4
             res = icp(frame.source, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True,
                       keep_prior_rotation=cfg.nav_rotation)
@@ -210,10 +248,50 @@ class Registrar:
         return T, frame_row(k, frame, source, res, cov)
 
 
+    def _prior_information(self, info: np.ndarray) -> np.ndarray:
+        """The prior's information as ``cfg.tilt_prior`` uses it."""
+        if self.cfg.tilt_prior == "fuse":
+            return info
+        projector = _range_projector(info)
+        return EXACT_INFORMATION * projector if self.cfg.tilt_prior == "keep" else np.zeros((6, 6))
+
+
+def _range_projector(info: np.ndarray) -> np.ndarray:
+    """Projector (6 × 6) onto the components an information matrix informs."""
+    lam, vec = np.linalg.eigh(info)
+    v = vec[:, lam > 1e-9 * max(float(lam.max()), 1e-300)]
+    return v @ v.T
+
+
+def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray) -> np.ndarray:
+    """``guess`` (T_WC) moved to ``prior`` in the components ``info`` informs: the world
+    rotation vector from the guess to the prior and the position difference, projected
+    on the informed subspaces of the rotation and translation blocks."""
+    out = guess.copy()
+    omega = Rotation.from_matrix(prior[:3, :3] @ guess[:3, :3].T).as_rotvec()
+    p_rot = _range_projector(info[:3, :3]) if np.any(info[:3, :3]) else np.zeros((3, 3))
+    out[:3, :3] = Rotation.from_rotvec(p_rot @ omega).as_matrix() @ guess[:3, :3]
+    if np.any(info[3:, 3:]):
+        out[:3, 3] += _range_projector(info[3:, 3:]) @ (prior[:3, 3] - guess[:3, 3])
+    return out
+
+
+def tilt_information(sigma_rad: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) information of a tilt-only prior: 1/σ² on the rotations about the
+    world's horizontal axes x and y, nothing on yaw and translation."""
+    sigma = np.asarray(sigma_rad, dtype=float)
+    out = np.zeros((len(sigma), 6, 6))
+    out[:, 0, 0] = out[:, 1, 1] = 1.0 / sigma ** 2
+    return out
+
+
 def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
                     cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
     """Poses (N, 4, 4) T_WC and one diagnostics row per frame, for frames in memory."""
     reg = Registrar(cfg, nav_T_WC, covered, lambda frames, poses: None)
+    frames = list(frames)
+    if len(frames) > 1:
+        reg.set_frame_period(float(np.median(np.diff([f.t for f in frames]))))
     for f in frames:
         reg.add(f)
     return reg.finish(), reg.rows

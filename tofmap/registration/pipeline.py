@@ -13,13 +13,14 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import open3d as o3d
 import pandas as pd
 from tqdm import tqdm
 
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.export import write_mesh, write_point_cloud
-from tofmap.frames.prepare import PreparedFrame, prepare_frame
+from tofmap.frames.prepare import PreparedFrame, pixel_stride, prepare_frame
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
@@ -33,14 +34,24 @@ from tofmap.trajectory import Trajectory, write_tum
 
 @dataclass
 class MapConfig:
-    """The model: voxel map (m) and mesh ("tsdf" from the organised frames, "poisson"
-    from the voxel map, or "none")."""
+    """The model: the point map ("tsdf": the surface points of a TSDF fused from the
+    organised frames; "voxel": voxel means; unorganised frames always give a voxel map)
+    and the mesh ("tsdf" from the same TSDF, "poisson" from the point map, or "none").
 
+    The TSDF averages each surface's range noise along the rays over every frame that
+    sees it, where a voxel map keeps the noise's spread (with the true poses the
+    simulated workspace's walls are 0.2–1.0 cm RMS from a plane in the TSDF map, 1.9–3.2 cm
+    in 2 cm voxel means). 3 cm voxels: a Pico Flexx pixel spans 1.5–2 cm at 3–4 m and its
+    range noise reaches σ ≈ 2 cm there, so finer voxels add cost (2 cm: 3–6× the
+    integration time) and little detail; the 9 cm truncation (3 voxels) exceeds the
+    noise's ±2σ, so one surface's samples fall into one zero crossing."""
+
+    map: str = "tsdf"
     voxel_m: float = 0.02
     min_voxel_count: int = 1
     mesh: str = "tsdf"
-    tsdf_voxel_m: float = 0.02
-    tsdf_trunc_m: float = 0.08
+    tsdf_voxel_m: float = 0.03
+    tsdf_trunc_m: float = 0.09
 
 
 @dataclass
@@ -52,10 +63,18 @@ class RegistrationRun:
     frames: pd.DataFrame
     stitches: list[dict]
     nav: NavResult | None
-    voxel_map: VoxelMap
+    voxel_map: VoxelMap | None          # None: the map is the TSDF's surface (``mesher``)
     mesher: TsdfMesher | None
     timings_s: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+
+    def map_cloud(self, min_voxel_count: int = 1) -> o3d.geometry.PointCloud:
+        """The point map (world frame, m): the TSDF's surface points, or the voxel means
+        (without the voxels seen fewer than ``min_voxel_count`` times, when above 1)."""
+        if self.voxel_map is None:
+            return self.mesher.point_cloud()
+        vmap = self.voxel_map.denoise(min_count=min_voxel_count) if min_voxel_count > 1 else self.voxel_map
+        return vmap.to_open3d()
 
 
 def peak_rss_mb() -> float:
@@ -67,6 +86,41 @@ def navigation_camera_poses(rec: Recording, nav: NavResult, time_offset_s: float
     """Navigation camera poses T_WC = T_WB · T_BC at the frame times, and the covered mask."""
     T_WB, covered = nav_poses_at(nav.states, rec.frames.timestamps, time_offset_s, max_gap_s)
     return T_WB @ rec.camera.T_body_camera, covered
+
+
+def tilt_prior_poses(rec: Recording, time_offset_s: float, max_gap_s: float):
+    """An accelerometer-only prior (``tofmap.nav.tilt``) at the frame times: the tilt
+    estimate, camera poses T_WC (tilt only: yaw arbitrary, position at the origin),
+    the covered mask and the per-frame information (tilt only). Camera-axis
+    accelerometers (TUM) are the camera; body-axis ones go through the mounting."""
+    from tofmap.nav.tilt import estimate_tilt
+    from tofmap.registration.methods import tilt_information
+
+    nav = estimate_tilt(rec.navdata)
+    states = nav.states.assign(x=0.0, y=0.0, z=0.0)  # position unknown: the origin
+    T_WS, covered = nav_poses_at(states, rec.frames.timestamps, time_offset_s, max_gap_s)
+    T_SC = rec.camera.T_body_camera if rec.navdata.axes == "body" else np.eye(4)
+    T_WC = T_WS @ T_SC
+    T_WC[:, :3, 3] = 0.0
+    sigma = np.interp(rec.frames.timestamps - time_offset_s, nav.states["t"].to_numpy(),
+                      nav.states["tilt_sigma_rad"].to_numpy())
+    return nav, T_WC, covered, tilt_information(sigma)
+
+
+def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> TsdfMesher | None:
+    """The TSDF that takes ``rec``'s prepared frames (thinned as ``cfg.frames`` thins
+    them), with the layout's own intrinsics or the recording's camera; None for
+    unorganised frames."""
+    first = rec.frames[0]
+    if not first.organised:
+        return None
+    kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m,
+              stride=pixel_stride(first.shape, cfg.frames.max_pixels))
+    if hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
+        intr = rec.frames.intrinsics()
+        h, w = first.shape
+        return TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
+    return TsdfMesher.for_camera(rec.camera, **kw)
 
 
 def _prepared_frames(rec: Recording, cfg: RegistrationConfig, ahead: int = 2) -> Iterator[PreparedFrame]:
@@ -98,9 +152,18 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
     has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
         all(c in rec.navdata.table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
-    if cfg.method in (1, 2, 4) and not has_nav:
+    accel_only = not has_nav and rec.navdata is not None and \
+        all(c in rec.navdata.table for c in ("ax", "ay", "az"))
+    if cfg.method in (1, 2) and not has_nav or cfg.method == 4 and not (has_nav or accel_only):
         raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
-                          "body axes; this recording has none (use --method 3, ICP only)", path=rec.path)
+                          "body axes" + (" (method 4: or an accelerometer)" if cfg.method == 4 else "")
+                          + "; this recording has none (use --method 3, ICP only)", path=rec.path)
+    nav_information = None
+    if cfg.method == 4 and accel_only:
+        nav, nav_T_WC, covered, nav_information = tilt_prior_poses(rec, offset, cfg.max_sync_gap_s)
+        notes.append("method 4 with the accelerometer's tilt as the only navigation prior "
+                     f"({cfg.tilt_prior}); yaw and translation from ICP")
+        notes += nav.notes
     if has_nav:  # method 3 uses it only to place the first frame
         try:
             nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
@@ -111,6 +174,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             notes.append(f"navigation failed ({exc.message}): method 3 starts at the origin")
     if has_nav:
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
+    if nav_T_WC is not None:
         if not covered.any():
             raise TofmapError(f"no frame lies within the navigation's time span (time offset {offset:+.3f} s): "
                               "check the clocks or --time-offset", path=rec.path)
@@ -118,33 +182,33 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             notes.append(f"{int((~covered).sum())} frames outside the navigation's coverage: registered by ICP")
     timings["navigation"] = time.perf_counter() - t0
 
-    vmap = VoxelMap(map_cfg.voxel_m)
+    if map_cfg.map not in ("tsdf", "voxel"):
+        raise TofmapError(f"unknown map '{map_cfg.map}'; known: tsdf, voxel")
     mesher = None
-    if map_cfg.mesh == "tsdf":
-        first = rec.frames[0]
-        kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m)
-        if first.organised and hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
-            intr = rec.frames.intrinsics()
-            h, w = first.shape
-            mesher = TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
-        elif first.organised:
-            mesher = TsdfMesher.for_camera(rec.camera, **kw)
-        else:
-            notes.append("unorganised frames: no TSDF mesh")
+    if map_cfg.mesh == "tsdf" or map_cfg.map == "tsdf":
+        mesher = tsdf_for(rec, cfg, map_cfg)
+        if mesher is None:
+            notes.append("unorganised frames: no TSDF (the map is a voxel map, no TSDF mesh)")
+    vmap = VoxelMap(map_cfg.voxel_m) if mesher is None or map_cfg.map == "voxel" else None
 
     def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
         for f, T in zip(frames, poses):
-            pts = f.points
-            vmap.integrate(pts @ T[:3, :3].T + T[:3, 3])
+            if vmap is not None:
+                vmap.integrate(f.points @ T[:3, :3].T + T[:3, 3])
             if mesher is not None:
                 mesher.integrate(f.xyz, T)
 
     if cfg.backend == "kiss-icp":
+        if nav_information is not None:
+            raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
+                              "tilt prior needs --backend open3d", path=rec.path)
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
                                    progress)
     if cfg.backend != "open3d":
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
-    reg = Registrar(cfg, nav_T_WC, covered, integrate)
+    reg = Registrar(cfg, nav_T_WC, covered, integrate, nav_information)
+    if len(rec.frames) > 1:
+        reg.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
     for prepared in tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc=f"registering (method {cfg.method})",
@@ -192,15 +256,12 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     """Write the model, the trajectory, the per-frame table and the summary into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    vmap = run.voxel_map
-    if map_cfg.min_voxel_count > 1:
-        vmap = vmap.denoise(min_count=map_cfg.min_voxel_count)
-    cloud = vmap.to_open3d()
+    cloud = run.map_cloud(map_cfg.min_voxel_count)
     write_point_cloud(out / "map.ply", cloud)
     write_point_cloud(out / "map.pcd", cloud)
     written = ["map.ply", "map.pcd"]
     mesh = None
-    if run.mesher is not None:
+    if run.mesher is not None and map_cfg.mesh == "tsdf":
         mesh = run.mesher.mesh()
     elif map_cfg.mesh == "poisson" and len(cloud.points) >= 100:
         mesh = poisson_mesh(cloud)
@@ -216,7 +277,7 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     with atomic_path(out / "frames.csv") as tmp:
         run.frames.to_csv(tmp, index=False, float_format="%.6g")
     written += ["trajectory.tum", "frames.csv"]
-    if run.nav is not None:
+    if run.nav is not None and "position" in run.nav.known:
         st = run.nav.states
         write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
                                                         run.nav.rotations()),
@@ -231,7 +292,8 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
         "registration_frames_per_second": round(len(fr) / run.timings_s["registration_and_mapping"], 2),
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "wall_time_s": round(total, 2), "timings_s": {k: round(v, 3) for k, v in run.timings_s.items()},
-        "map_points": len(cloud.points), "map_voxel_m": map_cfg.voxel_m,
+        "map_points": len(cloud.points), "map": "tsdf" if run.voxel_map is None else "voxel",
+        "map_voxel_m": map_cfg.tsdf_voxel_m if run.voxel_map is None else map_cfg.voxel_m,
         "sources": fr["source"].value_counts().to_dict(),
         "icp_rejected": int((fr["icp_accepted"] == False).sum()),  # noqa: E712 (None = no ICP)
         "frames_with_degenerate_directions": int((fr["degenerate_directions"] > 0).sum()),
@@ -252,7 +314,8 @@ def format_run_summary(s: dict, out: Path) -> list[str]:
              f"{s['frames_with_degenerate_directions']}",
              f"  {s['segments']} segments; stitches accepted: {sum(st['accepted'] for st in s['stitches'])}"
              f"/{len(s['stitches'])}",
-             f"  camera path {s['path_length_m']:.2f} m; map {s['map_points']} points ({s['map_voxel_m'] * 100:.0f} cm voxels)"]
+             f"  camera path {s['path_length_m']:.2f} m; map {s['map_points']} points "
+             f"({s['map']} map, {s['map_voxel_m'] * 100:.0f} cm voxels)"]
     lines += [f"  note: {n}" for n in s["notes"]]
     lines.append(f"wrote {out}/: " + ", ".join(s["files"]) + ", summary.json")
     return lines

@@ -1,0 +1,134 @@
+"""Method 4 with an accelerometer-only navigation prior (tilt only) and ICP's fusion
+with a partial prior."""
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tofmap.errors import TofmapError
+from tofmap.frames.prepare import FramePrepConfig, prepare_frame
+from tofmap.nav.tilt import estimate_tilt, up_rotation
+from tofmap.read.navdata_text import write_navdata_text
+from tofmap.read.recording import open_recording
+from tofmap.registration.icp import EXACT_INFORMATION, IcpConfig, icp
+from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.pipeline import MapConfig, register_recording
+from tofmap.sim import SimConfig, simulate
+from tofmap.trajectory import read_tum
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def tilt_deg(R_a: Rotation, R_b: Rotation) -> np.ndarray:
+    """Angle (deg) between the world's up seen in frame a and in frame b: the tilt
+    difference, blind to yaw."""
+    ua, ub = R_a.inv().apply(UP), R_b.inv().apply(UP)
+    return np.degrees(np.arccos(np.clip((ua * ub).sum(axis=-1), -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def accel_only(tmp_path_factory):
+    """A simulated flight (take-off and figure-eights: real accelerations) whose
+    navdata keeps only the accelerometer."""
+    base = tmp_path_factory.mktemp("tilt")
+    full = simulate("flight", base / "full", seed=7, still_s=3.0, frames=40)
+    rec = open_recording(full)
+    out = base / "accel_only"
+    out.mkdir()
+    for name in ("recording.toml", "groundtruth.tum"):
+        shutil.copy(full / name, out / name)
+    os.symlink(full / "frames", out / "frames")
+    write_navdata_text(out / "navdata.txt", rec.navdata.table[["t", "ax", "ay", "az"]],
+                       {"ax": "m/s2", "ay": "m/s2", "az": "m/s2"})
+    return full, out
+
+
+def test_up_rotation_takes_the_measured_up_to_world_z():
+    up = Rotation.from_rotvec([[0.1, -0.2, 0.3], [0, 0, 0], [np.pi, 0, 0]]).inv().apply(UP)
+    R = up_rotation(up)
+    np.testing.assert_allclose(R.apply(up), np.tile(UP, (3, 1)), atol=1e-12)
+
+
+def test_tilt_prior_follows_the_true_tilt_on_a_flight(accel_only):
+    full, path = accel_only
+    rec = open_recording(path)
+    assert "gx" not in rec.navdata.table
+    nav = estimate_tilt(rec.navdata)
+    assert nav.known == ("tilt",) and nav.states[["x", "y", "z"]].isna().all().all()
+    gt = read_tum(full / "groundtruth.tum")  # world <- body
+    t = nav.states["t"].to_numpy()
+    inside = (t >= gt.t[0]) & (t <= gt.t[-1])
+    err = tilt_deg(nav.rotations()[inside], gt.interpolate(t[inside]).rotations)
+    # measured 0.33° rms, 0.34° max: the simulated accelerometer's bias (a still period cannot
+    # separate it from tilt without a gyro), the accelerations filtered out
+    assert np.sqrt(np.mean(err ** 2)) < 1.0 and err.max() < 1.5
+    sigma = nav.states["tilt_sigma_rad"].to_numpy()
+    assert (sigma >= 0.009).all() and np.isfinite(sigma).all()
+
+
+@pytest.mark.slow
+def test_method_4_with_an_accelerometer_only_keeps_the_tilt(accel_only):
+    full, path = accel_only
+    rec = open_recording(path)
+    for mode in ("fuse", "keep"):
+        run = register_recording(rec, RegistrationConfig(method=4, tilt_prior=mode), MapConfig(mesh="none"),
+                                 progress=False)
+        assert any("accelerometer's tilt" in n for n in run.notes)
+        assert run.frames["source"].str.startswith("prior").sum() >= len(rec.frames) - 1
+        gt = read_tum(full / "groundtruth.tum")
+        T_bc = rec.camera.T_body_camera
+        R_true = gt.interpolate(run.trajectory.t).rotations * Rotation.from_matrix(T_bc[:3, :3])
+        err = tilt_deg(run.trajectory.rotations, R_true)
+        assert err.max() < 1.5, (mode, err.max())  # measured: fuse 0.61°, keep 0.34°
+
+
+def test_accelerometer_only_serves_method_4_alone(accel_only):
+    _, path = accel_only
+    rec = open_recording(path)
+    for method in (1, 2):
+        with pytest.raises(TofmapError, match="gyroscope"):
+            register_recording(rec, RegistrationConfig(method=method), MapConfig(mesh="none"), progress=False)
+    with pytest.raises(TofmapError, match="kiss-icp backend takes a full navigation prior"):
+        register_recording(rec, RegistrationConfig(method=4, backend="kiss-icp"), MapConfig(mesh="none"),
+                           progress=False)
+
+
+@pytest.fixture(scope="module")
+def room_frame(tmp_path_factory):
+    rec = open_recording(simulate("workspace", tmp_path_factory.mktemp("tilt") / "ws", seed=6, still_s=2.0,
+                                  frames=12, config=SimConfig.noiseless()))
+    return prepare_frame(rec.frames[10], FramePrepConfig())
+
+
+def test_icp_fuses_a_prior_by_its_information(room_frame):
+    """Λ = 0 gives plain ICP; an exact tilt prior keeps the prior's tilt and lets ICP
+    solve yaw and translation; a finite one lands in between."""
+    f = room_frame
+    target = o3d.geometry.PointCloud(f.cloud)
+    truth = np.eye(4)
+    truth[:3, :3] = Rotation.from_rotvec([0.02, -0.015, 0.03]).as_matrix()
+    truth[:3, 3] = [0.03, -0.02, 0.01]
+    moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(truth))
+    prior = np.eye(4)
+    prior[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.0]).as_matrix()  # tilt and yaw 0: tilt off by 1.4°
+    cfg = IcpConfig()
+    plain = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False)
+    zero = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=np.zeros((6, 6)))
+    np.testing.assert_allclose(zero.T, plain.T, atol=1e-9)
+    info = np.zeros((6, 6))
+    info[0, 0] = info[1, 1] = EXACT_INFORMATION
+    kept = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=info)
+    R_kept = Rotation.from_matrix(kept.T[:3, :3])
+    assert tilt_deg(R_kept, Rotation.identity()) < 1e-3  # the prior's tilt
+    yaw_true = Rotation.from_matrix(truth[:3, :3]).as_euler("ZYX")[0]
+    assert R_kept.as_euler("ZYX")[0] == pytest.approx(yaw_true, abs=np.radians(0.3))
+    tilt_plain = tilt_deg(Rotation.from_matrix(plain.T[:3, :3]), Rotation.identity())
+    info[0, 0] = info[1, 1] = 1e9  # comparable with ICP's own information here
+    mid = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=info)
+    tilt_mid = tilt_deg(Rotation.from_matrix(mid.T[:3, :3]), Rotation.identity())
+    assert 1e-3 < tilt_mid < tilt_plain
