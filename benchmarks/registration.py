@@ -408,7 +408,7 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
         if w:
             lines.append("workspace method 4 walls single planes, plane-fit RMS < 2 cm: "
                          + ", ".join(f"{k} {100 * v:.1f} cm" for k, v in w.items())
-                         + f" -> {verdict(bool(np.nanmax(list(w.values())) < 0.02))}")
+                         + f" -> {verdict(bool(np.all(np.isfinite(list(w.values())))) and bool(max(w.values()) < 0.02))}")
     for rec in [r for r in recs if r["name"].startswith("tum")]:
         base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in ("KISS-ICP", "open3d f2f")
                 and x.get("ate") is not None]
