@@ -101,8 +101,14 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
               help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")
 @click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
               help="KNN denoising radius T, m.")
+@click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
+              help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
+                   "(unorganised frames always give voxel means).")
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
-              help="Map voxel size, m.")
+              help="Voxel size of a voxel map, m.")
+@click.option("--tilt-prior", type=click.Choice(["fuse", "keep", "guess"]), default="fuse", show_default=True,
+              help="Method 4 with only an accelerometer: fuse its tilt with ICP by information, keep it "
+                   "exactly, or use it for ICP's initial guess only.")
 @click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
               help="tsdf: fused from the organised frames; poisson: from the map's points.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
@@ -111,7 +117,8 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, knn_k: int, knn_radius: float, voxel: float, mesh: str, nav_method: str,
+             time_offset: float | None, knn_k: int, knn_radius: float, map_kind: str, voxel: float,
+             tilt_prior: str, mesh: str, nav_method: str,
              calibration_path: Path | None, fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
@@ -126,9 +133,9 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
-                             time_offset_s=time_offset)
+                             time_offset_s=time_offset, tilt_prior=tilt_prior)
     cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
-    map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
+    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
     summary = write_run(out, run, recording, cfg, map_cfg, started)
