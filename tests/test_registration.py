@@ -274,3 +274,25 @@ def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
     dt, dr = rel_error(P[0], P[-1])
     assert dt < 0.01 and dr < 0.2 and len(run.map_cloud().points) > 1000
     assert (run.voxel_map is None) == (layout != "cloud")  # organised frames: the TSDF map
+
+
+def test_large_frames_are_thinned_to_the_pixels_registration_needs():
+    from tofmap.read.frames import Frame
+
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    z = np.full((480, 640), 2.0, np.float32)
+    xyz = np.stack([(u - 320) / 525 * z, (v - 240) / 525 * z, z], axis=-1).astype(np.float32)
+    p = prepare_frame(Frame(0, 0.0, xyz), FramePrepConfig())
+    assert p.xyz.shape == (160, 214, 3) and p.removed["pixel stride"] == 640 * 480 - 160 * 214
+    np.testing.assert_array_equal(p.xyz[1, 1], xyz[3, 3])  # every third row and column
+    small = prepare_frame(Frame(0, 0.0, xyz[:171, :224]), FramePrepConfig())
+    assert small.xyz.shape == (171, 224, 3) and "pixel stride" not in small.removed
+
+
+def test_local_map_frames_are_spaced_in_time():
+    from tofmap.registration.methods import Registrar
+
+    for period, every in ((0.2, 1), (1 / 30, 6), (0.5, 1)):
+        reg = Registrar(RegistrationConfig(method=3), None, None, lambda frames, poses: None)
+        reg.set_frame_period(period)
+        assert reg.keyframe_every == every
