@@ -255,9 +255,12 @@ def evaluate(out: Path, gt_info) -> dict:
     return res
 
 
-def _wall_masks(p: np.ndarray, band: float = 0.10) -> dict[str, tuple[np.ndarray, int]]:
-    """Map points near each room wall, away from corners, floor, ceiling and the
-    furniture / door / picture against that wall (tofmap/sim/scenes.py)."""
+def _wall_masks(p: np.ndarray, band: float = 0.25) -> dict[str, tuple[np.ndarray, int]]:
+    """Map points within ``band`` (m) of each room wall, away from corners, floor,
+    ceiling and the furniture / door / picture against that wall (tofmap/sim/scenes.py).
+    The band (25 cm) must hold the map's wall wherever the registration put it: a wall
+    drawn twice, 12 cm apart, by the start and the end of the workspace's turn is not a
+    single plane, and a ±10 cm band would see only one copy, or none."""
     x, y, z = p.T
     (x0, x1), (y0, y1), _ = ROOM["x"], ROOM["y"], ROOM["z"]
     zs = (z > 0.15) & (z < 2.55)
