@@ -271,11 +271,12 @@ def _wall_masks(p: np.ndarray, band: float = 0.25) -> dict[str, tuple[np.ndarray
     counter = (x > -2.6) & (x < 0.6) & ((z < 1.0) | ((z > 1.4) & (z < 2.3)))
     cabinet = (x > 1.7) & (x < 2.7) & (z < 1.3)
     picture = (x > -0.1) & (x < 1.1) & (z > 1.1) & (z < 2.0)
+    chair = (x > -2.1) & (x < -1.5) & (z < 0.95)   # the chair whose backrest stands 7 cm from the +y wall
     return {
         "x=-3": ((np.abs(x - x0) < band) & inner_y & zs & ~door, 0),
         "x=+3": ((np.abs(x - x1) < band) & inner_y & zs & ~shelf, 0),
         "y=-2.5": ((np.abs(y - y0) < band) & inner_x & zs & ~counter & ~cabinet, 1),
-        "y=+2.5": ((np.abs(y - y1) < band) & inner_x & zs & ~picture, 1),
+        "y=+2.5": ((np.abs(y - y1) < band) & inner_x & zs & ~picture & ~chair, 1),
     }
 
 
