@@ -40,7 +40,7 @@ class MapConfig:
 
     The TSDF averages each surface's range noise along the rays over every frame that
     sees it, where a voxel map keeps the noise's spread (with the true poses the
-    simulated workspace's walls are 0.2–1.0 cm RMS from a plane in the TSDF map, 1.9–3.2 cm
+    simulated workspace's walls are 0.3–0.9 cm RMS from a plane in the TSDF map, 1.9–3.2 cm
     in 2 cm voxel means). 3 cm voxels: a Pico Flexx pixel spans 1.5–2 cm at 3–4 m and its
     range noise reaches σ ≈ 2 cm there, so finer voxels add cost (2 cm: 3–6× the
     integration time) and little detail; the 9 cm truncation (3 voxels) exceeds the
