@@ -228,8 +228,8 @@ class Registrar:
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
         elif self.nav_information is not None:  # method 4, partial prior
+            guess = _towards(cv, nav[k], self.nav_information[k])  # every mode starts from the prior's tilt
             info = self._prior_information(self.nav_information[k])
-            guess = _towards(cv, nav[k], info)
             # the prior knows only some components: elsewhere ICP decides, as in method 3
             res = icp(frame.source, self.local.cloud(), guess, cfg.icp, keep_prior_where_degenerate=False,
                       prior_information=info)
