@@ -132,3 +132,24 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
     mid = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=info)
     tilt_mid = tilt_deg(Rotation.from_matrix(mid.T[:3, :3]), Rotation.identity())
     assert 1e-3 < tilt_mid < tilt_plain
+
+
+def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position():
+    from tofmap.registration.methods import Registrar, _towards, tilt_information
+
+    guess = np.eye(4)
+    guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
+    guess[:3, 3] = [1.0, 2.0, 0.5]
+    prior = np.eye(4)
+    prior[:3, :3] = Rotation.from_euler("ZYX", [-1.0, -0.02, 0.03]).as_matrix()  # other yaw, other tilt
+    info = tilt_information(np.array([0.05]))[0]
+    out = _towards(guess, prior, info)
+    R_out = Rotation.from_matrix(out[:3, :3])
+    assert tilt_deg(R_out, Rotation.from_matrix(prior[:3, :3])) < 1e-5
+    assert R_out.as_euler("ZYX")[0] == pytest.approx(0.5, abs=0.01)  # the guess's yaw (to ~tilt²)
+    np.testing.assert_allclose(out[:3, 3], guess[:3, 3])
+    for mode in ("fuse", "keep", "guess"):  # every mode starts from that guess; only the fusion differs
+        reg = Registrar(RegistrationConfig(method=4, tilt_prior=mode), np.stack([prior]), np.array([True]),
+                        lambda f, p: None, tilt_information(np.array([0.05])))
+        used = reg._prior_information(info)
+        assert (np.count_nonzero(used) == 0) == (mode == "guess")

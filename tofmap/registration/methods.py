@@ -264,16 +264,44 @@ def _range_projector(info: np.ndarray) -> np.ndarray:
 
 
 def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray) -> np.ndarray:
-    """``guess`` (T_WC) moved to ``prior`` in the components ``info`` informs: the world
-    rotation vector from the guess to the prior and the position difference, projected
-    on the informed subspaces of the rotation and translation blocks."""
+    """``guess`` (T_WC) moved to ``prior`` in the components ``info`` informs. Rotation:
+    all three informed — the prior's; two (a tilt: all but the rotation about one world
+    axis n) — the smallest world rotation that makes the guess see n where the prior
+    sees it (about an axis ⟂ n, so the rotation about n stays the guess's); one — the
+    rotation vector from the guess to the prior projected on it. Translation: the
+    difference projected on the informed subspace."""
     out = guess.copy()
-    omega = Rotation.from_matrix(prior[:3, :3] @ guess[:3, :3].T).as_rotvec()
-    p_rot = _range_projector(info[:3, :3]) if np.any(info[:3, :3]) else np.zeros((3, 3))
-    out[:3, :3] = Rotation.from_rotvec(p_rot @ omega).as_matrix() @ guess[:3, :3]
+    R_g, R_p = guess[:3, :3], prior[:3, :3]
+    lam, vec = np.linalg.eigh(info[:3, :3])
+    informed = lam > 1e-9 * max(float(lam.max()), 1e-300)
+    if informed.all():
+        out[:3, :3] = R_p
+    elif informed.sum() == 2:
+        n = vec[:, ~informed][:, 0]                       # the axis the prior says nothing about
+        seen = R_g @ (R_p.T @ n)                          # where the guess puts the prior's n
+        out[:3, :3] = up_rotation_to(seen, n) @ R_g
+    elif informed.any():
+        omega = Rotation.from_matrix(R_p @ R_g.T).as_rotvec()
+        d = vec[:, informed]
+        out[:3, :3] = Rotation.from_rotvec(d @ (d.T @ omega)).as_matrix() @ R_g
     if np.any(info[3:, 3:]):
         out[:3, 3] += _range_projector(info[3:, 3:]) @ (prior[:3, 3] - guess[:3, 3])
     return out
+
+
+def up_rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3 × 3) taking unit vector ``a`` to unit vector ``b``."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * _perpendicular(a)).as_matrix()
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
+
+
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    e = np.eye(3)[int(np.argmin(np.abs(a)))]
+    v = np.cross(a, e)
+    return v / np.linalg.norm(v)
 
 
 def tilt_information(sigma_rad: np.ndarray) -> np.ndarray:
