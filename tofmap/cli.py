@@ -115,8 +115,14 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
 @_knn_options
+@click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
+              help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
+                   "(unorganised frames always give voxel means).")
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
-              help="Map voxel size, m.")
+              help="Voxel size of a voxel map, m.")
+@click.option("--tilt-prior", type=click.Choice(["fuse", "keep", "guess"]), default="fuse", show_default=True,
+              help="Method 4 with only an accelerometer: fuse its tilt with ICP by information, keep it "
+                   "exactly, or use it for ICP's initial guess only.")
 @click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
               help="tsdf: fused from the organised frames; poisson: from the map's points.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
@@ -125,8 +131,9 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, voxel: float,
-             mesh: str, nav_method: str, calibration_path: Path | None, fmt: str | None, lenient: bool):
+             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, map_kind: str,
+             voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
+             fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
@@ -141,9 +148,9 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
-                             time_offset_s=time_offset)
+                             time_offset_s=time_offset, tilt_prior=tilt_prior)
     cfg = _frames_config(cfg, knn_k, knn_radius)
-    map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
+    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     if estimate_time_offset:
         from tofmap.sync_offset import format_time_offset, register_with_estimated_offset
