@@ -31,6 +31,7 @@ Units: metres, radians; poses (x, y, ψ) as in tofmap.scan2d.scan.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -60,14 +61,18 @@ class PSMConfig:
 
 @dataclass
 class PolarScan:
-    """A scan prepared for PSM: filtered ranges (NaN = nothing), region labels, bearing grid."""
+    """A scan prepared for PSM: filtered ranges (NaN = nothing), region labels, bearing grid,
+    and what every projection of it and every match against it reuse."""
 
     ranges: np.ndarray
     angles: np.ndarray
     region: np.ndarray
     angle_min: float
     angle_step: float
-    xy: np.ndarray              # (2, n) the filtered returns as points, scanner frame (NaN where empty)
+    pair_points: np.ndarray     # (2, 2m) x, y (m, scanner frame) of the m beam pairs (j, j + 1) with both
+    #                             returns in one region: the m first beams, then the m second
+    bearing_cs: np.ndarray      # (2, n) cos and sin of the bearings (the translation step's H)
+    grid: np.ndarray            # (n,) angle_min + k·angle_step, the bearings projections are resampled at
 
     @property
     def valid(self) -> np.ndarray:
@@ -79,14 +84,24 @@ def median_filter(ranges: np.ndarray, window: int) -> np.ndarray:
     if window <= 1:
         return ranges.copy()
     half = window // 2
+    n = len(ranges)
     padded = np.pad(ranges, half, constant_values=np.nan)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, window)
-    # sort puts NaN last: the median of the finite values of each window
-    s = np.sort(windows, axis=1)
-    n = np.isfinite(windows).sum(axis=1)
-    lo = s[np.arange(len(s)), np.maximum((n - 1) // 2, 0)]
-    hi = s[np.arange(len(s)), np.maximum(n // 2, 0)]
-    out = 0.5 * (lo + hi)
+    # windows without an empty beam: sorted by an odd-even transposition network of
+    # element-wise min/max over the shifted copies (exact: it only moves values)
+    rows = [padded[i:i + n] for i in range(window)]
+    for rnd in range(window):
+        for i in range(rnd % 2, window - 1, 2):
+            rows[i], rows[i + 1] = np.minimum(rows[i], rows[i + 1]), np.maximum(rows[i], rows[i + 1])
+    out = 0.5 * (rows[(window - 1) // 2] + rows[window // 2])
+    finite = np.concatenate([[0], np.cumsum(np.isfinite(padded))])
+    partial = np.flatnonzero((finite[window:] - finite[:-window] < window) & np.isfinite(ranges))
+    if len(partial):
+        # windows with empty beams: sort puts NaN last, the median of the finite values
+        windows = np.lib.stride_tricks.sliding_window_view(padded, window)[partial]
+        s = np.sort(windows, axis=1)
+        count = np.isfinite(windows).sum(axis=1)
+        rng = np.arange(len(s))
+        out[partial] = 0.5 * (s[rng, (count - 1) // 2] + s[rng, count // 2])
     out[~np.isfinite(ranges)] = np.nan
     return out
 
@@ -109,80 +124,125 @@ def prepare(scan: Scan, config: PSMConfig) -> PolarScan:
         raise ValueError("PSM needs evenly spaced, increasing bearings")
     r = np.where(scan.valid, scan.ranges, np.nan).astype(float)
     r = median_filter(r, config.median_window)
-    return PolarScan(r, a, segment_regions(r, config.max_diff_m), float(a[0]), float(step),
-                     np.vstack([r * np.cos(a), r * np.sin(a)]))
+    region = segment_regions(r, config.max_diff_m)
+    xy = np.vstack([r * np.cos(a), r * np.sin(a)])
+    j = np.flatnonzero(np.isfinite(r[:-1]) & np.isfinite(r[1:]) & (region[:-1] == region[1:]))
+    return PolarScan(r, a, region, float(a[0]), float(step), np.hstack([xy[:, j], xy[:, j + 1]]),
+                     np.vstack([np.cos(a), np.sin(a)]), float(a[0]) + np.arange(len(a)) * float(step))
 
 
 def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
     """The current scan seen from the reference origin, at the reference bearings:
-    ranges (n_ref,) with NaN where no region of the current scan covers the bearing."""
+    ranges (n_ref,), +inf where no region of the current scan covers the bearing."""
     x, y, psi = pose
     c, s = np.cos(psi), np.sin(psi)
-    qx, qy = current.xy
+    qx, qy = current.pair_points
     px = c * qx - s * qy + x                # = r cos(ξ + ψ) + x
     py = s * qx + c * qy + y                # = r sin(ξ + ψ) + y
-    rp = np.hypot(px, py)
-    ap = np.arctan2(py, px)
-    j = np.flatnonzero(np.isfinite(rp[:-1]) & np.isfinite(rp[1:]) & (current.region[:-1] == current.region[1:])
-                       & (ap[1:] > ap[:-1]) & (ap[1:] - ap[:-1] < np.pi))
+    ap = np.arctan2(py, px)                 # ξ′
+    px *= px
+    py *= py
+    rp = np.sqrt(np.add(px, py, out=px), out=px)   # r′
+    m = len(rp) // 2
+    a_lo, r_lo = ap[:m], rp[:m]
+    span = ap[m:] - a_lo
+    forward = span > 0                      # a pair whose ξ′ decreases faces away from the reference
+    forward &= span < np.pi
+    # pair i covers the reference bearings ceil(u_lo) … floor(u_hi), u = (ξ′ − a0) / Δa
     n = len(reference.ranges)
-    a0, da = reference.angle_min, reference.angle_step
-    a_lo, a_hi, r_lo = ap[j], ap[j + 1], rp[j]
-    slope = (rp[j + 1] - r_lo) / (a_hi - a_lo)             # dr/dξ along each pair
-    lo = np.maximum(np.ceil((a_lo - a0) / da), 0).astype(np.int64)
-    counts = np.maximum(np.minimum(np.floor((a_hi - a0) / da), n - 1).astype(np.int64) - lo + 1, 0)
+    u = ap - reference.angle_min
+    u /= reference.angle_step
+    lo = np.maximum(np.ceil(u[:m]), 0)
+    covered = np.minimum(np.floor(u[m:]), n - 1)
+    covered -= lo
+    covered += 1
+    covered *= forward
+    counts = np.maximum(covered, 0).astype(np.int64)
     out = np.full(n, np.inf)
     total = int(counts.sum())
     if total:
-        pair = np.repeat(np.arange(len(j)), counts)
-        k = np.arange(total) - (np.cumsum(counts) - counts - lo)[pair]
-        np.minimum.at(out, k, r_lo[pair] + slope[pair] * (a0 + k * da - a_lo[pair]))
-    out[~np.isfinite(out)] = np.nan
+        slope = np.subtract(rp[m:], r_lo)
+        np.divide(slope, span, out=slope, where=forward)                  # dr/dξ along each pair
+        pair = np.repeat(np.arange(m), counts)
+        first = lo.astype(np.int64) + counts - np.cumsum(counts)          # bearing index − running index
+        k = first[pair]
+        k += np.arange(total)
+        r = reference.grid[k]
+        r -= a_lo[pair]
+        r *= slope[pair]
+        r += r_lo[pair]
+        np.minimum.at(out, k, r)
     return out
 
 
-def orientation_step(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> float:
-    """Rotation δ (rad) about the reference origin that best overlays the projected scan on
-    the reference: mean absolute error over shifts ±search in steps, parabola vertex."""
-    da = reference.angle_step
-    step = max(1, int(round(config.search_step_rad / da)))
-    shifts = np.arange(-int(round(config.search_rad / (step * da))), int(round(config.search_rad / (step * da))) + 1)
-    n = len(projected)
-    pad = np.full(shifts[-1] * step, np.nan)
-    # row s is the projection shifted by s steps: a strided view, no copy
-    shifted = np.lib.stride_tricks.sliding_window_view(np.concatenate([pad, projected, pad]), n)[::step]
-    diff = np.abs(shifted - reference.ranges[None, :])
-    if config.truncate_orientation:
-        np.minimum(diff, config.max_residual_m, out=diff)
-    empty = np.isnan(diff)
-    count = n - empty.sum(axis=1)
-    diff[empty] = 0.0
-    err = np.where(count >= config.min_matched, diff.sum(axis=1) / np.maximum(count, 1), np.inf)
-    m = int(np.argmin(err))
-    if not np.isfinite(err[m]):
-        return 0.0
-    offset = 0.0
-    if 0 < m < len(err) - 1 and np.isfinite(err[m - 1]) and np.isfinite(err[m + 1]):
-        a = err[m - 1] - 2 * err[m] + err[m + 1]
-        if a > 0:
-            offset = 0.5 * (err[m - 1] - err[m + 1]) / a
-    # projected[i + s] matches reference[i]: the projection sits s steps counter-clockwise too far
-    return -float(shifts[m] + offset) * step * da
+class ShiftSearch:
+    """The orientation step against one reference scan: rotation δ (rad) about the reference
+    origin that best overlays a projected scan on the reference: mean absolute error over
+    shifts ±search in steps, parabola vertex. Its buffers are allocated once per reference."""
+
+    def __init__(self, reference: PolarScan, config: PSMConfig):
+        da = reference.angle_step
+        self.config, self.angle_step = config, da
+        self.step = max(1, int(round(config.search_step_rad / da)))
+        half = int(round(config.search_rad / (self.step * da)))
+        self.shifts = np.arange(-half, half + 1)
+        self.n = n = len(reference.ranges)
+        self.pad = half * self.step
+        self.padded = np.full(n + 2 * self.pad, np.inf)
+        # row s is the projection shifted by shifts[s] steps: a strided view of the padded buffer
+        self.shifted = np.lib.stride_tricks.sliding_window_view(self.padded, n)[::self.step]
+        self.diff = np.empty(self.shifted.shape)
+        valid = reference.valid
+        self.ranges_low = np.where(valid, reference.ranges, -np.inf)   # −inf: |projected − it| = inf
+        # overlap[s, j] = 1 where projected bearing j meets a reference return at shift s, so
+        # overlap @ (projected valid) counts the matched bearings per shift (exact: small integers)
+        valid_padded = np.pad(valid.astype(np.float32), self.pad)
+        self.overlap = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(valid_padded, n)[::self.step][::-1])
+        self.projected_valid = np.empty(n, np.float32)
+
+    def __call__(self, projected: np.ndarray) -> float:
+        cfg, n = self.config, self.n
+        self.padded[self.pad:self.pad + n] = projected
+        d = np.subtract(self.shifted, self.ranges_low, out=self.diff)     # +inf where either is empty
+        np.isfinite(projected, out=self.projected_valid)
+        count = (self.overlap @ self.projected_valid).astype(np.int64)
+        np.abs(d, out=d)
+        if cfg.truncate_orientation:
+            # each empty pair adds exactly max_residual_m: take those out again
+            np.minimum(d, cfg.max_residual_m, out=d)
+            total = d.sum(axis=1) - cfg.max_residual_m * (n - count)
+        else:
+            d[d == np.inf] = 0.0
+            total = d.sum(axis=1)
+        err = np.where(count >= cfg.min_matched, total / np.maximum(count, 1), np.inf)
+        m = int(np.argmin(err))
+        if not np.isfinite(err[m]):
+            return 0.0
+        offset = 0.0
+        if 0 < m < len(err) - 1 and np.isfinite(err[m - 1]) and np.isfinite(err[m + 1]):
+            a = err[m - 1] - 2 * err[m] + err[m + 1]
+            if a > 0:
+                offset = 0.5 * (err[m - 1] - err[m + 1]) / a
+        # projected[i + s] matches reference[i]: the projection sits s steps counter-clockwise too far
+        return -float(self.shifts[m] + offset) * self.step * self.angle_step
 
 
 def translation_step(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> np.ndarray | None:
     """Weighted least-squares translation (dx, dy) (m) of the projected scan; None when
     too few bearings match or the geometry leaves it undetermined."""
     e = reference.ranges - projected
-    ok = np.isfinite(e) & (np.abs(e) < config.max_residual_m)
-    if ok.sum() < config.min_matched:
+    ok = np.abs(e) < config.max_residual_m                # False where either is empty (NaN, inf)
+    e = e[ok]
+    if len(e) < config.min_matched:
         return None
-    H = np.column_stack([np.cos(reference.angles[ok]), np.sin(reference.angles[ok])])
-    w = 1.0 / (e[ok] ** 2 + config.epsilon_m2)
-    A = H.T @ (w[:, None] * H)
-    if np.linalg.det(A) <= 1e-12 * np.trace(A) ** 2:
+    H = np.compress(ok, reference.bearing_cs, axis=1)     # rows cos ξ_i, sin ξ_i
+    wH = H * (1.0 / (e * e + config.epsilon_m2))
+    (a00, a01), (a10, a11) = wH @ H.T
+    b0, b1 = wH @ e
+    det = a00 * a11 - a01 * a10
+    if det <= 1e-12 * (a00 + a11) ** 2:
         return None
-    return np.linalg.solve(A, H.T @ (w * e[ok]))
+    return np.array([(a11 * b0 - a01 * b1) / det, (a00 * b1 - a10 * b0) / det])
 
 
 def range_residuals(reference: PolarScan, projected: np.ndarray, config: PSMConfig) -> tuple[float, int, float]:
@@ -222,16 +282,17 @@ def fine_orientation(ref: PolarScan, cur: PolarScan, pose: np.ndarray, config: P
 
 
 def _rotate_about_origin(pose: np.ndarray, delta: float) -> np.ndarray:
-    c, s = np.cos(delta), np.sin(delta)
+    c, s = math.cos(delta), math.sin(delta)
     return np.array([c * pose[0] - s * pose[1], s * pose[0] + c * pose[1], pose[2] + delta])
 
 
-def _match_prepared(ref: PolarScan, cur: PolarScan, initial, config: PSMConfig) -> tuple[np.ndarray, int, bool]:
+def _match_prepared(ref: PolarScan, cur: PolarScan, initial, config: PSMConfig,
+                    orientation_step: ShiftSearch) -> tuple[np.ndarray, int, bool]:
     pose = np.asarray(initial, dtype=float).copy()
     converged = False
     it = 0
     for it in range(1, config.max_iterations + 1):
-        pose = _rotate_about_origin(pose, orientation_step(ref, project(cur, pose, ref), config))
+        pose = _rotate_about_origin(pose, orientation_step(project(cur, pose, ref)))
         delta = translation_step(ref, project(cur, pose, ref), config)
         if delta is None:
             break
@@ -266,8 +327,9 @@ def match_psm(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config: P
         from tofmap.scan2d.coarse import overlay_score
     best = None
     total_iterations = 0
+    orientation_step = ShiftSearch(ref, cfg)
     for start in starts:
-        pose, iterations, converged = _match_prepared(ref, cur, start, cfg)
+        pose, iterations, converged = _match_prepared(ref, cur, start, cfg, orientation_step)
         total_iterations += iterations
         # several starts: the result that overlays the points best wins (range errors alone
         # cannot tell a corridor's true match from one slid along it)
