@@ -61,16 +61,15 @@ class PSMConfig:
 
 @dataclass
 class PolarScan:
-    """A scan prepared for PSM: filtered ranges (NaN = nothing), region labels, bearing grid,
-    and what every projection of it and every match against it reuse."""
+    """A scan prepared for PSM: filtered ranges (NaN = nothing), bearings, and what every
+    projection of it and every match against it reuse."""
 
-    ranges: np.ndarray
-    angles: np.ndarray
-    region: np.ndarray
+    ranges: np.ndarray          # (n,) filtered ranges, m
+    angles: np.ndarray          # (n,) bearings, rad
+    joined: np.ndarray          # (n − 1,) beams j and j + 1 are returns of one region
     angle_min: float
     angle_step: float
-    pair_points: np.ndarray     # (2, 2m) x, y (m, scanner frame) of the m beam pairs (j, j + 1) with both
-    #                             returns in one region: the m first beams, then the m second
+    xy: np.ndarray              # (2, n) the filtered returns as points, scanner frame (m); (0, 0) where empty
     bearing_cs: np.ndarray      # (2, n) cos and sin of the bearings (the translation step's H)
     grid: np.ndarray            # (n,) angle_min + k·angle_step, the bearings projections are resampled at
 
@@ -80,12 +79,12 @@ class PolarScan:
 
 
 def median_filter(ranges: np.ndarray, window: int) -> np.ndarray:
-    """Running median over ``window`` beams, ignoring empty beams; empty beams stay empty."""
+    """Running median over ``window`` (odd) beams, ignoring empty beams; empty beams stay empty."""
     if window <= 1:
         return ranges.copy()
     half = window // 2
     n = len(ranges)
-    padded = np.pad(ranges, half, constant_values=np.nan)
+    padded = np.concatenate([np.full(half, np.nan), ranges, np.full(half, np.nan)])
     # windows without an empty beam: sorted by an odd-even transposition network of
     # element-wise min/max over the shifted copies (exact: it only moves values)
     rows = [padded[i:i + n] for i in range(window)]
@@ -94,14 +93,13 @@ def median_filter(ranges: np.ndarray, window: int) -> np.ndarray:
             rows[i], rows[i + 1] = np.minimum(rows[i], rows[i + 1]), np.maximum(rows[i], rows[i + 1])
     out = 0.5 * (rows[(window - 1) // 2] + rows[window // 2])
     finite = np.concatenate([[0], np.cumsum(np.isfinite(padded))])
-    partial = np.flatnonzero((finite[window:] - finite[:-window] < window) & np.isfinite(ranges))
+    count = finite[window:] - finite[:-window]
+    partial = np.flatnonzero((count < window) & np.isfinite(ranges))
     if len(partial):
         # windows with empty beams: sort puts NaN last, the median of the finite values
-        windows = np.lib.stride_tricks.sliding_window_view(padded, window)[partial]
-        s = np.sort(windows, axis=1)
-        count = np.isfinite(windows).sum(axis=1)
-        rng = np.arange(len(s))
-        out[partial] = 0.5 * (s[rng, (count - 1) // 2] + s[rng, count // 2])
+        s = np.sort(padded[partial[:, None] + np.arange(window)], axis=1)
+        count, rows = count[partial], np.arange(len(partial))
+        out[partial] = 0.5 * (s[rows, (count - 1) // 2] + s[rows, count // 2])
     out[~np.isfinite(ranges)] = np.nan
     return out
 
@@ -122,13 +120,11 @@ def prepare(scan: Scan, config: PSMConfig) -> PolarScan:
     step = (a[-1] - a[0]) / (len(a) - 1)
     if step <= 0 or np.max(np.abs(np.diff(a) - step)) > 1e-6 + 1e-3 * abs(step):
         raise ValueError("PSM needs evenly spaced, increasing bearings")
-    r = np.where(scan.valid, scan.ranges, np.nan).astype(float)
-    r = median_filter(r, config.median_window)
+    r = median_filter(np.where(scan.valid, scan.ranges, np.nan).astype(float), config.median_window)
     region = segment_regions(r, config.max_diff_m)
-    xy = np.vstack([r * np.cos(a), r * np.sin(a)])
-    j = np.flatnonzero(np.isfinite(r[:-1]) & np.isfinite(r[1:]) & (region[:-1] == region[1:]))
-    return PolarScan(r, a, region, float(a[0]), float(step), np.hstack([xy[:, j], xy[:, j + 1]]),
-                     np.vstack([np.cos(a), np.sin(a)]), float(a[0]) + np.arange(len(a)) * float(step))
+    cs = np.array([np.cos(a), np.sin(a)])
+    return PolarScan(r, a, region[:-1] == region[1:], float(a[0]), float(step), cs * np.nan_to_num(r, nan=0.0),
+                     cs, float(a[0]) + np.arange(len(a)) * float(step))
 
 
 def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
@@ -136,24 +132,25 @@ def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
     ranges (n_ref,), +inf where no region of the current scan covers the bearing."""
     x, y, psi = pose
     c, s = np.cos(psi), np.sin(psi)
-    qx, qy = current.pair_points
+    qx, qy = current.xy
     px = c * qx - s * qy + x                # = r cos(ξ + ψ) + x
     py = s * qx + c * qy + y                # = r sin(ξ + ψ) + y
     ap = np.arctan2(py, px)                 # ξ′
     px *= px
     py *= py
     rp = np.sqrt(np.add(px, py, out=px), out=px)   # r′
-    m = len(rp) // 2
-    a_lo, r_lo = ap[:m], rp[:m]
-    span = ap[m:] - a_lo
-    forward = span > 0                      # a pair whose ξ′ decreases faces away from the reference
+    a_lo, r_lo = ap[:-1], rp[:-1]
+    span = ap[1:] - a_lo
+    # beam pairs of one region whose ξ′ increases (a decreasing pair faces away from the reference)
+    forward = span > 0
     forward &= span < np.pi
-    # pair i covers the reference bearings ceil(u_lo) … floor(u_hi), u = (ξ′ − a0) / Δa
+    forward &= current.joined
+    # pair j covers the reference bearings ceil(u_j) … floor(u_j+1), u = (ξ′ − a0) / Δa
     n = len(reference.ranges)
     u = ap - reference.angle_min
     u /= reference.angle_step
-    lo = np.maximum(np.ceil(u[:m]), 0)
-    covered = np.minimum(np.floor(u[m:]), n - 1)
+    lo = np.maximum(np.ceil(u[:-1]), 0)
+    covered = np.minimum(np.floor(u[1:]), n - 1)
     covered -= lo
     covered += 1
     covered *= forward
@@ -161,9 +158,9 @@ def project(current: PolarScan, pose, reference: PolarScan) -> np.ndarray:
     out = np.full(n, np.inf)
     total = int(counts.sum())
     if total:
-        slope = np.subtract(rp[m:], r_lo)
+        slope = np.subtract(rp[1:], r_lo)
         np.divide(slope, span, out=slope, where=forward)                  # dr/dξ along each pair
-        pair = np.repeat(np.arange(m), counts)
+        pair = np.repeat(np.arange(len(counts)), counts)
         first = lo.astype(np.int64) + counts - np.cumsum(counts)          # bearing index − running index
         k = first[pair]
         k += np.arange(total)
@@ -190,15 +187,21 @@ class ShiftSearch:
         self.pad = half * self.step
         self.padded = np.full(n + 2 * self.pad, np.inf)
         # row s is the projection shifted by shifts[s] steps: a strided view of the padded buffer
-        self.shifted = np.lib.stride_tricks.sliding_window_view(self.padded, n)[::self.step]
+        self.shifted = self._rows(self.padded)
         self.diff = np.empty(self.shifted.shape)
         valid = reference.valid
         self.ranges_low = np.where(valid, reference.ranges, -np.inf)   # −inf: |projected − it| = inf
         # overlap[s, j] = 1 where projected bearing j meets a reference return at shift s, so
         # overlap @ (projected valid) counts the matched bearings per shift (exact: small integers)
-        valid_padded = np.pad(valid.astype(np.float32), self.pad)
-        self.overlap = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(valid_padded, n)[::self.step][::-1])
+        none = np.zeros(self.pad, np.float32)
+        self.overlap = np.ascontiguousarray(self._rows(np.concatenate([none, valid.astype(np.float32), none]))[::-1])
         self.projected_valid = np.empty(n, np.float32)
+
+    def _rows(self, padded: np.ndarray) -> np.ndarray:
+        """Read-only view (shifts, n): row s = padded[s·step : s·step + n]."""
+        item = padded.itemsize
+        return np.lib.stride_tricks.as_strided(padded, (len(self.shifts), self.n), (self.step * item, item),
+                                               writeable=False)
 
     def __call__(self, projected: np.ndarray) -> float:
         cfg, n = self.config, self.n
