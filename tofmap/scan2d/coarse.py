@@ -63,20 +63,34 @@ def likelihood_field(points: np.ndarray, lo: np.ndarray, shape: tuple[int, int],
     return np.exp(-0.5 * (d / cfg.field_sigma_m) ** 2)
 
 
-def best_translation(field: np.ndarray, lo: np.ndarray, points: np.ndarray, cfg: CoarseConfig) -> tuple[np.ndarray, float]:
-    """Translation (m) on the grid within ±max_translation that puts ``points`` on the
-    highest total likelihood, and that total divided by the number of points."""
-    steps = np.arange(-int(cfg.max_translation_m / cfg.position_bin_m), int(cfg.max_translation_m / cfg.position_bin_m) + 1)
-    ij = np.round((points - lo) / cfg.position_bin_m).astype(int)
-    cols = ij[None, :, 0] + steps[:, None]                      # (T, P)
-    rows = ij[None, :, 1] + steps[:, None]
-    cols_ok = (cols >= 0) & (cols < field.shape[1])
-    rows_ok = (rows >= 0) & (rows < field.shape[0])
-    vals = field[np.clip(rows, 0, field.shape[0] - 1)[:, None, :], np.clip(cols, 0, field.shape[1] - 1)[None, :, :]]
-    vals = vals * (rows_ok[:, None, :] & cols_ok[None, :, :])   # (Ty, Tx, P)
-    score = vals.sum(axis=2)
-    r, c = np.unravel_index(int(np.argmax(score)), score.shape)
-    return np.array([steps[c], steps[r]]) * cfg.position_bin_m, float(score[r, c]) / len(points)
+class TranslationSearch:
+    """The exhaustive translation search on one reference's likelihood field: translations
+    on the grid within ±max_translation per axis, scored by the total likelihood of the
+    points they move."""
+
+    def __init__(self, field: np.ndarray, lo: np.ndarray, cfg: CoarseConfig):
+        self.lo, self.cfg = lo, cfg
+        self.half = half = int(cfg.max_translation_m / cfg.position_bin_m)
+        self.steps = np.arange(-half, half + 1)
+        self.shape = field.shape
+        # zeros around the field, wide enough that the window of every point within reach is
+        # inside: window (r + offset, c + offset) holds the field at rows r ± half, columns c ± half
+        pad = 2 * half + 1
+        self.padded = np.pad(field, pad)
+        self.windows = np.lib.stride_tricks.sliding_window_view(self.padded, (2 * half + 1, 2 * half + 1))
+        self.offset = pad - half
+
+    def best(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """Translation (m) that puts ``points`` (N, 2) on the highest total likelihood, and
+        that total divided by the number of points."""
+        ij = np.round((points - self.lo) / self.cfg.position_bin_m).astype(int)
+        # points out of reach of the field for every translation score 0: left out
+        reach = ((ij[:, 0] >= -self.half) & (ij[:, 0] < self.shape[1] + self.half)
+                 & (ij[:, 1] >= -self.half) & (ij[:, 1] < self.shape[0] + self.half))
+        ij = ij[reach] + self.offset
+        score = self.windows[ij[:, 1], ij[:, 0]].sum(axis=0)        # (rows = y steps, columns = x steps)
+        r, c = np.unravel_index(int(np.argmax(score)), score.shape)
+        return np.array([self.steps[c], self.steps[r]]) * self.cfg.position_bin_m, float(score[r, c]) / len(points)
 
 
 def coarse_candidates(reference: Scan, current: Scan, config: CoarseConfig | None = None,
@@ -95,9 +109,10 @@ def coarse_candidates(reference: Scan, current: Scan, config: CoarseConfig | Non
     shape = tuple(int(v) for v in np.ceil((ref_pts.max(axis=0) + cfg.max_translation_m - lo) / cfg.position_bin_m)[::-1] + 1)
     field = likelihood_field(ref_pts, lo, shape, cfg)
     probe = cur_pts[::max(1, len(cur_pts) // cfg.score_points)]
+    search = TranslationSearch(field, lo, cfg)
     scored = []
     for delta in rotations:
-        t, score = best_translation(field, lo, transform_points((0.0, 0.0, delta), probe), cfg)
+        t, score = search.best(transform_points((0.0, 0.0, delta), probe))
         scored.append((-score, np.array([t[0], t[1], np.pi - np.mod(np.pi - delta, 2 * np.pi)])))
     for pose in also:
         pose = np.asarray(pose, dtype=float)
@@ -108,12 +123,16 @@ def coarse_candidates(reference: Scan, current: Scan, config: CoarseConfig | Non
     return [pose for _, pose in scored[:cfg.keep]]
 
 
-def overlay_score(reference: Scan, current: Scan, pose, truncate_m: float = 0.3) -> float:
-    """Mean distance (m) from the current points, placed by ``pose``, to the nearest
-    reference point, each capped at ``truncate_m``: how well a candidate overlays the scans
-    (lower is better), whatever matcher produced it."""
+def overlay_scores(reference: Scan, current: Scan, poses, truncate_m: float = 0.3) -> np.ndarray:
+    """Per pose, the mean distance (m) from the current points, placed by the pose, to the
+    nearest reference point, each capped at ``truncate_m``: how well candidates overlay the
+    scans (lower is better), whatever matcher produced them."""
     ref_pts, cur_pts = reference.points(), current.points()
     if not len(ref_pts) or not len(cur_pts):
-        return truncate_m
-    dist, _ = cKDTree(ref_pts).query(transform_points(pose, cur_pts), distance_upper_bound=truncate_m)
-    return float(np.minimum(dist, truncate_m).mean())
+        return np.full(len(poses), truncate_m)
+    tree = cKDTree(ref_pts)
+    scores = []
+    for pose in poses:
+        dist, _ = tree.query(transform_points(pose, cur_pts), distance_upper_bound=truncate_m)
+        scores.append(float(np.minimum(dist, truncate_m).mean()))
+    return np.array(scores)

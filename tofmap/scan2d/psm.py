@@ -317,7 +317,7 @@ def match_psm(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config: P
     starting from ``initial``. With ``config.coarse`` the start comes from the coarse
     search (tofmap.scan2d.coarse): its ``coarse_refine`` best candidates, ``initial``
     competing with them, are refined and the one that overlays the points best
-    (``coarse.overlay_score``) is kept."""
+    (``coarse.overlay_scores``) is kept."""
     cfg = config or PSMConfig()
     started = time.perf_counter()
     ref, cur = prepare(reference, cfg), prepare(current, cfg)
@@ -326,22 +326,18 @@ def match_psm(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config: P
         from tofmap.scan2d.coarse import coarse_candidates
 
         starts = coarse_candidates(reference, current, also=starts)[:cfg.coarse_refine]
-    if cfg.coarse:
-        from tofmap.scan2d.coarse import overlay_score
-    best = None
-    total_iterations = 0
     orientation_step = ShiftSearch(ref, cfg)
-    for start in starts:
-        pose, iterations, converged = _match_prepared(ref, cur, start, cfg, orientation_step)
-        total_iterations += iterations
+    results = [_match_prepared(ref, cur, start, cfg, orientation_step) for start in starts]
+    best = 0
+    if len(results) > 1:
+        from tofmap.scan2d.coarse import overlay_scores
+
         # several starts: the result that overlays the points best wins (range errors alone
         # cannot tell a corridor's true match from one slid along it)
-        score = overlay_score(reference, current, pose) if len(starts) > 1 else 0.0
-        if best is None or score < best[3]:
-            best = (pose, iterations, converged, score)
-    pose, iterations, converged, score = best
+        best = int(np.argmin(overlay_scores(reference, current, [pose for pose, _, _ in results])))
+    pose, iterations, converged = results[best]
     rms, matched, truncated = range_residuals(ref, project(cur, pose, ref), cfg)
     converged = converged and matched >= cfg.min_matched
-    return Match(pose=pose, iterations=iterations if not cfg.coarse else total_iterations,
+    return Match(pose=pose, iterations=iterations if not cfg.coarse else sum(r[1] for r in results),
                  time_s=time.perf_counter() - started, residual_m=rms, converged=converged,
                  info={"matched": matched, "truncated_error_m": truncated, "starts": len(starts)})
