@@ -65,6 +65,19 @@ def test_carmen_max_range_given_and_no_code(tmp_path):
     assert (~log.scans[0].valid).sum() == (np.linspace(1, 5, 180) >= 4.0).sum()
 
 
+def test_carmen_non_finite_readings_are_counted_apart_from_max_range(tmp_path):
+    ranges = np.linspace(1, 5, 180)
+    ranges[7] = np.inf
+    ranges[9] = np.nan
+    path = tmp_path / "log"
+    path.write_text("\n".join(flaser(ranges, t=k) for k in range(3)) + "\n")
+    log = read_carmen(path)                    # inf is not taken for the no-return code
+    assert "every positive reading kept" in log.notes[0]
+    assert log.report.count("scans", "non-finite readings (no return)") == 6
+    assert log.report.count("scans", "max-range readings (no return)") == 0
+    assert np.isnan(log.scans[0].ranges[[7, 9]]).all() and log.scans[0].valid.sum() == 178
+
+
 @pytest.mark.parametrize("line, message", [
     ("FLASER 180 1.0 2.0", "needs at least 189 fields"),
     ("FLASER x 1 2", "field 'num_readings'"),
@@ -229,6 +242,44 @@ def test_tof_recording_without_navdata_is_an_error(tmp_path, tof_recording):
     (copy / "navdata.txt").unlink()
     with pytest.raises(TofmapError, match="no navdata"):
         read_scans(copy, format="tof")
+
+
+@pytest.mark.parametrize("option, fmt", [(["--max-range", "20"], "text"), (["--band", "0.1"], "text"),
+                                         (["--bearing-step", "1"], "carmen"), (["--max-range", "5"], "tof")])
+def test_cli_rejects_options_that_do_not_apply_to_the_format(tmp_path, tof_recording, capsys, option, fmt):
+    from tofmap.cli import main
+
+    if fmt == "tof":
+        log = tof_recording
+    else:
+        log = tmp_path / ("s.txt" if fmt == "text" else "s.log")
+        log.write_text("0.0 -0.5 0.1 1.0 1.0 1.0\n0.1 -0.5 0.1 1.0 1.0 1.0\n" if fmt == "text"
+                       else flaser(np.full(180, 2.0), t=0.0) + "\n" + flaser(np.full(180, 2.0), t=1.0) + "\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["scan2d", str(log), "-o", str(tmp_path / "o")] + option)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and f"{option[0]} applies to" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_psm_on_scans_too_short_is_a_tofmap_error(tmp_path, capsys):
+    from tofmap.cli import main
+
+    log = tmp_path / "s.txt"
+    log.write_text("0.0 -0.5 0.1 1.0 1.0\n0.1 -0.5 0.1 1.0 1.1\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["scan2d", str(log), "-o", str(tmp_path / "o"), "--matcher", "psm"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "s.txt: scan 1 (t = 0 s): PSM needs scans of at least 3 beams" in err
+
+
+def test_cli_lines_matcher_on_a_tof_recording(tmp_path, tof_recording, capsys):
+    from tofmap.cli import main
+
+    out = tmp_path / "lines"
+    main(["scan2d", str(tof_recording), "-o", str(out), "--matcher", "lines", "--coarse", "off"])
+    assert (out / "lines.svg").exists() and (out / "trajectory.tum").exists()
+    capsys.readouterr()
 
 
 def test_cli_ekf_fuses_the_navdata_imu(tmp_path, tof_recording, capsys):

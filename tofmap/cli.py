@@ -372,6 +372,13 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
             raise TofmapError(f"--odom-noise '{odom_noise}': σ must be ≥ 0")
         noise = (sxy, math.radians(syaw))
     fmt = fmt or (detect_format(log) if log.exists() else None)
+    given = {name for name in ("max_range", "band", "bearing_step")
+             if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
+    kinds = {"carmen": "CARMEN logs", "text": "scan text files", "tof": "ToF recordings"}
+    for name, applies in (("max_range", "carmen"), ("band", "tof"), ("bearing_step", "tof")):
+        if name in given and fmt is not None and fmt != applies:
+            raise TofmapError(f"--{name.replace('_', '-')} applies to {kinds[applies]} only, not to "
+                              f"{kinds.get(fmt, fmt)}", path=log)
     options = {"lenient": lenient}
     if fmt == "carmen":
         options["max_range_m"] = max_range

@@ -104,6 +104,14 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
         raise TofmapError(f"--ekf needs IMU samples; a {log.format} log has none (ToF recordings bring their "
                           "navdata's)", path=log.path)
     match = matcher_function(cfg.matcher, cfg.uses_coarse())
+    if cfg.matcher == "psm":
+        from tofmap.scan2d.psm import bearing_step
+
+        for k, scan in enumerate(log.scans):
+            try:
+                bearing_step(np.asarray(scan.angles, dtype=float))
+            except ValueError as exc:
+                raise TofmapError(f"scan {k + 1} (t = {scan.timestamp:g} s): {exc}", path=log.path) from None
     priors = noisy_priors(log, cfg.odom_noise, cfg.seed) if cfg.odom_noise is not None else None
     n = len(log)
     poses = np.zeros((n, 3))

@@ -112,14 +112,21 @@ def segment_regions(ranges: np.ndarray, max_diff_m: float) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(breaks)])
 
 
+def bearing_step(angles: np.ndarray) -> float:
+    """The bearing step (rad) of a scan PSM can match; ValueError unless there are at least
+    3 evenly spaced, increasing bearings."""
+    if len(angles) < 3:
+        raise ValueError(f"PSM needs scans of at least 3 beams, this one has {len(angles)}")
+    step = (angles[-1] - angles[0]) / (len(angles) - 1)
+    if not step > 0 or np.max(np.abs(np.diff(angles) - step)) > 1e-6 + 1e-3 * abs(step):
+        raise ValueError("PSM needs evenly spaced, increasing bearings")
+    return float(step)
+
+
 def prepare(scan: Scan, config: PSMConfig) -> PolarScan:
     """Median filter and segmentation; checks that the bearings are evenly spaced."""
     a = np.asarray(scan.angles, dtype=float)
-    if len(a) < 3:
-        raise ValueError("PSM needs scans of at least 3 beams")
-    step = (a[-1] - a[0]) / (len(a) - 1)
-    if step <= 0 or np.max(np.abs(np.diff(a) - step)) > 1e-6 + 1e-3 * abs(step):
-        raise ValueError("PSM needs evenly spaced, increasing bearings")
+    step = bearing_step(a)
     r = median_filter(np.where(scan.valid, scan.ranges, np.nan).astype(float), config.median_window)
     region = segment_regions(r, config.max_diff_m)
     cs = np.array([np.cos(a), np.sin(a)])

@@ -8,7 +8,8 @@ and becomes the scan's ``pose``. ``ODOM x y θ tv rv accel ipc_timestamp hostnam
 logger_timestamp`` lines fill ``ScanLog.odometry``. Other messages (PARAM, SYNC, NEFF,
 …) are counted and ignored.
 
-A reading ≥ ``max_range_m`` (or ≤ 0) is "no return" (NaN) and counted. By default
+A reading ≥ ``max_range_m`` (or ≤ 0) is "no return" (NaN) and counted, as is a
+non-finite one (``nan``, ``inf``), separately. By default
 ``max_range_m`` is the log's largest reading when that value occurs at least
 ``MAX_RANGE_REPEATS`` times (the scanner's out-of-range code: 81.83 m in Intel, 50 m
 in ACES); otherwise every positive reading is kept.
@@ -73,7 +74,8 @@ def read_carmen(path: str | Path, max_range_m: float | None = None, lenient: boo
         raise TofmapError("no FLASER scans in the log", path=path)
 
     all_ranges = np.concatenate([r for _, _, r, _ in rows])
-    if max_range_m is None:
+    all_ranges = all_ranges[np.isfinite(all_ranges)]
+    if max_range_m is None and len(all_ranges):
         top = float(all_ranges.max())
         if np.count_nonzero(all_ranges == top) >= MAX_RANGE_REPEATS:
             max_range_m = top
@@ -81,9 +83,13 @@ def read_carmen(path: str | Path, max_range_m: float | None = None, lenient: boo
              else "no no-return code found: every positive reading kept"]
     scans = []
     for lineno, t, ranges, pose in rows:
-        empty = ~(ranges > 0) | (ranges >= max_range_m if max_range_m is not None else False)
+        finite = np.isfinite(ranges)
+        if not finite.all():
+            report.add("scans", "non-finite readings (no return)", lineno, n=int((~finite).sum()))
+        empty = finite & (~(ranges > 0) | (ranges >= max_range_m if max_range_m is not None else False))
         if empty.any():
             report.add("scans", "max-range readings (no return)", lineno, n=int(empty.sum()))
+        empty |= ~finite
         scans.append(Scan(t, carmen_angles(len(ranges)), np.where(empty, np.nan, ranges), pose=pose))
     order = np.argsort([s.timestamp for s in scans], kind="stable")
     if np.any(np.diff(order) != 1):
