@@ -19,8 +19,9 @@
    RPE of the consecutive-scan motion against the logged (corrected) poses: RMSE and
    median translation (cm), RMSE rotation (deg), the share of pairs off by more than
    20 cm or 5° ("fail"), median wall time per pair (ms). Without a prior (coarse
-   search on) and with the noisy odometry prior (``--prior``, default σ = 10 cm per
-   axis and 5° per step, seed 0; coarse search off).
+   search on), with the noisy odometry prior (``--prior``, default σ = 10 cm per
+   axis and 5° per step, seed 0; coarse search off) and, for logs with odometry
+   messages, with the log's own ODOM motion as the prior (coarse search off).
 
 Times: wall clock per pair (``Match.time_s``) and the process's CPU time per pair
 (``time.process_time``, less disturbed when other jobs share the cores), both from
@@ -40,7 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tofmap.scan2d.evaluate import consecutive_errors, end_error  # noqa: E402
-from tofmap.scan2d.pipeline import MATCHERS, OdometryConfig, matcher_function, noisy_priors, run_odometry  # noqa: E402
+from tofmap.scan2d.pipeline import (MATCHERS, OdometryConfig, matcher_function, noisy_priors,  # noqa: E402
+                                    odometry_priors, run_odometry)
 from tofmap.scan2d.read import read_scans  # noqa: E402
 from tofmap.scan2d.read.log import ScanLog  # noqa: E402
 from tofmap.scan2d.scan import compose, relative  # noqa: E402
@@ -119,28 +121,33 @@ def carmen(logs: list[Path], prior: tuple[float, float], markdown: bool) -> str:
             continue
         log = read_scans(path)
         ref = np.array([s.pose for s in log.scans])
+        labels = {"none": "none (coarse)", "noise": f"σ {prior[0] * 100:g} cm, {math.degrees(prior[1]):g}°",
+                  "odom": "the log's ODOM"}
         for name in MATCHERS:
-            for use_prior in (False, True):
-                cfg = OdometryConfig(matcher=name, keyscan=False, odom_noise=prior if use_prior else None,
-                                     coarse="auto", seed=0)
+            for kind in ("none", "noise", "odom") if log.odometry is not None else ("none", "noise"):
+                cfg = OdometryConfig(matcher=name, keyscan=False, odom_noise=prior if kind == "noise" else None,
+                                     odom_prior=kind == "odom", coarse="auto", seed=0)
                 started, c0 = time.perf_counter(), time.process_time()
                 r = run_odometry(log, cfg)
                 wall, cpu = time.perf_counter() - started, time.process_time() - c0
                 et, er = consecutive_errors(r.poses, ref)
                 fail = np.mean((et > 0.2) | (er > math.radians(5.0)))
                 ms = np.median([m.time_s for m in r.matches[1:]]) * 1e3
-                label = f"σ {prior[0] * 100:g} cm, {math.degrees(prior[1]):g}°" if use_prior else "none (coarse)"
-                rows.append([path.name.split("-")[0], name, label, f"{np.sqrt(np.mean(et ** 2)) * 100:.1f}",
+                rows.append([path.name.split("-")[0], name, labels[kind], f"{np.sqrt(np.mean(et ** 2)) * 100:.1f}",
                              f"{np.median(et) * 100:.1f}", f"{math.degrees(np.sqrt(np.mean(er ** 2))):.2f}",
                              f"{fail * 100:.1f} %", f"{ms:.1f}", f"{cpu / (len(log) - 1) * 1e3:.1f}", f"{wall:.0f}"])
-        priors = noisy_priors(log, prior, 0)
         steps = np.array([relative(ref[k - 1], ref[k]) for k in range(1, len(ref))])
-        noise = np.array([relative(s, q) for s, q in zip(steps, priors[1:])])
-        e_prior = np.hypot(noise[:, 0], noise[:, 1])
-        rows.append([path.name.split("-")[0], "(the prior alone)", f"σ {prior[0] * 100:g} cm, {math.degrees(prior[1]):g}°",
-                     f"{np.sqrt(np.mean(e_prior ** 2)) * 100:.1f}", f"{np.median(e_prior) * 100:.1f}",
-                     f"{math.degrees(np.sqrt(np.mean(noise[:, 2] ** 2))):.2f}",
-                     f"{np.mean((e_prior > 0.2) | (np.abs(noise[:, 2]) > math.radians(5.0))) * 100:.1f} %", "", "", ""])
+        alone = {"noise": noisy_priors(log, prior, 0)}
+        if log.odometry is not None:
+            alone["odom"] = odometry_priors(log)[0]
+        for kind, priors in alone.items():
+            noise = np.array([relative(s, q) for s, q in zip(steps, priors[1:])])
+            e_prior = np.hypot(noise[:, 0], noise[:, 1])
+            rows.append([path.name.split("-")[0], "(the prior alone)", labels[kind],
+                         f"{np.sqrt(np.mean(e_prior ** 2)) * 100:.1f}", f"{np.median(e_prior) * 100:.1f}",
+                         f"{math.degrees(np.sqrt(np.mean(noise[:, 2] ** 2))):.2f}",
+                         f"{np.mean((e_prior > 0.2) | (np.abs(noise[:, 2]) > math.radians(5.0))) * 100:.1f} %",
+                         "", "", ""])
     return table(["log", "matcher", "prior", "RPE RMSE cm", "RPE median cm", "RPE RMSE °", "fail", "ms/pair",
                   "CPU ms/pair", "run s"], rows, markdown)
 

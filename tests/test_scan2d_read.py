@@ -244,6 +244,33 @@ def test_tof_recording_without_navdata_is_an_error(tmp_path, tof_recording):
         read_scans(copy, format="tof")
 
 
+def test_odometry_prior_follows_the_odom_messages_between_scan_times(tmp_path):
+    from tofmap.scan2d.pipeline import OdometryConfig, odometry_priors, run_odometry
+
+    # ODOM at 1 Hz turning through ±π: poses at t = 0.5, 1.5 interpolate, θ along the shorter arc
+    odom = [f"ODOM {x:g} 0 {th:g} 0 0 0 {t:g} host {t:g}" for t, x, th in
+            [(0, 0.0, 3.0), (1, 1.0, -3.0), (2, 2.0, -2.8), (3, 3.0, -2.8)]]
+    scans = [flaser(np.full(180, 2.0), pose=(0, 0, 0), t=t) for t in (0.5, 1.5, 2.5, 3.5)]
+    path = tmp_path / "log"
+    path.write_text("\n".join(odom + scans) + "\n")
+    log = read_carmen(path)
+    priors, outside = odometry_priors(log)
+    assert outside == 1                                   # the scan at 3.5 s is after the last ODOM
+    turn = (2 * np.pi - 6.0)                              # 3 → −3 rad is +0.283 rad the short way
+    mid = [3.0 + turn / 2, -3.0 + 0.1]                    # θ at 0.5 s and 1.5 s
+    step = relative([0.5, 0, mid[0]], [1.5, 0, mid[1]])
+    np.testing.assert_allclose(priors[1], step, atol=1e-9)
+    assert abs(priors[1][2]) < 0.4                        # not the long way round
+    r = run_odometry(log, OdometryConfig(matcher="icp", odom_prior=True, keyscan=False))
+    assert not r.config.uses_coarse() and "1 scans outside the odometry's time span" in r.notes[0]
+    with pytest.raises(TofmapError, match="exclude each other"):
+        run_odometry(log, OdometryConfig(odom_prior=True, odom_noise=(0.1, 0.1)))
+    text = tmp_path / "s.txt"
+    text.write_text("0.0 -0.5 0.1 1.0 1.0 1.0\n0.1 -0.5 0.1 1.0 1.0 1.0\n")
+    with pytest.raises(TofmapError, match="needs odometry messages"):
+        run_odometry(read_scan_text(text), OdometryConfig(odom_prior=True))
+
+
 @pytest.mark.parametrize("option, fmt", [(["--max-range", "20"], "text"), (["--band", "0.1"], "text"),
                                          (["--bearing-step", "1"], "carmen"), (["--max-range", "5"], "tof")])
 def test_cli_rejects_options_that_do_not_apply_to_the_format(tmp_path, tof_recording, capsys, option, fmt):

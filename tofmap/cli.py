@@ -332,6 +332,8 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
               help="Scan log format (default: a folder is a ToF recording; CARMEN if the first message is one).")
 @click.option("--odom-noise", default=None, metavar="SIGMA_XY_M,SIGMA_YAW_DEG",
               help="Use the logged poses' motion plus Gaussian noise of this σ per scan as the odometry prior.")
+@click.option("--prior", type=click.Choice(["none", "odom"]), default="none", show_default=True,
+              help="odom: the log's own odometry messages (CARMEN ODOM) as the prior, instead of --odom-noise.")
 @click.option("--coarse", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
               help="Coarse initial search (direction histograms, then a correlative translation search); "
                    "auto: when there is no odometry prior.")
@@ -352,7 +354,7 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
               "(ToF recordings: their navdata).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the odometry-prior noise.")
 @click.option("--lenient", is_flag=True, help="Skip and count malformed lines instead of stopping at the first.")
-def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, coarse: str,
+def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, prior: str, coarse: str,
            no_keyscan: bool, key_translation: float, key_rotation: float, grid_resolution: float,
            max_range: float | None, band: float, bearing_step: float, ekf: bool, seed: int, lenient: bool):
     """Planar odometry and map from the 2D laser scans in LOG (or scans cut from a ToF recording)."""
@@ -386,8 +388,8 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
         options.update(band_m=band, angle_step_rad=math.radians(bearing_step), progress=True)
     scans = read_scans(log, fmt, **options)
     cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
-                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, coarse=coarse, seed=seed,
-                         ekf=ekf)
+                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, odom_prior=prior == "odom",
+                         coarse=coarse, seed=seed, ekf=ekf)
     result = run_odometry(scans, cfg, progress=True)
     summary = write_run(out, scans, result, grid_resolution_m=grid_resolution)
     for line in format_summary(summary):

@@ -81,6 +81,7 @@ def write_run(out: str | Path, log: ScanLog, result: OdometryResult, grid_resolu
                     "odom_noise": None if result.config.odom_noise is None else
                     {"sigma_xy_m": result.config.odom_noise[0],
                      "sigma_yaw_deg": float(np.degrees(result.config.odom_noise[1]))},
+                    "odom_prior": result.config.odom_prior,
                     "coarse_search": result.config.uses_coarse(), "seed": result.config.seed,
                     "ekf": result.config.ekf},
         "ekf": result.ekf,

@@ -6,9 +6,10 @@ from the key scan exceeds ``key_translation_m`` or ``key_rotation_rad`` (with
 ``keyscan=False``, every scan is the next one's reference). The matcher's initial
 guess is the previous pose (constant position), or with ``odom_noise`` the logged
 poses' motion plus Gaussian noise of the stated σ per scan step (a stand-in for
-wheel or IMU odometry); a match that did not converge then gives way to the prior's
+wheel or IMU odometry), or with ``odom_prior`` the motion of the log's own odometry
+messages (CARMEN ODOM) between the scans' times; a match that did not converge then gives way to the prior's
 pose (counted). ``coarse="auto"`` runs the coarse initial search
-(tofmap.scan2d.coarse) when there is no odometry prior. With ``ekf`` the chained
+(tofmap.scan2d.coarse) when there is no prior. With ``ekf`` the chained
 matches are fused with the log's IMU by tofmap.scan2d.ekf2d (``fuse_with_imu``).
 """
 from __future__ import annotations
@@ -36,12 +37,17 @@ class OdometryConfig:
     key_translation_m: float = 0.3
     key_rotation_rad: float = np.radians(15.0)
     odom_noise: tuple[float, float] | None = None   # σ (m per axis, rad) of the prior's step, or no prior
+    odom_prior: bool = False                        # the log's own odometry messages (CARMEN ODOM) as the prior
     coarse: str = "auto"                            # "auto" (when there is no prior), "on", "off"
     seed: int = 0
     ekf: bool = False                               # fuse the matches with the log's IMU (tofmap.scan2d.ekf2d)
 
+    @property
+    def has_prior(self) -> bool:
+        return self.odom_noise is not None or self.odom_prior
+
     def uses_coarse(self) -> bool:
-        return self.coarse == "on" or (self.coarse == "auto" and self.odom_noise is None)
+        return self.coarse == "on" or (self.coarse == "auto" and not self.has_prior)
 
 
 @dataclass
@@ -95,6 +101,22 @@ def noisy_priors(log: ScanLog, sigma: tuple[float, float], seed: int) -> np.ndar
     return priors
 
 
+def odometry_priors(log: ScanLog) -> tuple[np.ndarray, int]:
+    """Per-step motion priors (N, 3) from the log's own odometry messages: the odometry pose
+    at each scan's time (x, y interpolated linearly, θ along the shorter arc), its step
+    k−1 → k (row 0 unused); and how many scans lie outside the odometry's time span (they
+    get its first or last pose)."""
+    if log.odometry is None or len(log.odometry) < 2:
+        raise TofmapError("--prior odom needs odometry messages in the log (CARMEN ODOM lines)", path=log.path)
+    t, x, y, theta = log.odometry.T
+    ts = np.array([s.timestamp for s in log.scans])
+    pose = np.column_stack([np.interp(ts, t, x), np.interp(ts, t, y), np.interp(ts, t, np.unwrap(theta))])
+    priors = np.zeros((len(log), 3))
+    for k in range(1, len(log)):
+        priors[k] = relative(pose[k - 1], pose[k])
+    return priors, int(np.count_nonzero((ts < t[0]) | (ts > t[-1])))
+
+
 def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: bool = False) -> OdometryResult:
     """Match every scan of ``log`` and chain the matches into world poses."""
     cfg = config or OdometryConfig()
@@ -112,7 +134,16 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
                 bearing_step(np.asarray(scan.angles, dtype=float))
             except ValueError as exc:
                 raise TofmapError(f"scan {k + 1} (t = {scan.timestamp:g} s): {exc}", path=log.path) from None
-    priors = noisy_priors(log, cfg.odom_noise, cfg.seed) if cfg.odom_noise is not None else None
+    notes = []
+    priors = None
+    if cfg.odom_prior:
+        if cfg.odom_noise is not None:
+            raise TofmapError("--prior odom and --odom-noise exclude each other (both are the prior)", path=log.path)
+        priors, outside = odometry_priors(log)
+        if outside:
+            notes.append(f"{outside} scans outside the odometry's time span: its first or last pose is used")
+    elif cfg.odom_noise is not None:
+        priors = noisy_priors(log, cfg.odom_noise, cfg.seed)
     n = len(log)
     poses = np.zeros((n, 3))
     if log.has_poses:
@@ -134,7 +165,6 @@ def run_odometry(log: ScanLog, config: OdometryConfig | None = None, progress: b
                 or abs(moved[2]) > cfg.key_rotation_rad:
             key = k
             is_key[k] = True
-    notes = []
     failed = sum(1 for m in matches[1:] if not m.converged)
     if failed:
         used = "the prior's pose is used instead" if priors is not None else "their pose is used"
