@@ -203,7 +203,7 @@ def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     from tofmap.registration.pipeline import MapConfig, register_recording
 
     rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0))
-    reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(mesh="tsdf")
+    reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(map="voxel", mesh="tsdf")
     run = register_recording(rec, reg_cfg, map_cfg, progress=False)
     res = optimise_run(rec, run, GraphConfig(), reg_cfg)
     assert len(res.trajectory) == len(rec.frames) and res.keyframes[0] == 0 and res.keyframes[-1] == 24
@@ -214,7 +214,7 @@ def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     vmap, mesher, _ = rebuild_map(rec, res.trajectory.matrices(), map_cfg, reg_cfg)
     assert len(vmap.to_open3d().points) > 1000 and mesher is not None
     # the rebuilt map of the unchanged poses is the registration's map
-    vmap0, _, _ = rebuild_map(rec, run.trajectory.matrices(), MapConfig(mesh="none"), reg_cfg)
+    vmap0, _, _ = rebuild_map(rec, run.trajectory.matrices(), MapConfig(map="voxel", mesh="none"), reg_cfg)
     assert len(vmap0.to_open3d().points) == len(run.voxel_map.to_open3d().points)
     with pytest.raises(TofmapError, match="25 frames"):
         optimise_run(rec, type(run)(run.trajectory.interpolate(run.trajectory.t[:10]), run.frames, [], None,

@@ -198,7 +198,7 @@ def test_kiss_icp_backend_with_navigation_prior(flight):
     run = register_recording(flight, RegistrationConfig(method=4, backend="kiss-icp"), MapConfig(mesh="none"),
                              progress=False)
     assert np.isfinite(run.trajectory.matrices()).all() and len(run.frames) == len(flight.frames)
-    assert set(run.frames["source"]) == {"kiss-icp (navigation prior)"} and len(run.voxel_map) > 1000
+    assert set(run.frames["source"]) == {"kiss-icp (navigation prior)"} and len(run.map_cloud().points) > 1000
     from tofmap.errors import TofmapError
 
     with pytest.raises(TofmapError, match="serves methods 3 and 4"):
@@ -241,9 +241,12 @@ def test_icp_with_nothing_to_register_against_returns_the_prior():
     assert not res.accepted and np.allclose(res.T, pose([0, 0, 0.1], [1, 2, 3]))
 
 
-@pytest.mark.parametrize("layout", ["npy-stack", "cloud"])
+@pytest.mark.parametrize("layout", ["npy-stack", "mat", "cloud"])
 def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
-    """The same frames as a memory-mapped stack and as unorganised PLY clouds register alike."""
+    """The same frames as a memory-mapped stack, a Royale-style .mat stack and as
+    unorganised PLY clouds register alike."""
+    import scipy.io
+
     from tofmap.read.frames_npz import write_frame_index
     from tofmap.read.frames_stack import write_npy_stack
 
@@ -253,6 +256,10 @@ def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
     folder.mkdir()
     if layout == "npy-stack":
         write_npy_stack(folder, times, np.stack([f.xyz for f in frames]))
+    elif layout == "mat":  # X, Y, Z as H × W × N, NaN-free: invalid pixels are Z = 0 as Royale writes them
+        xyz = np.nan_to_num(np.stack([f.xyz for f in frames], axis=-1), nan=0.0)
+        scipy.io.savemat(folder / "frames.mat", {"X": xyz[:, :, 0], "Y": xyz[:, :, 1], "Z": xyz[:, :, 2],
+                                                 "t": times})
     else:
         names = []
         for f in frames:
@@ -265,4 +272,27 @@ def test_method_3_registers_other_frame_layouts(tmp_path, still_room, layout):
     # the rig stands still in these frames (noiseless): ICP must not invent motion
     P = run.trajectory.matrices()
     dt, dr = rel_error(P[0], P[-1])
-    assert dt < 0.01 and dr < 0.2 and len(run.voxel_map) > 1000
+    assert dt < 0.01 and dr < 0.2 and len(run.map_cloud().points) > 1000
+    assert (run.voxel_map is None) == (layout != "cloud")  # organised frames: the TSDF map
+
+
+def test_large_frames_are_thinned_to_the_pixels_registration_needs():
+    from tofmap.read.frames import Frame
+
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    z = np.full((480, 640), 2.0, np.float32)
+    xyz = np.stack([(u - 320) / 525 * z, (v - 240) / 525 * z, z], axis=-1).astype(np.float32)
+    p = prepare_frame(Frame(0, 0.0, xyz), FramePrepConfig())
+    assert p.xyz.shape == (160, 214, 3) and p.removed["pixel stride"] == 640 * 480 - 160 * 214
+    np.testing.assert_array_equal(p.xyz[1, 1], xyz[3, 3])  # every third row and column
+    small = prepare_frame(Frame(0, 0.0, xyz[:171, :224]), FramePrepConfig())
+    assert small.xyz.shape == (171, 224, 3) and "pixel stride" not in small.removed
+
+
+def test_local_map_frames_are_spaced_in_time():
+    from tofmap.registration.methods import Registrar
+
+    for period, every in ((0.2, 1), (1 / 30, 6), (0.5, 1)):
+        reg = Registrar(RegistrationConfig(method=3), None, None, lambda frames, poses: None)
+        reg.set_frame_period(period)
+        assert reg.keyframe_every == every

@@ -82,6 +82,20 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"]]))
 
 
+def _knn_options(f):
+    f = click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
+                     help="KNN denoising radius T, m.")(f)
+    return click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
+                        help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")(f)
+
+
+def _frames_config(cfg, knn_k: int, knn_radius: float):
+    """``cfg`` (a RegistrationConfig) with the KNN denoising of --knn-k/--knn-radius."""
+    from dataclasses import replace
+
+    return replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
+
+
 @cli.command()
 @click.argument("rec", type=REC)
 @click.option("-o", "--out", type=REC, required=True, help="Output folder for the model.")
@@ -100,12 +114,15 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @click.option("--estimate-time-offset", is_flag=True,
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
-@click.option("--knn-k", type=click.IntRange(min=0), default=3, show_default=True,
-              help="KNN denoising: neighbours needed within --knn-radius to keep a point (0: off).")
-@click.option("--knn-radius", type=click.FloatRange(min=0, min_open=True), default=0.1, show_default=True,
-              help="KNN denoising radius T, m.")
+@_knn_options
+@click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
+              help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
+                   "(unorganised frames always give voxel means).")
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
-              help="Map voxel size, m.")
+              help="Voxel size of a voxel map, m.")
+@click.option("--tilt-prior", type=click.Choice(["fuse", "keep", "guess"]), default="fuse", show_default=True,
+              help="Method 4 with only an accelerometer: fuse its tilt with ICP by information, keep it "
+                   "exactly, or use it for ICP's initial guess only.")
 @click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
               help="tsdf: fused from the organised frames; poisson: from the map's points.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
@@ -114,11 +131,11 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, voxel: float,
-             mesh: str, nav_method: str, calibration_path: Path | None, fmt: str | None, lenient: bool):
+             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, map_kind: str,
+             voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
+             fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
-    from dataclasses import replace
 
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
@@ -131,32 +148,22 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
-                             time_offset_s=time_offset)
-    cfg = replace(cfg, frames=replace(cfg.frames, knn_k=knn_k, knn_radius_m=knn_radius))
-    map_cfg = MapConfig(voxel_m=voxel, mesh=mesh)
+                             time_offset_s=time_offset, tilt_prior=tilt_prior)
+    cfg = _frames_config(cfg, knn_k, knn_radius)
+    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
-    estimate = None
     if estimate_time_offset:
-        from tofmap.sync_offset import estimate_time_offset as estimate_offset, format_time_offset, offset_note
+        from tofmap.sync_offset import format_time_offset, register_with_estimated_offset
 
-        estimate = estimate_offset(recording, registration=cfg, nav_config=NavConfig(method=nav_method),
-                                   calibration=calibration, progress=True)
+        estimate, summary = register_with_estimated_offset(recording, out, cfg, map_cfg, NavConfig(method=nav_method),
+                                                           calibration, started)
         for line in format_time_offset(estimate):
             click.echo(line)
-        if estimate.observable:
-            cfg = replace(cfg, time_offset_s=estimate.offset_s)
-    run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
-    if estimate is not None:
-        run.notes.append(offset_note(estimate))
-    summary = write_run(out, run, recording, cfg, map_cfg, started)
-    if estimate is not None:
-        from tofmap.sync_offset import write_time_offset
-
-        write_time_offset(out / "time_offset.json", estimate)
+    else:
+        run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
+        summary = write_run(out, run, recording, cfg, map_cfg, started)
     for line in format_run_summary(summary, out):
         click.echo(line)
-    if estimate is not None:
-        click.echo(f"wrote {out}/time_offset.json")
 
 
 @cli.command()
@@ -165,20 +172,23 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
               help="Search the known offset ± this, s.")
 @click.option("--window", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
               help="Rotations are compared over windows this long, s.")
+@_knn_options
 @_calibration_option
 @_format_option
 @_lenient_option
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def sync(rec: Path, max_lag: float, window: float, calibration_path: Path | None, fmt: str | None, lenient: bool,
-         as_json: bool):
+def sync(rec: Path, max_lag: float, window: float, knn_k: int, knn_radius: float, calibration_path: Path | None,
+         fmt: str | None, lenient: bool, as_json: bool):
     """Estimate REC's camera − navdata clock offset (gyro against ICP odometry); report only."""
     from tofmap.nav.calibration import Calibration
     from tofmap.read.recording import open_recording
+    from tofmap.registration.methods import RegistrationConfig
     from tofmap.sync_offset import TimeOffsetConfig, estimate_time_offset, format_time_offset
 
     recording = open_recording(rec, format=fmt, lenient=lenient)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     est = estimate_time_offset(recording, config=TimeOffsetConfig(window_s=window, max_lag_s=max_lag),
+                               registration=_frames_config(RegistrationConfig(), knn_k, knn_radius),
                                calibration=calibration, progress=True)
     click.echo(json.dumps(est.to_dict(), indent=2) if as_json else "\n".join(format_time_offset(est)))
 
@@ -199,60 +209,13 @@ def evaluate(out: Path, gt_path: Path | None, gt_frame: str, time_offset: float 
              scene: Path | None):
     """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift
     (and, with --scene, the map against the true surface)."""
-    from tofmap.evaluation.run import evaluate_run, format_evaluation
-    from tofmap.read.recording import open_recording
+    from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 
-    if not (out / "trajectory.tum").exists():
-        raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
-    camera = None
-    if gt_path is None:
-        gt_path = _recording_ground_truth(out)
-    if gt_frame == "auto":
-        try:
-            head = "".join(line for line in gt_path.read_text().splitlines()[:5] if line.startswith("#"))
-        except OSError as exc:
-            raise TofmapError(f"cannot read the ground truth: {exc.strerror}", path=gt_path) from None
-        gt_frame = "body" if "world <- body" in head else "camera"
-    T_body_camera = None
-    offset = 0.0
-    summary_path = out / "summary.json"
-    if summary_path.exists():
-        try:
-            summary = json.loads(summary_path.read_text())
-            rec_path = Path(summary["recording"])
-            used_offset = summary["config"]["time_offset_s"]
-        except (ValueError, KeyError, TypeError) as exc:
-            raise TofmapError(f"not a tofmap register summary ({exc})", path=summary_path) from None
-        if rec_path.exists():
-            rec = open_recording(rec_path)
-            T_body_camera, offset, camera = rec.camera.T_body_camera, rec.camera_offset_s, rec.camera
-        else:
-            click.echo(f"note: the recording {rec_path} is not there: default camera mounting, clock offset 0 s",
-                       err=True)
-        if used_offset is not None:  # the offset the registration was run with
-            offset = used_offset
-    if time_offset is not None:
-        offset = time_offset
-    view = {} if camera is None else {"fov_deg": tuple(camera.fov_deg), "range_m": tuple(camera.range_m)}
-    result = evaluate_run(out, gt_path, gt_frame=gt_frame, T_body_camera=T_body_camera, time_offset=offset,
-                          plot=not no_plot, scene=scene, **view)
+    result = evaluate_against_recording(out, ground_truth=gt_path, gt_frame=gt_frame, time_offset=time_offset,
+                                        scene=scene, plot=not no_plot)
     for line in format_evaluation(result):
         click.echo(line)
     click.echo(f"wrote {out}/evaluation.json" + ("" if no_plot else f", {out}/trajectory_top.png"))
-
-
-def _recording_ground_truth(out: Path) -> Path:
-    """The ground-truth file of the recording run OUT was made from (summary.json names it)."""
-    try:
-        rec_path = Path(json.loads((out / "summary.json").read_text())["recording"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise TofmapError(f"cannot tell the run's recording from summary.json ({exc}): give --ground-truth",
-                          path=out) from None
-    for name in ("groundtruth.tum", "groundtruth.txt"):
-        if (rec_path / name).exists():
-            return rec_path / name
-    raise TofmapError("the run's recording has no groundtruth.tum or groundtruth.txt: give --ground-truth",
-                      path=rec_path)
 
 
 @cli.command()
@@ -321,6 +284,80 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
         config = replace(config, camera=replace(config.camera, write_amplitude=False))
     path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config)
     click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
+
+
+@cli.command()
+@click.argument("log", type=REC)
+@click.option("-o", "--out", type=REC, required=True, help="Output folder.")
+@click.option("--matcher", type=click.Choice(["psm", "lines", "icp"]), default="psm", show_default=True,
+              help="Polar scan matching, line segments + ICP, or point-to-point ICP.")
+@click.option("--format", "fmt", type=click.Choice(["carmen", "text", "tof"]), default=None,
+              help="Scan log format (default: a folder is a ToF recording; CARMEN if the first message is one).")
+@click.option("--odom-noise", default=None, metavar="SIGMA_XY_M,SIGMA_YAW_DEG",
+              help="Use the logged poses' motion plus Gaussian noise of this σ per scan as the odometry prior.")
+@click.option("--prior", type=click.Choice(["none", "odom"]), default="none", show_default=True,
+              help="odom: the log's own odometry messages (CARMEN ODOM) as the prior, instead of --odom-noise.")
+@click.option("--coarse", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Coarse initial search (direction histograms, then a correlative translation search); "
+                   "auto: when there is no odometry prior.")
+@click.option("--no-keyscan", is_flag=True, help="Match every scan against its predecessor, not the key scan.")
+@click.option("--key-translation", type=click.FloatRange(min=0), default=0.3, show_default=True,
+              help="New key scan after this much translation, m.")
+@click.option("--key-rotation", type=click.FloatRange(min=0), default=15.0, show_default=True,
+              help="New key scan after this much rotation, degrees.")
+@click.option("--grid-resolution", type=click.FloatRange(min=0.005), default=0.05, show_default=True,
+              help="Occupancy grid cell size, m.")
+@click.option("--max-range", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="CARMEN: readings at or beyond this are no return, m (default: the log's out-of-range code).")
+@click.option("--band", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True,
+              help="ToF: half-height of the horizontal band cut from each frame, m.")
+@click.option("--bearing-step", type=click.FloatRange(min=0, min_open=True), default=0.5, show_default=True,
+              help="ToF: bearing bin of the cut scan, degrees.")
+@click.option("--ekf", is_flag=True, help="Fuse the matches with the log's IMU yaw rate and acceleration "
+              "(ToF recordings: their navdata).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the odometry-prior noise.")
+@click.option("--lenient", is_flag=True, help="Skip and count malformed lines instead of stopping at the first.")
+def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, prior: str, coarse: str,
+           no_keyscan: bool, key_translation: float, key_rotation: float, grid_resolution: float,
+           max_range: float | None, band: float, bearing_step: float, ekf: bool, seed: int, lenient: bool):
+    """Planar odometry and map from the 2D laser scans in LOG (or scans cut from a ToF recording)."""
+    import math
+
+    from tofmap.scan2d.output import format_summary, write_run
+    from tofmap.scan2d.pipeline import OdometryConfig, run_odometry
+    from tofmap.scan2d.read import detect_format, read_scans
+
+    noise = None
+    if odom_noise is not None:
+        try:
+            sxy, syaw = (float(v) for v in odom_noise.split(","))
+        except ValueError:
+            raise TofmapError(f"--odom-noise '{odom_noise}': expected SIGMA_XY_M,SIGMA_YAW_DEG") from None
+        if not (sxy >= 0 and syaw >= 0):
+            raise TofmapError(f"--odom-noise '{odom_noise}': σ must be ≥ 0")
+        noise = (sxy, math.radians(syaw))
+    fmt = fmt or (detect_format(log) if log.exists() else None)
+    given = {name for name in ("max_range", "band", "bearing_step")
+             if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
+    kinds = {"carmen": "CARMEN logs", "text": "scan text files", "tof": "ToF recordings"}
+    for name, applies in (("max_range", "carmen"), ("band", "tof"), ("bearing_step", "tof")):
+        if name in given and fmt is not None and fmt != applies:
+            raise TofmapError(f"--{name.replace('_', '-')} applies to {kinds[applies]} only, not to "
+                              f"{kinds.get(fmt, fmt)}", path=log)
+    options = {"lenient": lenient}
+    if fmt == "carmen":
+        options["max_range_m"] = max_range
+    if fmt == "tof":
+        options.update(band_m=band, angle_step_rad=math.radians(bearing_step), progress=True)
+    scans = read_scans(log, fmt, **options)
+    cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
+                         key_rotation_rad=math.radians(key_rotation), odom_noise=noise, odom_prior=prior == "odom",
+                         coarse=coarse, seed=seed, ekf=ekf)
+    result = run_odometry(scans, cfg, progress=True)
+    summary = write_run(out, scans, result, grid_resolution_m=grid_resolution)
+    for line in format_summary(summary):
+        click.echo(line)
+    click.echo(f"wrote {out}/: " + ", ".join(summary["files"]))
 
 
 @cli.command()
