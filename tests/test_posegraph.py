@@ -285,3 +285,24 @@ def test_a_wrong_registration_step_the_navigation_disagrees_with_is_removed(loop
     # (one odometry edge with the summed information left 4.0 cm and 0.86° here)
     metres, degrees = end_error(res.trajectory.matrices(), T_true)
     assert metres < 0.02 and degrees < 0.3
+
+
+@pytest.mark.slow
+def test_cli_register_global(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    rec = simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, str(root / "cli.py"), "register", str(rec), "-o", str(out), "--method", "1",
+                        "--mesh", "none", "--global"], capture_output=True, text=True, cwd=root)
+    assert r.returncode == 0, r.stderr
+    assert "pose graph:" in r.stdout and "loops.json" in r.stdout
+    doc = json.loads((out / "loops.json").read_text())
+    assert doc["keyframes"][0] == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "pose_graph" in summary["timings_s"]
+    assert "loop_with" in (out / "frames.csv").read_text().splitlines()[0]

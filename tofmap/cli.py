@@ -114,6 +114,9 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @click.option("--estimate-time-offset", is_flag=True,
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
+@click.option("--global", "global_graph", is_flag=True,
+              help="After registration, optimise a pose graph of keyframes with navigation, ICP and loop-closure "
+                   "edges and re-map at the corrected poses (docs/posegraph.md); also writes loops.json.")
 @_knn_options
 @click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
               help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
@@ -131,8 +134,8 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, estimate_time_offset: bool, knn_k: int, knn_radius: float, map_kind: str,
-             voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
+             time_offset: float | None, estimate_time_offset: bool, global_graph: bool, knn_k: int, knn_radius: float,
+             map_kind: str, voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
              fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
@@ -145,6 +148,8 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
 
     if estimate_time_offset and time_offset is not None:
         raise click.UsageError("--estimate-time-offset and --time-offset exclude each other")
+    if estimate_time_offset and global_graph:
+        raise click.UsageError("--global does not combine with --estimate-time-offset yet")
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
@@ -161,9 +166,20 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
             click.echo(line)
     else:
         run = register_recording(recording, cfg, map_cfg, NavConfig(method=nav_method), calibration)
+        graph = None
+        if global_graph:
+            from tofmap.graph.run import globally_consistent
+
+            run, graph = globally_consistent(recording, run, cfg, map_cfg, progress=True)
         summary = write_run(out, run, recording, cfg, map_cfg, started)
+        if graph is not None:
+            from tofmap.graph.run import write_loops
+
+            write_loops(out / "loops.json", graph)
     for line in format_run_summary(summary, out):
         click.echo(line)
+    if global_graph:
+        click.echo(f"wrote {out}/loops.json")
 
 
 @cli.command()
