@@ -5,7 +5,7 @@
 SCENARIO: simulated scenarios (``tofmap.sim.SCENARIOS``; default ``loop``), simulated
 into ``--work`` (a temporary folder by default) with seed 1 and a 3 s still period
 (the navigation calibrates its gyro on it). Per recording: ``register_recording``
-(method 4, ``MapConfig(mesh="none")``, no progress bars) and ``write_run``; then
+(method 4, ``MapConfig(map="voxel", mesh="none")``: voxel means, no TSDF; no progress bars) and ``write_run``; then
 ``tofmap.graph.run.optimise_run`` and the corrected trajectory written beside it.
 Both trajectories are evaluated by ``tofmap.evaluation.run.evaluate_run`` against the
 recording's ground truth (body poses turned into camera poses, the known camera offset
@@ -57,7 +57,7 @@ def run_one(scenario: str, work: Path) -> list[dict]:
     if not path.exists():
         simulate(scenario, path, seed=1, still_s=3.0)
     rec = open_recording(path)
-    reg_cfg, map_cfg = RegistrationConfig(method=4), MapConfig(mesh="none")
+    reg_cfg, map_cfg = RegistrationConfig(method=4), MapConfig(map="voxel", mesh="none")
     started = time.perf_counter()
     run = register_recording(rec, reg_cfg, map_cfg, progress=False)
     t_reg = run.timings_s["navigation"] + run.timings_s["registration_and_mapping"]

@@ -181,8 +181,9 @@ def suite() -> Scene:
     """The room with its door open onto a corridor (door-loop scenario): the corridor is
     built along its own x like the hallway — far wall with door recesses at 2.5, 5.85
     (opposite the room's door) and 10 m and a window at 8 m, floor, ceiling, end walls;
-    the room's −x wall is its near wall — and turned +90° so that it runs along world y
-    outside the room: local (x, y) ↦ world (−4.2 − y, x − 7)."""
+    the room's −x wall is its near wall where the room is, a 0.35 m wall beyond it — and
+    turned +90° so that it runs along world y outside the room: local (x, y) ↦ world
+    (−4.2 − y, x − 7)."""
     b = _room(door_open=True)
     c = _Builder()
     L, W, H, t = SUITE_CORRIDOR_M, HALLWAY_HALF_WIDTH_M, CEILING_M, 0.1
@@ -192,4 +193,8 @@ def suite() -> Scene:
     c.box((L, -W, 0), (L + t, W + 0.35, H), 0.7)
     _hallway_wall(c, +1.0, [2.5, 5.85, 10.0], [8.0], length=L)
     b.place(c, 1, np.array([-4.2, -7.0, 0.0]))
+    # the corridor's near wall beyond the room (whose −x wall is the near wall along it)
+    Y = 2.6
+    b.box((-3.1 - 0.35, -7.0, 0), (-3.1, -Y, H), 0.6)
+    b.box((-3.1 - 0.35, Y, 0), (-3.1, 5.0, H), 0.6)
     return b.build("suite")
