@@ -28,7 +28,7 @@ that time and peak RSS are per run. Per recording:
 Metrics: ATE RMSE (m, SE(3)-aligned, ``tofmap.evaluation.run.evaluate_run``; where the
 ground-truth camera positions are degenerate — a camera turning about its own
 centre — translation-only alignment, which for a single ground-truth point is the
-SE(3) optimum, marked ``†``); end-point drift (% of the ground-truth path length,
+SE(3) optimum, marked ``†``; first-pose alignment where they lie on a line, ``‡``); end-point drift (% of the ground-truth path length,
 first-pose aligned; ``–`` where the path is < 5 cm); end yaw error (deg, the final
 body yaw after first-pose alignment, simulated recordings); wall planarity of the
 workspace map (cm, the worst of the four room walls); frames per second end to end
@@ -63,6 +63,7 @@ MEMORY_LONG = {False: (3000, 519.0), True: (200, 32.0)}
 TUM_SIZE = (224, 171)
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
+REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
 
 
 # --------------------------------------------------------------------------- runner
@@ -178,6 +179,8 @@ def run_one(spec: dict) -> None:
 def _simulate(name: str, work: Path, quick: bool) -> Path:
     from tofmap.sim import simulate
 
+    if REUSE and (work / name / "recording.toml").exists():
+        return work / name
     kw = {"frames": QUICK_FRAMES[name], "still_s": 4.0} if quick else {}
     return simulate(name, work / name, seed=SEEDS[name], **kw)
 
@@ -188,6 +191,8 @@ def _simulate_long_workspace(work: Path, quick: bool) -> Path:
     from tofmap.sim import simulate
 
     frames, still = MEMORY_LONG[quick]
+    if REUSE and (work / f"workspace_{frames}" / "recording.toml").exists():
+        return work / f"workspace_{frames}"
     return simulate("workspace", work / f"workspace_{frames}", seed=SEEDS["workspace"], frames=frames,
                     still_s=still)
 
@@ -222,9 +227,8 @@ def evaluate(out: Path, gt_info) -> dict:
     against the recording's scene.ply where both are there (simulations)."""
     from scipy.spatial.transform import Rotation
 
-    from tofmap.errors import TofmapError
     from tofmap.evaluation.run import _body_to_camera, evaluate_run
-    from tofmap.evaluation.trajectory import align_trajectory, associate, drift_percent
+    from tofmap.evaluation.trajectory import align_trajectory, associate
     from tofmap.read.recording import open_recording
     from tofmap.trajectory import read_tum
 
@@ -235,22 +239,15 @@ def evaluate(out: Path, gt_info) -> dict:
     if scene.exists() and (out / "map.ply").exists():
         cam = open_recording(gt_file.parent).camera
         view = {"scene": scene, "fov_deg": tuple(cam.fov_deg), "range_m": tuple(cam.range_m)}
-    try:
-        ev = evaluate_run(out, gt_file, gt_frame=frame, T_body_camera=T_bc, time_offset=offset, plot=False, **view)
-        res.update(ate=ev["ate_rmse_m"], drift=ev["drift_percent"], n=ev["frames_evaluated"], map=ev.get("map"))
-    except TofmapError as exc:
-        if "cannot align" not in str(exc):
-            raise
-        res["ate_flag"] = "†"
+    ev = evaluate_run(out, gt_file, gt_frame=frame, T_body_camera=T_bc, time_offset=offset, plot=False, **view)
+    res.update(ate=ev["ate_rmse_m"], drift=ev["drift_percent"], n=ev["frames_evaluated"], map=ev.get("map"))
+    if ev["ate"]["alignment"]["method"] != "se3":  # the true positions do not determine a rotation
+        res["ate_flag"] = {"translation": "†", "first": "‡"}[ev["ate"]["alignment"]["method"]]
     est = read_tum(out / "trajectory.tum")
     gt = read_tum(gt_file)
     if frame == "body":
         gt = _body_to_camera(gt, T_bc)
     est_m, gt_m = associate(est, gt, offset=-offset)
-    if res["ate_flag"]:  # translation-only alignment (the SE(3) optimum for a fixed point)
-        d = gt_m.positions - est_m.positions
-        res.update(ate=float(np.sqrt(((d - d.mean(axis=0)) ** 2).sum(axis=1).mean())),
-                   drift=drift_percent(est_m, gt_m), n=len(est_m))
     if frame == "body":
         aligned, _ = align_trajectory(est_m, gt_m, "first")
         R_cb = Rotation.from_matrix(np.asarray(T_bc)[:3, :3]).inv()
@@ -337,7 +334,10 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
             if r.get("resize"):
                 spec["resize"] = r["resize"]
             t0 = time.perf_counter()
-            s = _run_cell(spec)
+            if REUSE and (out / "summary.json").exists():  # an earlier run's cell, evaluated again
+                s = json.loads((out / "summary.json").read_text())
+            else:
+                s = _run_cell(spec)
             row = {"recording": r["name"], "method": label, "size": r["size"], "wall_s": time.perf_counter() - t0}
             if "error" in s:
                 row["note"] = "failed: " + s["error"]
@@ -533,7 +533,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     ap.add_argument("--work", type=Path, default=None, help="keep recordings and outputs here (default: temp)")
     ap.add_argument("--tum", default=str(TUM_DEFAULT), help="TUM RGB-D folder (default: %(default)s)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --work: take the recordings and cells an earlier run left there and only evaluate "
+                         "them again (for changed metrics); frames/s and memory are that run's")
     args = ap.parse_args(argv)
+    if args.reuse and args.work is None:
+        ap.error("--reuse needs --work (the folder an earlier run kept)")
+    global REUSE
+    REUSE = args.reuse
     started = time.perf_counter()
     print(f"tofmap registration benchmark ({'quick' if args.quick else 'full'}), seeds {SEEDS}, "
           f"{os.cpu_count()} cores")
@@ -553,7 +560,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(format_table(rows, args.markdown))
     print()
-    print("ATE: SE(3)-aligned († translation-only: the ground-truth camera positions are degenerate); drift: "
+    print("ATE: SE(3)-aligned († translation-only: the true camera stays at one point, where that is the SE(3) "
+          "optimum; ‡ first-pose: the true positions lie on a line); drift: "
           "first-pose aligned, % of path; clocks: the recording's known offset (0 s).")
     for line in targets(rows, recs):
         print(line)

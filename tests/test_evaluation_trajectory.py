@@ -72,6 +72,26 @@ def test_umeyama_rejects_a_point_blurred_by_float_noise():
         umeyama(est, truth)
 
 
+def test_evaluate_run_turning_in_place_aligns_centroids(tmp_path):
+    """One true camera position (float noise aside): the ATE takes the translation-only
+    alignment, the SE(3) optimum there, i.e. the estimate's RMS spread about its centroid."""
+    rng = np.random.default_rng(5)
+    t = np.arange(60) * 0.2
+    yaw = np.radians(np.linspace(0, 300, 60))
+    rot = Rotation.from_euler("z", yaw[:, None])
+    gt = Trajectory(t, np.array([1.0, 2.0, 1.5]) + 1e-16 * rng.normal(size=(60, 3)), rot)
+    est_p = np.cumsum(rng.normal(scale=0.004, size=(60, 3)), axis=0)
+    write_tum(tmp_path / "gt.tum", gt)
+    out = tmp_path / "run"
+    out.mkdir()
+    write_tum(out / "trajectory.tum", Trajectory(t, est_p, rot))
+    ev = evaluate_run(out, tmp_path / "gt.tum", gt_frame="camera", plot=False, mode="associate")
+    assert ev["ate"]["alignment"]["method"] == "translation"
+    spread = np.sqrt(((est_p - est_p.mean(axis=0)) ** 2).sum(axis=1).mean())
+    assert ev["ate_rmse_m"] == pytest.approx(spread, rel=1e-6)
+    assert "translation-only" in "\n".join(format_evaluation(ev))
+
+
 def test_ate_of_rigid_copy():
     gt = loop()
     est = transformed(gt, R_KNOWN, T_KNOWN)

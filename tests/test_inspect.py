@@ -11,6 +11,7 @@ import pytest
 from matplotlib.image import imread
 
 import tofmap
+from tofmap.evaluation.run import ALIGNMENT_NAMES
 from demo_runs import copy_run, demo_run
 from tofmap.errors import TofmapError
 from tofmap.evaluation.trajectory import error_statistics
@@ -107,8 +108,7 @@ def test_aligned_trajectory_is_the_evaluations():
     aligned, truth, how = run.aligned_trajectory()
     err = np.linalg.norm(aligned.positions - truth.positions, axis=1)
     assert error_statistics(err)["rmse"] == pytest.approx(run.evaluation.ate_rmse_m, rel=1e-9)
-    assert how == ("SE(3)-aligned" if run.evaluation.raw["ate"]["alignment"]["method"] == "se3"
-                   else "first-pose aligned")
+    assert how == ALIGNMENT_NAMES[run.evaluation.raw["ate"]["alignment"]["method"]] + "-aligned"
 
 
 def test_run_without_recording_has_no_ground_truth_plots(tmp_path):

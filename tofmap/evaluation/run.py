@@ -20,12 +20,14 @@ from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.evaluation.map_accuracy import evaluate_map
 from tofmap.evaluation.plots import plot_trajectory_top
-from tofmap.evaluation.trajectory import align_trajectory, associate, ate, drift_percent, end_point_error, rpe
+from tofmap.evaluation.trajectory import (align_trajectory, associate, ate, ate_alignment, drift_percent,
+                                          end_point_error, rpe)
 from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, Recording, open_recording
 from tofmap.trajectory import Trajectory, read_tum
 
 EVALUATION_FILE = "evaluation.json"
 PLOT_FILE = "trajectory_top.png"
+ALIGNMENT_NAMES = {"se3": "SE(3)", "translation": "translation-only", "first": "first-pose"}
 
 
 def _body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
@@ -76,13 +78,8 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
     if len(est_m) < 2:
         raise TofmapError(f"only {len(est_m)} estimated pose matches the ground truth in time, need 2 ({span})",
                           path=est_path)
-    alignment = "se3"
-    try:
-        ate_d = ate(est_m, gt_m, align="se3")
-    except ValueError:
-        # a straight-line path (e.g. a vertical take-off) does not determine a rotation: align the first poses
-        alignment = "first"
-        ate_d = ate(est_m, gt_m, align="first")
+    alignment = ate_alignment(est_m, gt_m)
+    ate_d = ate(est_m, gt_m, align=alignment)
     rpe_d = rpe(est_m, gt_m, delta=1, unit="frames")
     drift = drift_percent(est_m, gt_m, align="first")
     path_length = gt_m.path_length()
@@ -114,7 +111,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         d["map"] = evaluate_map(out / "map.ply", scene, est_m, gt_m, fov_deg, range_m)
     if plot:
         aligned, _ = align_trajectory(est_m, gt_m, alignment)
-        how = "SE(3)-aligned" if alignment == "se3" else "first-pose aligned"
+        how = ALIGNMENT_NAMES[alignment] + "-aligned"
         plot_trajectory_top(aligned.positions, gt_m.positions, out / PLOT_FILE,
                             f"{est_name}: ATE RMSE {ate_d['rmse']:.3f} m ({how}), {len(est_m)} poses",
                             est_label=f"estimate ({how})")
@@ -217,7 +214,7 @@ def format_evaluation(d: dict) -> list[str]:
     delta_unit = r["delta_unit"].rstrip("s") if r["delta"] == 1 else r["delta_unit"]
     lines = [
         f"frames evaluated: {d['frames_evaluated']} of {d['frames_estimated']} ({how}, max_dt {assoc['max_dt_s']:g} s)",
-        f"ATE ({'SE(3)' if a['alignment']['method'] == 'se3' else 'first-pose'}-aligned): RMSE {a['rmse']:.4f} m, mean {a['mean']:.4f} m, median {a['median']:.4f} m, "
+        f"ATE ({ALIGNMENT_NAMES[a['alignment']['method']]}-aligned): RMSE {a['rmse']:.4f} m, mean {a['mean']:.4f} m, median {a['median']:.4f} m, "
         f"max {a['max']:.4f} m",
         f"RPE (delta {r['delta']} {delta_unit}): translation RMSE {r['translation']['rmse']:.4f} m, "
         f"rotation RMSE {r['rotation']['rmse']:.3f} deg",

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.trajectory import Trajectory
 
-ALIGNMENTS = ("se3", "sim3", "first", "none")
+ALIGNMENTS = ("se3", "sim3", "translation", "first", "none")
 ASSOCIATION_MODES = ("interpolate", "associate")
 RPE_UNITS = ("frames", "meters", "seconds")
 MIN_DRIFT_PATH_M = 0.05  # shorter ground-truth paths give no meaningful drift percentage
@@ -103,6 +103,23 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     return R, mu_d - s * R @ mu_s, s
 
 
+def is_single_point(points: np.ndarray) -> bool:
+    """Whether positions (N, 3) are one point up to less than MIN_SPREAD_M (m) in every direction."""
+    x = np.asarray(points, float)
+    return bool(np.linalg.svd(x - x.mean(axis=0), compute_uv=False)[0] / np.sqrt(len(x)) < MIN_SPREAD_M)
+
+
+def ate_alignment(est: Trajectory, gt: Trajectory) -> str:
+    """The alignment the ATE uses for matched trajectories: "se3" (Umeyama); where the true
+    positions do not determine a rotation, "translation" for one point (a camera turning in
+    place: the SE(3) optimum) and "first" otherwise (a straight line)."""
+    try:
+        umeyama(est.positions, gt.positions)
+        return "se3"
+    except ValueError:
+        return "translation" if is_single_point(gt.positions) else "first"
+
+
 def _check_matched(est: Trajectory, gt: Trajectory) -> None:
     if len(est) != len(gt):
         raise ValueError(f"matched trajectories differ in length ({len(est)} and {len(gt)}): associate them first")
@@ -115,11 +132,16 @@ def align_trajectory(est: Trajectory, gt: Trajectory, align: str = "se3") -> tup
     T = (s, R, t): p' = s·R·p + t, R' = R·R_est. ``align``: "se3" / "sim3" — Umeyama
     fit of all matched positions (evo ``--align`` / ``--align --correct_scale``);
     "first" — the first estimated pose put on the first ground-truth pose, T = Q_0·P_0⁻¹
-    (evo ``--align_origin``); "none" — identity. Returns (aligned, description)."""
+    (evo ``--align_origin``); "translation" — the centroids put on each other, R = I (the
+    SE(3) optimum of the positions when the ground truth is one point: any rotation about
+    the centroid leaves the errors' lengths unchanged); "none" — identity. Returns
+    (aligned, description)."""
     if align not in ALIGNMENTS:
         raise ValueError(f"align must be one of {ALIGNMENTS}, got {align!r}")
     if align in ("se3", "sim3"):
         R, t, s = umeyama(est.positions, gt.positions, with_scale=align == "sim3")
+    elif align == "translation":
+        R, t, s = np.eye(3), gt.positions.mean(axis=0) - est.positions.mean(axis=0), 1.0
     elif align == "first":
         T = gt.matrices()[0] @ np.linalg.inv(est.matrices()[0])
         R, t, s = T[:3, :3], T[:3, 3], 1.0

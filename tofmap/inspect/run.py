@@ -21,7 +21,8 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
-from tofmap.evaluation.trajectory import align_trajectory, associate
+from tofmap.evaluation.run import ALIGNMENT_NAMES
+from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
 from tofmap.trajectory import Trajectory, read_tum
 
 REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
@@ -242,14 +243,12 @@ class Run:
 
     def aligned_trajectory(self) -> tuple[Trajectory, Trajectory, str] | None:
         """(estimate aligned onto the ground truth, ground truth, alignment name) with
-        the evaluation's alignment: SE(3) Umeyama, first pose where that is undetermined."""
+        the evaluation's alignment (``tofmap.evaluation.trajectory.ate_alignment``)."""
         if self._matched is None:
             return None
         est_m, gt_m = self._matched
-        try:
-            return align_trajectory(est_m, gt_m, "se3")[0], gt_m, "SE(3)-aligned"
-        except ValueError:
-            return align_trajectory(est_m, gt_m, "first")[0], gt_m, "first-pose aligned"
+        how = ate_alignment(est_m, gt_m)
+        return align_trajectory(est_m, gt_m, how)[0], gt_m, ALIGNMENT_NAMES[how] + "-aligned"
 
     # -- plots --------------------------------------------------------------------------
     def _plot_path(self, path, name: str) -> Path:
