@@ -204,6 +204,19 @@ def test_tsdf_mesher_defaults_and_shape_check():
         mesher.integrate(np.zeros((10, 10, 3), np.float32), np.eye(4))
 
 
+def test_tsdf_skips_and_counts_frames_without_depth():
+    """A frame that sees nothing (all NaN, or everything beyond depth_max) adds nothing and
+    is counted; open3d itself raises on such a frame."""
+    n = np.array([1.0, 0.0, 0.0])
+    mesher = TsdfMesher(FX, FY, CX, CY, W, H, voxel_length=0.02, sdf_trunc=0.08, depth_max=4.0)
+    empty = np.full((H, W, 3), np.nan)
+    far = render(camera_pose([0.0, 0.0, 1.0], 0.0), [(n, 6.0)])       # a wall 6 m away
+    assert not mesher.integrate(empty, np.eye(4)) and not mesher.integrate(far, camera_pose([0.0, 0.0, 1.0], 0.0))
+    assert mesher.frames_without_depth == 2 and len(mesher.mesh().vertices) == 0
+    assert mesher.integrate(render(camera_pose([0.0, 0.0, 1.0], 0.0), [(n, 2.0)]), camera_pose([0.0, 0.0, 1.0], 0.0))
+    assert mesher.frames_without_depth == 2 and len(mesher.mesh().vertices) > 1000
+
+
 def test_poisson_mesh_of_a_sphere():
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=0.5, resolution=60)
     cloud = sphere.sample_points_uniformly(20_000, use_triangle_normal=True)

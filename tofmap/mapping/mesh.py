@@ -30,6 +30,7 @@ class TsdfMesher:
         width, height = -(-int(width) // stride), -(-int(height) // stride)
         self.width, self.height = int(width), int(height)
         self.depth_max = float(depth_max)
+        self.frames_without_depth = 0
         self.trunc_voxels = float(sdf_trunc) / float(voxel_length)
         self.intrinsic = o3c.Tensor(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), o3c.float64)
         self.grid = o3d.t.geometry.VoxelBlockGrid(
@@ -43,20 +44,27 @@ class TsdfMesher:
         fx, fy, cx, cy = PICO_FLEXX_INTRINSICS if any(v is None for v in given) else given
         return cls(fx, fy, cx, cy, camera.width, camera.height, **kwargs)
 
-    def integrate(self, frame_xyz: np.ndarray, T_WC: np.ndarray) -> None:
+    def integrate(self, frame_xyz: np.ndarray, T_WC: np.ndarray) -> bool:
         """Fuse one organised frame: ``frame_xyz`` (H, W, 3) camera frame C (m, NaN
-        invalid) seen from pose ``T_WC`` (4 × 4, world ← camera)."""
+        invalid) seen from pose ``T_WC`` (4 × 4, world ← camera). A frame without depth
+        within ``depth_max`` adds nothing: it is counted in ``frames_without_depth`` and
+        False is returned."""
         xyz = np.asarray(frame_xyz)
         if xyz.shape != (self.height, self.width, 3):
             raise ValueError(f"frame is {xyz.shape}, the mesher expects ({self.height}, {self.width}, 3)")
         z = xyz[..., 2]
-        depth = np.where(np.isfinite(z) & (z > 0), z, 0.0).astype(np.float32)
+        valid = np.isfinite(z) & (z > 0) & (z <= self.depth_max)
+        if not valid.any():  # open3d raises "No block is touched" on such a frame
+            self.frames_without_depth += 1
+            return False
+        depth = np.where(valid, z, 0.0).astype(np.float32)
         image = o3d.t.geometry.Image(o3c.Tensor(depth))
         extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(T_WC, dtype=np.float64)))  # camera ← world
         blocks = self.grid.compute_unique_block_coordinates(
             image, self.intrinsic, extrinsic, 1.0, self.depth_max, trunc_voxel_multiplier=self.trunc_voxels)
         self.grid.integrate(blocks, image, self.intrinsic, extrinsic, 1.0, self.depth_max,
                             trunc_voxel_multiplier=self.trunc_voxels)
+        return True
 
     def mesh(self, min_observations: int = 1) -> o3d.geometry.TriangleMesh:
         """The zero level set of the voxels observed in at least ``min_observations``
@@ -68,7 +76,6 @@ class TsdfMesher:
             return o3d.geometry.TriangleMesh()
         mesh.compute_vertex_normals()
         return mesh
-
 
     def point_cloud(self, min_observations: int = 1) -> o3d.geometry.PointCloud:
         """The surface points (zero crossings of the fused TSDF, interpolated between

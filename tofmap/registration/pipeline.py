@@ -257,6 +257,9 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     """Write the model, the trajectory, the per-frame table and the summary into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    if run.mesher is not None and run.mesher.frames_without_depth:
+        run.notes.append(f"{run.mesher.frames_without_depth} frames without depth within "
+                         f"{run.mesher.depth_max:g} m added nothing to the TSDF")
     cloud = run.map_cloud(map_cfg.min_voxel_count)
     write_point_cloud(out / "map.ply", cloud)
     write_point_cloud(out / "map.pcd", cloud)
