@@ -296,3 +296,13 @@ def test_local_map_frames_are_spaced_in_time():
         reg = Registrar(RegistrationConfig(method=3), None, None, lambda frames, poses: None)
         reg.set_frame_period(period)
         assert reg.keyframe_every == every
+
+
+def test_peak_memory_of_a_child_process_is_its_own():
+    """summary.json's peak_rss_mb in a process started by a bigger one (the benchmark's
+    cells): ru_maxrss would report the parent's peak; the reported figure must not."""
+    ballast = np.ones(int(1.5e8))                  # 1.2 GB in this process
+    code = "import tofmap.registration.pipeline as p; print(p.peak_rss_mb())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                 cwd=Path(__file__).resolve().parents[1]).stdout)
+    assert ballast.sum() > 0 and 10 < child < 900
