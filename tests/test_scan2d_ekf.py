@@ -6,7 +6,8 @@ import pytest
 
 from tofmap.errors import TofmapError
 from tofmap.scan2d.ekf2d import Ekf2dConfig, fuse_scan_matches, sigmas_from_matches
-from tofmap.scan2d.scan import Match, compose, relative, wrap_angle
+from tofmap.scan2d.scan import Match, compose, relative
+from tofmap.units import wrap_angle
 
 SCAN_HZ, IMU_HZ, DURATION = 40.0, 200.0, 30.0
 SIGMA_XY, SIGMA_PSI = 0.01, np.deg2rad(0.3)     # the simulated matcher's increment noise

@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 
 from tofmap.scan2d.linemap import LineMap, write_svg
 from tofmap.scan2d.lines import LineConfig, extract_segments, fit_line, match_lines, match_segments
-from tofmap.scan2d.scan import Scan, compose, relative, wrap_angle
+from tofmap.scan2d.scan import Scan, compose, relative
+from tofmap.units import wrap_angle
 
 ANGLES = np.radians(np.arange(-135.0, 135.0 + 1e-9, 0.25))
 

@@ -7,7 +7,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 STANDARD_GRAVITY = 9.80665  # m/s² per g
+
+
+def wrap_angle(a):
+    """Angle(s) in radians wrapped into (−π, π]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
 
 #: unit spelling -> (SI unit, scale); every spelling is lower-case, compared case-insensitively
 UNITS: dict[str, tuple[str, float]] = {

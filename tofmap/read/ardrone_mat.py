@@ -47,7 +47,7 @@ from tofmap.read.frames_mat import V73_ADVICE
 from tofmap.read.navdata_text import STREAM, NavData, report_time_order
 from tofmap.read.report import ReadReport
 from tofmap.trajectory import Trajectory
-from tofmap.units import si_scale
+from tofmap.units import si_scale, wrap_angle
 
 GYRO_TOLERANCE_PERIODS = 2.0
 #: (column, file unit) for each navdata column built from ardroneNav / ardroneImu
@@ -198,7 +198,7 @@ def read_ardrone_mat(path: str | Path) -> tuple[NavData, Trajectory | None]:
         units[name], scale = si_scale(unit)
         file_units[name] = unit
         table[name] = raw[name] * scale
-    table["yaw"] = np.pi - np.mod(np.pi - table["yaw"], 2 * np.pi)  # wrap into (-pi, pi]
+    table["yaw"] = wrap_angle(table["yaw"])
     frame = pd.DataFrame(table)
     _check_navdata(frame, report)
     navdata = NavData(table=frame, units=units, file_units=file_units, path=path, report=report)

@@ -17,6 +17,7 @@ from scipy.ndimage import distance_transform_edt, gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from tofmap.scan2d.scan import Scan, transform_points
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -113,7 +114,7 @@ def coarse_candidates(reference: Scan, current: Scan, config: CoarseConfig | Non
     scored = []
     for delta in rotations:
         t, score = search.best(transform_points((0.0, 0.0, delta), probe))
-        scored.append((-score, np.array([t[0], t[1], np.pi - np.mod(np.pi - delta, 2 * np.pi)])))
+        scored.append((-score, np.array([t[0], t[1], wrap_angle(delta)])))
     for pose in also:
         pose = np.asarray(pose, dtype=float)
         ij = np.round((transform_points(pose, probe) - lo) / cfg.position_bin_m).astype(int)

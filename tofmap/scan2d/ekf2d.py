@@ -58,7 +58,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tofmap.errors import TofmapError
-from tofmap.scan2d.scan import Match, relative, wrap_angle
+from tofmap.scan2d.scan import Match, relative
+from tofmap.units import wrap_angle
 
 # state layout: pose (x, y, ψ), body-frame velocity, gyro bias, accelerometer bias (body x, y);
 # then the clone of the reference scan's pose

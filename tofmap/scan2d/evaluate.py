@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tofmap.scan2d.scan import compose, relative, wrap_angle
+from tofmap.scan2d.scan import compose, relative
+from tofmap.units import wrap_angle
 
 
 def consecutive_errors(estimate: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from tofmap.scan2d.scan import Match, Scan, compose, transform_points
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,7 @@ def match_icp(reference: Scan, current: Scan, initial=(0.0, 0.0, 0.0), config: I
         if best is None or score < best[4]:
             best = (pose, iterations, converged, rms, score, pairs)
     pose, iterations, converged, rms, score, pairs = best
-    pose[2] = np.pi - np.mod(np.pi - pose[2], 2 * np.pi)
+    pose[2] = wrap_angle(pose[2])
     return Match(pose=pose, iterations=total, time_s=time.perf_counter() - started, residual_m=rms,
                  converged=converged and pairs >= cfg.min_pairs,
                  info={"pairs": pairs, "truncated_error_m": score, "starts": len(starts)})

@@ -27,7 +27,7 @@ import numpy as np
 
 from tofmap.atomic import atomic_path
 from tofmap.scan2d.lines import Segment, tls_normal
-from tofmap.scan2d.scan import wrap_angle
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)

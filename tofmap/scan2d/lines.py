@@ -48,7 +48,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from tofmap.scan2d.icp2d import ICPConfig, match_icp, rigid_transform
-from tofmap.scan2d.scan import Match, Scan, compose, transform_points, wrap_angle
+from tofmap.scan2d.scan import Match, Scan, compose, transform_points
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)

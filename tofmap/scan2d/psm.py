@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tofmap.scan2d.scan import Match, Scan
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -315,7 +316,7 @@ def _match_prepared(ref: PolarScan, cur: PolarScan, initial, config: PSMConfig,
         delta = translation_step(ref, project(cur, pose, ref), config)
         if delta is not None:
             pose[:2] += delta
-    pose[2] = np.pi - np.mod(np.pi - pose[2], 2 * np.pi)
+    pose[2] = wrap_angle(pose[2])
     return pose, it, converged
 
 

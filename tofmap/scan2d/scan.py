@@ -35,11 +35,6 @@ class Scan:
         return np.column_stack([r * np.cos(a), r * np.sin(a)])
 
 
-def wrap_angle(a):
-    """Angle(s) wrapped into (−π, π]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
-
-
 def pose_matrix(pose) -> np.ndarray:
     """(x, y, ψ) → 3 × 3 homogeneous transform."""
     x, y, psi = pose

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tofmap.scan2d.scan import Scan, compose, wrap_angle
+from tofmap.scan2d.scan import Scan, compose
+from tofmap.units import wrap_angle
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import pandas as pd
 from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import LANDED, Motion
 from tofmap.sim.scenes import Scene
-from tofmap.units import STANDARD_GRAVITY
+from tofmap.units import STANDARD_GRAVITY, wrap_angle
 
 G = STANDARD_GRAVITY
 DEG = np.pi / 180.0
@@ -29,11 +29,6 @@ FILE_UNITS = {"t": "s", "state": "", "roll": "deg", "pitch": "deg", "yaw": "deg"
 #: |ax|, |ay| > 0.3125 g, az outside 0.6875–1.3125 g, |gx|, |gy|, |gz| > 125 °/s
 OUTLIER_LIMITS = {"roll": 37.5 * DEG, "pitch": 37.5 * DEG, "ax": 0.3125 * G, "ay": 0.3125 * G,
                   "az": (0.6875 * G, 1.3125 * G), "gx": 125 * DEG, "gy": 125 * DEG, "gz": 125 * DEG}
-
-
-def wrap_angle(a):
-    """Wrap radians into (−π, π]."""
-    return np.pi - np.mod(np.pi - np.asarray(a), 2 * np.pi)
 
 
 def earth_field(cfg: SimConfig) -> np.ndarray:
