@@ -21,7 +21,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
-from tofmap.evaluation.run import ALIGNMENT_NAMES
+from tofmap.evaluation.run import ALIGNMENT_NAMES, _body_to_camera
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
 from tofmap.trajectory import Trajectory, read_tum
 
@@ -232,7 +232,7 @@ class Run:
         gt = rec.ground_truth
         gt_file = ground_truth_file(rec)
         if gt_file is not None and ground_truth_frame(gt_file) == "body":
-            gt = Trajectory.from_matrices(gt.t, gt.matrices() @ self.T_body_camera)
+            gt = _body_to_camera(gt, self.T_body_camera)
         est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
         return (est_m, gt_m) if len(est_m) >= 2 else None
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tofmap.atomic import atomic_path
+from tofmap.atomic import atomic_write_text
 from tofmap.scan2d.lines import Segment, tls_normal
 from tofmap.units import wrap_angle
 
@@ -187,5 +187,4 @@ def write_svg(path, line_map: LineMap, trajectory: np.ndarray | None = None, pix
               'stroke="black" stroke-width="3"/>',
               f'<text x="{x_end + 6:.1f}" y="{y_bar + 4:.1f}" font-family="sans-serif" font-size="12">'
               f'{bar:g} m</text>', "</svg>"]
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
