@@ -43,11 +43,12 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     keyframes = select_keyframes(poses, cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad)
     clouds = keyframe_clouds(rec, keyframes, reg_cfg.frames, progress)
     t_clouds = time.perf_counter() - t0
+    nav = run.nav if run.nav is not None and "position" in run.nav.known else None  # edges need positions: a tilt-only prior has none
     nav_poses = covered = None
-    if run.nav is not None:
+    if nav is not None:
         offset = rec.camera_offset_s if reg_cfg.time_offset_s is None else reg_cfg.time_offset_s
-        nav_poses, covered = navigation_camera_poses(rec, run.nav, offset, reg_cfg.max_sync_gap_s)
-    noise = nav_noise_from(run.nav, cfg) if run.nav is not None else None
+        nav_poses, covered = navigation_camera_poses(rec, nav, offset, reg_cfg.max_sync_gap_s)
+    noise = nav_noise_from(nav, cfg) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
                                 tuple(rec.camera.fov_deg), tuple(rec.camera.range_m), progress=progress)
     result.timings_s = {"keyframe_clouds": t_clouds, **result.timings_s}
