@@ -15,14 +15,17 @@ from scipy.spatial.transform import Rotation
 from tofmap.trajectory import Trajectory
 
 
+def increasing_stamps(t: np.ndarray) -> np.ndarray:
+    """Mask of the samples later than every earlier one: a repeated or backward stamp is not used."""
+    t = np.asarray(t, dtype=float)
+    return t > np.maximum.accumulate(np.r_[-np.inf, t[:-1]])
+
+
 def nav_poses_at(states: pd.DataFrame, frame_t: np.ndarray, time_offset_s: float = 0.0,
                  max_gap_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Body poses T_WB (N, 4, 4) at the frame times and the covered mask (N,).
     Uncovered frames get the identity pose (never used as a pose: check the mask)."""
-    t_all = states["t"].to_numpy()
-    # a sample not later than every earlier one (repeated or backward stamp) is not used
-    increasing = t_all > np.maximum.accumulate(np.r_[-np.inf, t_all[:-1]])
-    states = states[increasing]
+    states = states[increasing_stamps(states["t"].to_numpy())]
     t = states["t"].to_numpy()
     tn = np.asarray(frame_t, dtype=float) - time_offset_s
     idx = np.clip(np.searchsorted(t, tn, side="right"), 0, len(t))

@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from tofmap.errors import TofmapError
 from tofmap.nav import attitude as att
+from tofmap.sync import increasing_stamps
 
 
 @dataclass
@@ -93,7 +94,7 @@ def gyro_attitude(t: np.ndarray, gyro: np.ndarray) -> tuple[np.ndarray, Rotation
     windows are used, so the start and the slow bias drift do not matter): increasing
     times (s), rotations, and the step to the next sample (s) for finding gaps."""
     t = np.asarray(t, float)
-    keep = t > np.maximum.accumulate(np.r_[-np.inf, t[:-1]])  # repeated or backward stamps are not used
+    keep = increasing_stamps(t)
     t, gyro = t[keep], np.asarray(gyro, float)[keep]
     if len(t) < 2:
         raise TofmapError("the navdata has fewer than two gyro samples")
