@@ -229,6 +229,8 @@ class Run:
 
     @cached_property
     def _matched(self) -> tuple[Trajectory, Trajectory] | None:
+        """(estimate, ground truth) camera poses T_WC at the same instants (as
+        ``tofmap evaluate`` pairs them), or None without a ground truth."""
         from tofmap.evaluation.run import ground_truth_file, ground_truth_frame
 
         rec = self.recording
@@ -240,11 +242,6 @@ class Run:
             gt = _body_to_camera(gt, self.T_body_camera)
         est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
         return (est_m, gt_m) if len(est_m) >= 2 else None
-
-    def matched_ground_truth(self) -> tuple[Trajectory, Trajectory] | None:
-        """(estimate, ground truth) camera poses T_WC at the same instants (as
-        ``tofmap evaluate`` pairs them), or None without a ground truth."""
-        return self._matched
 
     @cached_property
     def _aligned(self) -> tuple[Trajectory, Trajectory, str, dict] | None:
