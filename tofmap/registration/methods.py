@@ -244,7 +244,7 @@ class Registrar:
             T = res.T
             source = "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
         else:  # method 4
-            info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"])  # since the previous frame (s)
+            info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t)  # since the previous frame
             if cfg.nav_rotation:
                 info = info + ROTATION_KEPT
             res = icp(frame.source, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True,

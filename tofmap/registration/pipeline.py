@@ -242,7 +242,10 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
                                    progress)
     if cfg.backend != "open3d":
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
-    nav_noise = NavNoise.from_calibration(nav.inputs.calibration) if has_nav else None  # method 4's fusion
+    nav_noise = None  # method 4's fusion; the navigation's still period in the camera clock
+    if has_nav:
+        still = None if nav.inputs.still is None else tuple(t + offset for t in nav.inputs.still)
+        nav_noise = NavNoise.from_calibration(nav.inputs.calibration, still_s=still)
     reg = Registrar(cfg, nav_T_WC, covered, integrate, nav_information, nav_noise)
     if len(rec.frames) > 1:
         reg.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
