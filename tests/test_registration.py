@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.demo import camera_trajectory
 from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_organised, knn_denoise_points, \
-    prepare_frame
+    organised_normals, prepare_frame
 from tofmap.read.recording import open_recording
 from tofmap.registration.icp import ROTATION_KEPT, IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
@@ -86,6 +86,47 @@ def test_knn_denoising_grid_matches_the_kd_tree_and_edges_are_found():
     assert not grid[10, 10] and (grid == tree).mean() > 0.999
     edges = depth_edge_mask(xyz + rng.normal(0, 1e-4, xyz.shape).astype(np.float32), 0.03, 0.03)
     assert edges[29:31].all() and edges[10, 10] and edges.sum() < 2 * w + 10
+
+
+def _knn_window_reference(xyz, keep, k, radius, window):
+    """Brute force: every pixel's kept neighbours within radius in its pixel window."""
+    h, w = keep.shape
+    out = np.zeros_like(keep)
+    for y, x in zip(*np.nonzero(keep)):
+        win = np.s_[max(0, y - window):y + window + 1, max(0, x - window):x + window + 1]
+        d2 = ((xyz[win] - xyz[y, x]) ** 2).sum(axis=-1)
+        out[y, x] = ((d2 <= radius ** 2) & keep[win]).sum() - 1 >= k
+    return out
+
+
+def test_knn_denoising_grid_matches_a_brute_force_window_search():
+    rng = np.random.default_rng(3)
+    h, w = 30, 37
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    # a noisy tilted surface with sparse kept pixels, so that many need rings beyond the first
+    xyz = np.stack([(u - 18) * 0.02, (v - 15) * 0.02, 1.0 + 0.01 * u], axis=-1) + rng.normal(0, 0.02, (h, w, 3))
+    xyz = xyz.astype(np.float32)
+    keep = rng.random((h, w)) < 0.35
+    xyz[~keep & (rng.random((h, w)) < 0.5)] = np.nan
+    keep &= np.isfinite(xyz[..., 2])
+    for window in (1, 3, 5):
+        got = knn_denoise_organised(xyz, keep, 3, 0.06, window)
+        assert (got == _knn_window_reference(xyz, keep, 3, 0.06, window)).all()
+        assert 0 < got.sum() < keep.sum()  # the test has pixels both ways
+
+
+def test_organised_normals_are_unit_cross_products_facing_the_camera():
+    rng = np.random.default_rng(4)
+    xyz = rng.normal(0, 0.05, (12, 15, 3)) + np.array([0.0, 0.0, 2.0])
+    xyz[5, 6] = np.nan
+    n = organised_normals(xyz)
+    ref = np.cross(xyz[1:-1, 2:] - xyz[1:-1, :-2], xyz[2:, 1:-1] - xyz[:-2, 1:-1])
+    ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
+    ref *= np.where((ref * xyz[1:-1, 1:-1]).sum(axis=-1) > 0, -1.0, 1.0)[..., None]
+    inner = n[1:-1, 1:-1]
+    assert np.isnan(n[0]).all() and np.isnan(n[:, -1]).all()
+    assert (np.isfinite(inner) == np.isfinite(ref)).all() and np.isnan(n[4:7, 5:8]).any()
+    assert np.allclose(inner[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-12)
 
 
 def test_icp_recovers_a_known_motion(still_room):

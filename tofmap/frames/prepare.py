@@ -104,29 +104,45 @@ def depth_edge_mask(xyz: np.ndarray, jump_m: float, jump_rel: float) -> np.ndarr
 
 def knn_denoise_organised(xyz: np.ndarray, keep: np.ndarray, k: int, radius: float, window: int) -> np.ndarray:
     """Pixels of ``keep`` that have at least ``k`` kept neighbours within ``radius`` (m)
-    inside the (2·window + 1)² pixel window. Rings of pixels are searched outward, and
-    a ring only for the pixels still short of k neighbours (usually few after the first)."""
+    inside the (2·window + 1)² pixel window. Rings of pixels are searched outward: the
+    first ring over the whole image (each pixel pair once, by shifted image planes), the
+    next ones only for the pixels still short of k neighbours (usually few)."""
     h, w = keep.shape
-    pad = np.full((h + 2 * window, w + 2 * window, 3), np.nan, dtype=np.float32)
-    pad[window:window + h, window:window + w] = np.where(keep[..., None], xyz, np.nan)
-    rows, cols = np.nonzero(keep)
-    centre = pad[rows + window, cols + window]
-    count = np.zeros(len(rows), dtype=np.int32)
+    pad = np.full((3, h + 2 * window, w + 2 * window), np.nan, dtype=np.float32)
+    inner = np.s_[window:window + h, window:window + w]
+    for j in range(3):
+        pad[j][inner] = np.where(keep, xyz[..., j], np.nan)
     r2 = np.float32(radius * radius)
-    todo = np.arange(len(rows))
-    for ring in range(1, window + 1):
+    count = np.zeros((h + 2 * window, w + 2 * window), dtype=np.int32)
+    # ring 1: the pair (p, p + o) for the 4 offsets o of one half-ring counts for both pixels
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        a = np.s_[window:window + h, window:window + w]
+        b = np.s_[window + dy:window + dy + h, window + dx:window + dx + w]
+        d2 = (pad[0][b] - pad[0][a]) ** 2
+        d2 += (pad[1][b] - pad[1][a]) ** 2
+        d2 += (pad[2][b] - pad[2][a]) ** 2
+        near = d2 <= r2  # NaN compares False
+        count[a] += near
+        count[b] += near
+    count = count[inner]
+    rows, cols = np.nonzero(keep & (count < k))
+    todo_count = count[rows, cols]
+    centre = pad[:, rows + window, cols + window]
+    for ring in range(2, window + 1):
+        if not len(rows):
+            break
         offsets = [(dy, dx) for dy in range(-ring, ring + 1) for dx in range(-ring, ring + 1)
                    if max(abs(dy), abs(dx)) == ring]
-        r, c, p = rows[todo] + window, cols[todo] + window, centre[todo]
+        r, c = rows + window, cols + window
         for dy, dx in offsets:
-            d2 = ((pad[r + dy, c + dx] - p) ** 2).sum(axis=-1)
-            count[todo] += d2 <= r2  # NaN compares False
-        todo = todo[count[todo] < k]
-        if not len(todo):
-            break
-    out = np.zeros_like(keep)
-    out[rows, cols] = count >= k
-    return out
+            d2 = (pad[0, r + dy, c + dx] - centre[0]) ** 2
+            d2 += (pad[1, r + dy, c + dx] - centre[1]) ** 2
+            d2 += (pad[2, r + dy, c + dx] - centre[2]) ** 2
+            todo_count += d2 <= r2
+        count[rows, cols] = todo_count
+        short = todo_count < k
+        rows, cols, todo_count, centre = rows[short], cols[short], todo_count[short], centre[:, short]
+    return keep & (count >= k)
 
 
 def knn_denoise_points(points: np.ndarray, k: int, radius: float) -> np.ndarray:
@@ -140,14 +156,16 @@ def knn_denoise_points(points: np.ndarray, k: int, radius: float) -> np.ndarray:
 def organised_normals(xyz: np.ndarray) -> np.ndarray:
     """Per-pixel unit normals (H, W, 3) from central differences on the image grid,
     oriented toward the camera (NaN where a neighbour is missing)."""
-    dx = np.full_like(xyz, np.nan)
-    dy = np.full_like(xyz, np.nan)
-    dx[:, 1:-1] = xyz[:, 2:] - xyz[:, :-2]
-    dy[1:-1] = xyz[2:] - xyz[:-2]
-    n = np.cross(dx, dy)
-    n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    flip = (n * xyz).sum(axis=-1) > 0  # the camera is at the origin: normals face it
-    n[flip] *= -1
+    x, y, z = (xyz[..., j] for j in range(3))
+    n = np.full(xyz.shape, np.nan, dtype=np.result_type(xyz.dtype, np.float32))
+    c = np.s_[1:-1, 1:-1]
+    ax, ay, az = (q[1:-1, 2:] - q[1:-1, :-2] for q in (x, y, z))   # along the row
+    bx, by, bz = (q[2:, 1:-1] - q[:-2, 1:-1] for q in (x, y, z))   # down the column
+    nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    # the camera is at the origin: normals face it
+    sign = np.where(nx * x[c] + ny * y[c] + nz * z[c] > 0, -1.0, 1.0).astype(n.dtype) / norm
+    n[c + (0,)], n[c + (1,)], n[c + (2,)] = nx * sign, ny * sign, nz * sign
     return n
 
 
