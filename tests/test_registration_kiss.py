@@ -79,3 +79,20 @@ def test_kiss_with_navigation_prior_on_prepared_frames(rec):
 def test_priors_shape_checked(rec):
     with pytest.raises(ValueError):
         kiss_register([np.zeros((10, 3))], priors=np.eye(4))
+
+
+def test_backend_prepares_each_frame_once_and_maps_at_kiss_poses(rec, monkeypatch):
+    import tofmap.registration.pipeline as pipeline
+    from tofmap.registration.methods import RegistrationConfig
+
+    calls = []
+    real = pipeline.prepare_frame
+    monkeypatch.setattr(pipeline, "prepare_frame", lambda f, cfg: calls.append(f.index) or real(f, cfg))
+    run = pipeline.register_recording(rec, RegistrationConfig(method=4, backend="kiss-icp"),
+                                      pipeline.MapConfig(map="voxel", mesh="none"), progress=False)
+    assert sorted(calls) == list(range(len(rec.frames)))  # one preparation per frame
+    nav = estimate_navigation(rec.navdata, None, None)
+    N, _ = navigation_camera_poses(rec, nav, rec.camera_offset_s, 0.05)
+    expected = kiss_register([real(f, FramePrepConfig()) for f in rec.frames], priors=N)
+    np.testing.assert_allclose(run.trajectory.matrices(), expected, atol=1e-9)
+    assert len(run.voxel_map) > 1000

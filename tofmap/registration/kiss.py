@@ -66,40 +66,52 @@ def _points(frame) -> np.ndarray:
     return pts[np.isfinite(pts).all(axis=1)]
 
 
-def kiss_register(frames: Iterable, priors: np.ndarray | None = None, voxel_size: float | None = None,
-                  max_range: float = 4.0, min_range: float = 0.1, progress: bool = False,
-                  max_points_per_voxel: int = 20) -> np.ndarray:
-    """Camera poses T_WC (N, 4, 4) of ``frames`` (``PreparedFrame``s, ``Frame``s or
-    (M, 3) arrays, camera frame, metres) registered by KISS-ICP, frame by frame.
+class KissOdometry:
+    """KISS-ICP frame by frame: ``add(points)`` registers the next frame and returns its
+    camera pose T_WC (4 × 4, metres), final at once (KISS-ICP does not revise poses).
 
     ``priors``: optional (N, 4, 4) navigation camera poses T_WC at the frame times; their
-    relative motions are KISS-ICP's motion prediction (see the module docstring) and
-    the first frame is placed at ``priors[0]``. ``voxel_size`` (m): default
-    ``max_range / 100``."""
-    from kiss_icp.kiss_icp import KissICP
+    relative motions are KISS-ICP's motion prediction (see the module docstring).
+    KISS-ICP's own frame is put on ``origin`` (4 × 4), by default ``priors[0]`` where
+    finite, else identity. ``voxel_size`` (m): default ``max_range / 100``."""
 
-    cfg = kiss_config(max_range, min_range, voxel_size, max_points_per_voxel)
-    odom = KissICP(cfg)
-    if priors is not None:
-        priors = np.asarray(priors, dtype=np.float64)
-        if priors.ndim != 3 or priors.shape[1:] != (4, 4):
-            raise ValueError(f"priors must be (N, 4, 4) camera poses, got {priors.shape}")
-    no_time = np.empty(0, dtype=np.float64)
-    poses: list[np.ndarray] = []
-    total = len(frames) if hasattr(frames, "__len__") else None
-    for k, frame in enumerate(tqdm(frames, total=total, desc="KISS-ICP", unit="frame", disable=not progress)):
+    def __init__(self, priors: np.ndarray | None = None, voxel_size: float | None = None, max_range: float = 4.0,
+                 min_range: float = 0.1, max_points_per_voxel: int = 20, origin: np.ndarray | None = None):
+        from kiss_icp.kiss_icp import KissICP
+
+        self.odom = KissICP(kiss_config(max_range, min_range, voxel_size, max_points_per_voxel))
+        if priors is not None:
+            priors = np.asarray(priors, dtype=np.float64)
+            if priors.ndim != 3 or priors.shape[1:] != (4, 4):
+                raise ValueError(f"priors must be (N, 4, 4) camera poses, got {priors.shape}")
+        self.priors = priors
+        if origin is None:
+            origin = priors[0] if priors is not None and len(priors) and np.isfinite(priors[0]).all() else np.eye(4)
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.frames = 0
+        self._no_time = np.empty(0, dtype=np.float64)
+
+    def add(self, frame) -> np.ndarray:
+        """Register the next frame (a ``PreparedFrame``, ``Frame`` or (M, 3) array,
+        camera frame, metres); its T_WC."""
+        k, priors = self.frames, self.priors
         if priors is not None and k >= 1:
             if k >= len(priors):
                 raise ValueError(f"{len(priors)} priors for more frames")
             a, b = priors[k - 1], priors[k]
             if np.isfinite(a).all() and np.isfinite(b).all():
-                odom.last_delta = np.linalg.inv(a) @ b
-        odom.register_frame(_points(frame), no_time)
-        poses.append(np.array(odom.last_pose, dtype=np.float64))
-    if not poses:
-        return np.empty((0, 4, 4))
-    out = np.stack(poses)
-    T0 = np.eye(4)
-    if priors is not None and len(priors) and np.isfinite(priors[0]).all():
-        T0 = priors[0]
-    return T0 @ out
+                self.odom.last_delta = np.linalg.inv(a) @ b
+        self.odom.register_frame(_points(frame), self._no_time)
+        self.frames += 1
+        return self.origin @ np.array(self.odom.last_pose, dtype=np.float64)
+
+
+def kiss_register(frames: Iterable, priors: np.ndarray | None = None, voxel_size: float | None = None,
+                  max_range: float = 4.0, min_range: float = 0.1, progress: bool = False,
+                  max_points_per_voxel: int = 20) -> np.ndarray:
+    """Camera poses T_WC (N, 4, 4) of ``frames`` (``PreparedFrame``s, ``Frame``s or
+    (M, 3) arrays, camera frame, metres) registered by KISS-ICP (``KissOdometry``)."""
+    odo = KissOdometry(priors, voxel_size, max_range, min_range, max_points_per_voxel)
+    total = len(frames) if hasattr(frames, "__len__") else None
+    poses = [odo.add(f) for f in tqdm(frames, total=total, desc="KISS-ICP", unit="frame", disable=not progress)]
+    return np.stack(poses) if poses else np.empty((0, 4, 4))

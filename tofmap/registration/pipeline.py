@@ -263,25 +263,28 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
 
 def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress):
     """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
-    navigation's relative motions as its motion prediction). Two passes over the frames:
-    KISS-ICP's odometry, then the map (KISS-ICP does not stitch segments)."""
-    from tofmap.registration.kiss import kiss_register
+    navigation's relative motions as its motion prediction). One pass over the frames:
+    each frame's KISS-ICP pose is final at once (KISS-ICP does not stitch segments), so
+    it goes into the map as it is registered."""
+    from tofmap.registration.kiss import KissOdometry
 
     if cfg.method not in (3, 4):
         raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
     t1 = time.perf_counter()
     # frames the navigation does not cover get no prior (NaN: KISS-ICP keeps its own prediction there)
     priors = np.where(covered[:, None, None], nav_T_WC, np.nan) if cfg.method == 4 else None
-    poses = kiss_register((f.points for f in _prepared_frames(rec, cfg)), priors=priors,
-                          max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, progress=progress)
+    origin = None
     if priors is None and nav_T_WC is not None and covered[0]:  # start in the navigation's world
-        poses = nav_T_WC[0] @ poses
+        origin = nav_T_WC[0]
+    odo = KissOdometry(priors, max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, origin=origin)
     source = "kiss-icp (navigation prior)" if priors is not None else "kiss-icp"
-    rows = []
-    for k, prepared in enumerate(tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc="mapping",
+    rows, poses = [], []
+    for k, prepared in enumerate(tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc="KISS-ICP",
                                       unit="frame", disable=not progress, mininterval=0.5)):
-        integrate([prepared], poses[k:k + 1])
+        poses.append(odo.add(prepared))
+        integrate([prepared], poses[-1][None])
         rows.append(frame_row(k, prepared, source, None, covered is not None and bool(covered[k])))
+    poses = np.stack(poses)
     timings["registration_and_mapping"] = time.perf_counter() - t1
     notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
