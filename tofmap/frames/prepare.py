@@ -75,11 +75,19 @@ class PreparedFrame:
         return flat[np.isfinite(flat[:, 2])]
 
 
-def range_confidence_mask(frame: Frame, cfg: FramePrepConfig) -> tuple[np.ndarray, dict[str, int]]:
-    """Valid pixels inside the range limits and above the confidence threshold."""
+def pixel_range(xyz: np.ndarray) -> np.ndarray:
+    """(H, W) range (m) of each pixel of an organised frame, NaN where it is."""
+    x, y, z = (xyz[..., j] for j in range(3))
+    return np.sqrt(x * x + y * y + z * z)
+
+
+def range_confidence_mask(frame: Frame, cfg: FramePrepConfig,
+                          rng: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, int]]:
+    """Valid pixels inside the range limits and above the confidence threshold
+    (``rng``: the frame's ``pixel_range`` where already known)."""
     valid = frame.valid
-    rng = np.linalg.norm(np.nan_to_num(frame.xyz), axis=-1)
-    in_range = (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m)
+    rng = pixel_range(frame.xyz) if rng is None else rng
+    in_range = (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m)  # NaN compares False
     keep = valid & in_range
     removed = {"invalid": int((~valid).sum()), "range": int((valid & ~in_range).sum())}
     if frame.confidence is not None and cfg.min_confidence > 0:
@@ -89,10 +97,11 @@ def range_confidence_mask(frame: Frame, cfg: FramePrepConfig) -> tuple[np.ndarra
     return keep, removed
 
 
-def depth_edge_mask(xyz: np.ndarray, jump_m: float, jump_rel: float) -> np.ndarray:
+def depth_edge_mask(xyz: np.ndarray, jump_m: float, jump_rel: float, rng: np.ndarray | None = None) -> np.ndarray:
     """(H, W) True where a pixel's range differs from one of its 4-neighbours' by more
-    than jump_m + jump_rel · range: mixed foreground/background returns (flying pixels)."""
-    r = np.linalg.norm(xyz, axis=-1)
+    than jump_m + jump_rel · range: mixed foreground/background returns (flying pixels).
+    ``rng``: the frame's ``pixel_range`` where already known."""
+    r = pixel_range(xyz) if rng is None else rng
     jump = np.zeros(r.shape, dtype=np.float32)
     for a, b in ((np.s_[:, 1:], np.s_[:, :-1]), (np.s_[1:, :], np.s_[:-1, :])):
         d = np.abs(r[a] - r[b])
@@ -193,11 +202,12 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         stride = pixel_stride(frame.shape, cfg.max_pixels)
         native = frame.shape[0] * frame.shape[1]
         frame = thinned(frame, stride)
-        keep, removed = range_confidence_mask(frame, cfg)
+        rng = pixel_range(frame.xyz)
+        keep, removed = range_confidence_mask(frame, cfg, rng)
         if stride > 1:
             removed["pixel stride"] = native - frame.shape[0] * frame.shape[1]
         if cfg.edge_jump_m > 0:
-            edge = keep & depth_edge_mask(frame.xyz, cfg.edge_jump_m, cfg.edge_jump_rel)
+            edge = keep & depth_edge_mask(frame.xyz, cfg.edge_jump_m, cfg.edge_jump_rel, rng)
             removed["depth edge"] = int(edge.sum())
             keep &= ~edge
         kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
