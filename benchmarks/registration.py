@@ -10,9 +10,10 @@ of the room through its door into a corridor and back; method 4 with and without
 graph only); the real TUM RGB-D
 frames ``../shared/data/tum_fr1_xyz_a`` (relative to the repository; skipped with a
 reason if absent) at native 640 × 480 and resampled to 224 × 171; and a memory test:
-method 4 (the default) on a 3,000-frame workspace recording — the same room and turn
-after a 519 s still period instead of 30 s — against the 555-frame ``workspace``. Recordings named on the command line (any layout with a
-ground truth) replace the default set.
+method 4 (the default) on a 300- and a 3,000-frame workspace recording that end alike
+— 30 s of the turn, after a 30 s and a 570 s still period (``--quick``: 60 and 200
+frames, 8 s of the turn after 4 s and 32 s). Recordings named on the command line (any
+layout with a ground truth) replace the default set.
 
 Every cell is one subprocess (``python benchmarks/registration.py _run SPEC``), so
 that time and peak RSS are per run. Per recording:
@@ -65,8 +66,9 @@ REPO = Path(__file__).resolve().parents[1]
 TUM_DEFAULT = REPO.parent / "shared" / "data" / "tum_fr1_xyz_a"
 SEEDS = {"workspace": 1, "hallway": 2, "flight": 3, "door-loop": 4}
 QUICK_FRAMES = {"workspace": 60, "hallway": 60, "flight": 60, "door-loop": 60}
-#: the memory test's long workspace: (frames, still period s); full and --quick
-MEMORY_LONG = {False: (3000, 519.0), True: (200, 32.0)}
+#: the memory test's short and long workspace, (frames, still period s) each, full and --quick:
+#: the same last seconds (the turn's first 30 s; --quick: 8 s), so the same mapped volume
+MEMORY = {False: ((300, 30.0), (3000, 570.0)), True: ((60, 4.0), (200, 32.0))}
 TUM_SIZE = (224, 171)
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
@@ -191,16 +193,15 @@ def _simulate(name: str, work: Path, quick: bool) -> Path:
     return simulate(name, work / name, seed=SEEDS[name], **kw)
 
 
-def _simulate_long_workspace(work: Path, quick: bool) -> Path:
-    """The memory test's long recording: the workspace's room and turn after a longer
-    still period (same seed)."""
+def _simulate_memory_workspace(work: Path, frames: int, still_s: float) -> Path:
+    """A memory-test recording: the workspace (same seed), ``frames`` frames after a
+    ``still_s`` still period."""
     from tofmap.sim import simulate
 
-    frames, still = MEMORY_LONG[quick]
-    if REUSE and (work / f"workspace_{frames}" / "recording.toml").exists():
-        return work / f"workspace_{frames}"
-    return simulate("workspace", work / f"workspace_{frames}", seed=SEEDS["workspace"], frames=frames,
-                    still_s=still)
+    out = work / f"memory_workspace_{frames}"
+    if REUSE and (out / "recording.toml").exists():
+        return out
+    return simulate("workspace", out, seed=SEEDS["workspace"], frames=frames, still_s=still_s)
 
 
 def _tum_subset(src: Path, dst: Path, n: int) -> Path:
@@ -458,12 +459,12 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
         lines.append(f"{rec['name']}: {main['method']} ≥ 2× KISS-ICP's frames/s at equal or better ATE: "
                      f"{main['fps']:.1f} vs {kiss['fps']:.1f} frames/s ({main['fps'] / kiss['fps']:.1f}×), ATE "
                      f"{main['ate']:.4f} vs {kiss['ate']:.4f} m -> {verdict(ok)}")
-    a = _get(rows, "workspace", "method 4")
-    b = next((x for x in rows if x["recording"].startswith("memory") and "rss" in x), None)
-    if a and b and "rss" in a:
+    mem = sorted((x for x in rows if x["recording"].startswith("memory") and "rss" in x), key=lambda x: x["frames"])
+    if len(mem) == 2:
+        a, b = mem
         ok = b["rss"] <= 1.10 * a["rss"]
         lines.append(f"peak memory flat in recording length (method 4, workspace {a['frames']} vs "
-                     f"{b['frames']} frames, same room and turn): {a['rss']:.0f} vs {b['rss']:.0f} MB "
+                     f"{b['frames']} frames, same room and end): {a['rss']:.0f} vs {b['rss']:.0f} MB "
                      f"({b['rss'] / a['rss']:.2f}×; flat = within 10 %) -> {verdict(ok)}")
     return lines
 
@@ -591,10 +592,11 @@ def build_set(args, work: Path, log=print) -> list[dict]:
                      "cells": _cells(False, tum=True)})
     else:
         log(f"skipped TUM: {tum} not found (expected depth.txt there)")
-    long_ws = _simulate_long_workspace(work, args.quick)
-    log(f"simulated the memory test's long workspace -> {long_ws}")
-    recs.append({"name": f"memory {MEMORY_LONG[args.quick][0]}", "path": long_ws, "size": "224×171",
-                 "evaluate": False, "cells": [("method 4", {"kind": "tofmap", "method": 4})]})
+    for frames, still in MEMORY[args.quick]:
+        path = _simulate_memory_workspace(work, frames, still)
+        log(f"simulated the memory test's {frames}-frame workspace ({still:g} s still) -> {path}")
+        recs.append({"name": f"memory {frames}", "path": path, "size": "224×171", "evaluate": False,
+                     "cells": [("method 4", {"kind": "tofmap", "method": 4})]})
     return recs
 
 

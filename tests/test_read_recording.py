@@ -208,3 +208,26 @@ def test_depth_storage_back_projects_through_the_pinhole(tmp_path):
     np.testing.assert_allclose(f.xyz[ok], xyz[ok], atol=0.0006 * 1.0 * max(1, np.abs(xyz[ok][:, :2]).max() + 1))
     assert np.abs(f.xyz[ok][:, 2] - xyz[ok][:, 2]).max() <= 0.0005 + 1e-6  # 1 mm quantisation
     assert (folder / "frames" / "000000.npz").stat().st_size < 0.5 * h * w * 6
+
+
+def test_ground_truth_is_read_when_used_and_navdata_can_be_released(tmp_path, monkeypatch):
+    """A registration needs neither a ground truth (read on first use) nor, once its
+    navigation is done, the navdata (released; read again, the same, if asked for)."""
+    import tofmap.read.recording as recording
+
+    reads = []
+    real_tum, real_nav = recording.read_tum, recording.read_navdata_text
+    monkeypatch.setattr(recording, "read_tum", lambda p: (reads.append(Path(p).name), real_tum(p))[1])
+    monkeypatch.setattr(recording, "read_navdata_text", lambda p, **k: (reads.append(Path(p).name),
+                                                                       real_nav(p, **k))[1])
+    rec = open_recording(make_recording(tmp_path / "rec"))
+    assert reads == ["navdata.txt"]
+    table = rec.navdata.table.copy()
+    rec.release_navdata()
+    assert rec._navdata is None and reads == ["navdata.txt"]
+    pd.testing.assert_frame_equal(rec.navdata.table, table)
+    assert len(rec.ground_truth) == 400 and len(rec.ground_truth) == 400
+    assert reads == ["navdata.txt", "navdata.txt", "groundtruth.tum"]
+    rec.navdata = None  # set by hand: nothing to read again
+    rec.release_navdata()
+    assert rec.navdata is None

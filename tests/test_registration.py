@@ -321,3 +321,26 @@ def test_the_run_keeps_the_navigation_states_but_not_its_per_sample_inputs(fligh
     assert run.nav.inputs.calibration.sensors.keys() == full.inputs.calibration.sensors.keys()
     assert run.nav.inputs.still == full.inputs.still and run.nav.notes == full.notes
     assert run.nav.known == full.known and run.nav.method == full.method
+
+
+def test_a_run_given_its_folder_writes_the_navigation_early_and_holds_no_states(flight, tmp_path, monkeypatch):
+    """With ``nav_out`` the navigation's files are written once the poses at the frame
+    times are taken — the same bytes write_run writes from the states, nav_states.csv
+    formatted a block of rows at a time — and the run holds neither states nor navdata."""
+    import tofmap.nav.outputs as outputs
+    from tofmap.registration.pipeline import write_navigation_files, write_run
+
+    cfg, map_cfg = RegistrationConfig(method=4), MapConfig(mesh="none")
+    held = register_recording(flight, cfg, map_cfg, progress=False)
+    write_run(tmp_path / "held", held, flight, cfg, map_cfg, 0.0)
+    monkeypatch.setattr(outputs, "STATES_CSV_ROWS", 7)  # blocks, the last one short
+    whole = write_navigation_files(tmp_path / "whole", held.nav)
+    run = register_recording(flight, cfg, map_cfg, progress=False, nav_out=tmp_path / "early")
+    assert run.nav.states is None and run.nav_files == whole and flight._navdata is None
+    summary = write_run(tmp_path / "early", run, flight, cfg, map_cfg, 0.0)
+    assert summary["files"] == json.loads((tmp_path / "held" / "summary.json").read_text())["files"]
+    for name in whole + ["trajectory.tum", "frames.csv"]:
+        assert (tmp_path / "early" / name).read_bytes() == (tmp_path / "held" / name).read_bytes(), name
+    for name in whole:
+        assert (tmp_path / "whole" / name).read_bytes() == (tmp_path / "held" / name).read_bytes(), name
+    assert flight.navdata is not None  # read again for whoever asks

@@ -168,7 +168,7 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
         est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)
         if est.observable:
             cfg = replace(cfg, time_offset_s=est.offset_s)
-    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress)
+    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out))
     extra = {}
     if est is not None:
         run.notes.append(offset_note(est))

@@ -79,14 +79,15 @@ class NavResult:
     def rotations(self) -> Rotation:
         return Rotation.from_quat(self.states[["qx", "qy", "qz", "qw"]].to_numpy())
 
-    def compact(self) -> "NavResult":
-        """The states with the calibration, still period, gaps, outlier counts and notes,
-        without the per-sample inputs (their arrays None) and single-source attitudes:
-        what a registration run keeps (its files and the pose graph read only these),
-        about 140 bytes a sample less."""
+    def compact(self, states: bool = True) -> "NavResult":
+        """The states (``states=False``: None, for states already written) with the
+        calibration, still period, gaps, outlier counts and notes, without the per-sample
+        inputs (their arrays None) and single-source attitudes: what a registration run
+        keeps (its files and the pose graph read only these), about 140 bytes a sample
+        less, and 120 more without the states."""
         inputs = replace(self.inputs, t=None, gyro=None, accel=None, mag=None, firmware=None, state=None,
                          odometry=None, altitude=None)
-        return NavResult(self.states, {}, inputs, self.method, self.known)
+        return NavResult(self.states if states else None, {}, inputs, self.method, self.known)
 
     @property
     def notes(self) -> list[str]:

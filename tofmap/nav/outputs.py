@@ -16,6 +16,9 @@ from tofmap.nav.estimate import NavResult
 from tofmap.read.recording import Recording
 from tofmap.trajectory import Trajectory, write_tum
 
+#: rows of nav_states.csv formatted at a time
+STATES_CSV_ROWS = 10_000
+
 
 def summarise_navigation(result: NavResult, rec: Recording, cfg: NavConfig) -> dict:
     """Counts, settings, notes and — where the recording has ground truth — accuracy."""
@@ -55,10 +58,14 @@ def write_states(path: Path, result: NavResult) -> None:
         with atomic_path(path) as tmp:
             result.states.to_parquet(tmp, index=False)
     else:
-        with atomic_path(path) as tmp:
-            # t is Unix time (~1.7e9 s): microseconds need 16 digits, the other columns 9
-            states = result.states.assign(t=result.states["t"].map("{:.6f}".format))
-            states.to_csv(tmp, index=False, float_format="%.9g")
+        # t is Unix time (~1.7e9 s): microseconds need 16 digits, the other columns 9;
+        # in blocks of rows, so that the formatted text is never held whole
+        st = result.states
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+            for a in range(0, max(len(st), 1), STATES_CSV_ROWS):
+                part = st.iloc[a:a + STATES_CSV_ROWS]
+                part.assign(t=part["t"].map("{:.6f}".format)).to_csv(f, index=False, header=a == 0,
+                                                                     float_format="%.9g")
 
 
 def plot_firmware_filter(t: np.ndarray, roll: np.ndarray, rate_hz: float, path: Path) -> Path:

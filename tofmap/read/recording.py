@@ -58,7 +58,11 @@ class CameraModel:
 
 @dataclass
 class Recording:
-    """Everything a recording holds. ``frames`` is lazy (``len``, index, iterate)."""
+    """Everything a recording holds. ``frames`` is lazy (``len``, index, iterate); the
+    ground truth of a recording folder is read from ``ground_truth_file`` when first
+    used; navdata read from ``navdata_file`` (by ``open_recording``) can be released once
+    used (``release_navdata``) and is read again if asked for. Setting either holds what
+    is set."""
 
     path: Path
     format: str
@@ -68,11 +72,46 @@ class Recording:
     ground_truth: Trajectory | None
     meta: dict
     report: ReadReport
+    ground_truth_file: Path | None = None
+    navdata_file: Path | None = None
+    navdata_lenient: bool = False
+
+    def release_navdata(self) -> None:
+        """Drop the navdata when it is ``navdata_file``'s as read (it is read again if
+        used); navdata set otherwise (.mat, TUM accelerometer, by hand) stays held."""
+        if self._navdata_from_file and self._navdata is not None:
+            self._navdata, self._navdata_released = None, True
 
     @property
     def camera_offset_s(self) -> float:
         """Known offset, camera clock − navdata clock (s), from recording.toml."""
         return float(self.meta.get("clock", {}).get("camera_offset_s", 0.0))
+
+
+def _get_navdata(rec: Recording) -> NavData | None:
+    if getattr(rec, "_navdata_released", False):
+        rec._navdata = read_navdata_text(rec.navdata_file, lenient=rec.navdata_lenient)
+        rec._navdata_released = False
+    return rec._navdata
+
+
+def _set_navdata(rec: Recording, value: NavData | None) -> None:
+    rec._navdata, rec._navdata_released, rec._navdata_from_file = value, False, False
+
+
+def _get_ground_truth(rec: Recording) -> Trajectory | None:
+    if getattr(rec, "_ground_truth_pending", False):
+        rec._ground_truth, rec._ground_truth_pending = read_tum(rec.ground_truth_file), False
+    return rec._ground_truth
+
+
+def _set_ground_truth(rec: Recording, value: Trajectory | None) -> None:
+    rec._ground_truth, rec._ground_truth_pending = value, False
+
+
+# properties set after the dataclass is made, so that they are not taken for defaults
+Recording.navdata = property(_get_navdata, _set_navdata)
+Recording.ground_truth = property(_get_ground_truth, _set_ground_truth)
 
 
 def _load_meta(folder: Path) -> dict:
@@ -165,7 +204,7 @@ def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | Non
 
 def open_recording(path: str | Path, format: str | None = None, lenient: bool = False) -> Recording:
     """Open a recording of any supported layout (``format`` forces one of FORMATS).
-    Navdata and ground truth are read now; frames are read when used."""
+    Navdata is read now; frames and a ground-truth file when used."""
     path = Path(path)
     if not path.exists():
         raise TofmapError("no such recording", path=path)
@@ -178,6 +217,7 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
     report = ReadReport()
     navdata: NavData | None = None
     ground_truth: Trajectory | None = None
+    navdata_file: Path | None = None
 
     if fmt == "ardrone-mat":
         from tofmap.read.ardrone_mat import read_ardrone_mat
@@ -189,7 +229,7 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
         frames = _open_frames(fmt, path, camera)
         nav_file = folder / meta.get("navdata", {}).get("file", "navdata.txt")
         if nav_file.exists():
-            navdata = read_navdata_text(nav_file, lenient=lenient)
+            navdata, navdata_file = read_navdata_text(nav_file, lenient=lenient), nav_file
         elif fmt == "tum" and (folder / "accelerometer.txt").exists():
             from tofmap.read.tum_rgbd import read_tum_accelerometer
 
@@ -199,10 +239,8 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
 
     gt_name = meta.get("ground_truth", {}).get("file")
     candidates = [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]
-    for name in candidates:
-        if (folder / name).exists():
-            ground_truth = read_tum(folder / name)
-            break
+    ground_truth_file = next((folder / name for name in candidates if (folder / name).exists()), None) \
+        if ground_truth is None else None
     if frames is not None and len(frames) > 1:
         dt = np.diff(frames.timestamps)
         period = float(np.median(dt))
@@ -212,5 +250,9 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
                                f"the median frame period {period * 1e3:.1f} ms")
             for k in gaps:
                 f.add(f"frame {k + 1}")
-    return Recording(path=path, format=fmt, navdata=navdata, frames=frames, camera=camera,
-                     ground_truth=ground_truth, meta=meta, report=report)
+    rec = Recording(path=path, format=fmt, navdata=navdata, frames=frames, camera=camera,
+                    ground_truth=ground_truth, meta=meta, report=report, ground_truth_file=ground_truth_file,
+                    navdata_file=navdata_file, navdata_lenient=lenient)
+    rec._navdata_from_file = navdata_file is not None
+    rec._ground_truth_pending = ground_truth_file is not None
+    return rec

@@ -73,6 +73,7 @@ class RegistrationRun:
     notes: list[str] = field(default_factory=list)
     nav_poses: np.ndarray | None = None     # (N, 4, 4) T_WC the registration's prior
     nav_covered: np.ndarray | None = None   # (N,) bool
+    nav_files: list[str] = field(default_factory=list)  # navigation files written already (nav.states None)
 
     def map_cloud(self, min_voxel_count: int = 1) -> o3d.geometry.PointCloud:
         """The point map (world frame, m): the TSDF's surface points, or the voxel means
@@ -105,6 +106,18 @@ def release_freed_memory() -> None:
         ctypes.CDLL(None).malloc_trim(0)
     except (AttributeError, OSError):  # not glibc
         pass
+
+
+def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
+    """``nav_trajectory.tum`` (world ← body, navdata clock) and ``nav_states.csv`` into
+    ``out``; returns their names."""
+    out.mkdir(parents=True, exist_ok=True)
+    st = nav.states
+    write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
+                                                    nav.rotations()),
+              comment="tofmap navigation: world <- body, navdata clock")
+    write_states(out / "nav_states.csv", nav)
+    return ["nav_trajectory.tum", "nav_states.csv"]
 
 
 def navigation_camera_poses(rec: Recording, nav: NavResult, time_offset_s: float, max_gap_s: float):
@@ -185,8 +198,11 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
 
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
-                       progress: bool = True) -> RegistrationRun:
-    """Register every frame of ``rec`` by ``cfg.method`` and build the map."""
+                       progress: bool = True, nav_out: Path | None = None) -> RegistrationRun:
+    """Register every frame of ``rec`` by ``cfg.method`` and build the map. ``nav_out``:
+    the folder the navigation's files go into as soon as its poses at the frame times are
+    taken (``write_navigation_files``; the run then holds no navigation states); the
+    navdata is released then too (``Recording.release_navdata``)."""
     cfg = cfg or RegistrationConfig()
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
@@ -221,9 +237,12 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             notes.append(f"navigation failed ({exc.message}): method 3 starts at the origin")
     if has_nav:
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
+    nav_files = []
     if nav is not None:  # the poses at the frame times are taken: the per-sample inputs go
-        nav = nav.compact()
-        release_freed_memory()
+        if nav_out is not None and "position" in nav.known:
+            nav_files = write_navigation_files(Path(nav_out), nav)
+        nav = nav.compact(states=not nav_files)
+        rec.release_navdata()
     if nav_T_WC is not None:
         if not covered.any():
             raise TofmapError(f"no frame lies within the navigation's time span (time offset {offset:+.3f} s): "
@@ -239,7 +258,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
                               "tilt prior needs --backend open3d", path=rec.path)
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
-                                   progress)
+                                   progress, nav_files)
     if cfg.backend != "open3d":
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
     nav_noise = NavNoise.from_calibration(nav.inputs.calibration) if has_nav else None  # method 4's fusion
@@ -258,10 +277,12 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     frames = pd.DataFrame(reg.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
-    return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered)
+    return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered,
+                           nav_files)
 
 
-def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress):
+def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress,
+                        nav_files):
     """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
     navigation's relative motions as its motion prediction). Two passes over the frames:
     KISS-ICP's odometry, then the map (KISS-ICP does not stitch segments)."""
@@ -285,7 +306,8 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
     timings["registration_and_mapping"] = time.perf_counter() - t1
     notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
-    return RegistrationRun(traj, pd.DataFrame(rows), [], nav, vmap, mesher, timings, notes, nav_T_WC, covered)
+    return RegistrationRun(traj, pd.DataFrame(rows), [], nav, vmap, mesher, timings, notes, nav_T_WC, covered,
+                           nav_files)
 
 
 def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig,
@@ -318,13 +340,10 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     with atomic_path(out / "frames.csv") as tmp:
         run.frames.assign(t=run.frames["t"].map("{:.6f}".format)).to_csv(tmp, index=False, float_format="%.6g")
     written += ["trajectory.tum", "frames.csv"]
-    if run.nav is not None and "position" in run.nav.known:
-        st = run.nav.states
-        write_tum(out / "nav_trajectory.tum", Trajectory(st["t"].to_numpy(), st[["x", "y", "z"]].to_numpy(),
-                                                        run.nav.rotations()),
-                  comment="tofmap navigation: world <- body, navdata clock")
-        write_states(out / "nav_states.csv", run.nav)
-        written += ["nav_trajectory.tum", "nav_states.csv"]
+    if run.nav_files:  # written into ``out`` during the run
+        written += run.nav_files
+    elif run.nav is not None and "position" in run.nav.known:
+        written += write_navigation_files(out, run.nav)
     for name, write in (extra_files or {}).items():
         write(out / name)
         written.append(name)
