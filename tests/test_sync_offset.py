@@ -166,7 +166,11 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     done = register_to_folder(recording, tmp_path / "lib", cfg, MapConfig(mesh="none"), estimate_time_offset=True,
                               progress=False)
     assert done.time_offset.offset_s == pytest.approx(est["offset_s"], abs=1e-9) and done.graph is None
-    expected, covered = navigation_camera_poses(recording, done.run.nav, est["offset_s"], cfg.max_sync_gap_s)
+    assert done.run.nav.states is None  # written into the folder: the states are the files' now
+    from tofmap.nav.estimate import estimate_navigation
+
+    nav = estimate_navigation(recording.navdata)
+    expected, covered = navigation_camera_poses(recording, nav, est["offset_s"], cfg.max_sync_gap_s)
     assert covered.any() and np.allclose(done.run.nav_poses[covered], expected[covered])
 
 
