@@ -3,7 +3,6 @@ stitched segments → voxel map and mesh → files. Memory stays bounded by two 
 of frames and the mapped volume, whatever the recording's length."""
 from __future__ import annotations
 
-import ctypes
 import json
 import resource
 import time
@@ -95,17 +94,6 @@ def peak_rss_mb() -> float:
     except OSError:
         pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def release_freed_memory() -> None:
-    """Hand the heap's free pages back to the system (glibc's ``malloc_trim``; nothing
-    elsewhere). Reading the navdata and fusing it free far more than they keep, in
-    pieces that glibc holds once a large array has raised its mmap threshold; the
-    registration after them would otherwise start that much higher."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (AttributeError, OSError):  # not glibc
-        pass
 
 
 def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
