@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 import re
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -69,9 +68,7 @@ def test_yaw_jacobian_of_a_world_frame_rotation_error():
 
 def test_flight_attitude_and_states(sims):
     rec = sims["flight"]
-    start = time.perf_counter()
-    res = estimate_navigation(rec.navdata, EKF)
-    assert time.perf_counter() - start < 10.0
+    res = estimate_navigation(rec.navdata, EKF)  # its speed: benchmarks/nav_accuracy.py
     assert res.method == "ekf" and list(res.states.columns) == COLUMNS
     assert np.isfinite(res.states.to_numpy()).all()
     assert set(res.sources) == {"gyro", "accel_mag", "firmware", "fused"}

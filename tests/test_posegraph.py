@@ -280,7 +280,7 @@ def test_a_wrong_registration_step_the_navigation_disagrees_with_is_removed(loop
     assert end_error(T_reg, T_true)[0] > 0.35
     # the noise the navigation's still calibration gave on a simulated recording (door-loop):
     # visual-odometry velocity density 1 mm/s/√Hz, so the navigation's step is certain
-    calibrated = NavNoise(6.4e-5, 1.65e-4, 0.01, 0.00107, 0.0034, 0.05, "calibration")
+    calibrated = NavNoise(6.4e-5, 1.65e-4, 0.01, 0.00107, 0.0034, 0.05, source="calibration")
     res = optimise_keyframes(rec.frames.timestamps, T_reg, kf, clouds, cfg, nav_poses=T_true, nav_noise=calibrated)
     assert res.accepted_loops
     # (one odometry edge with the summed information left 4.0 cm and 0.86° here)

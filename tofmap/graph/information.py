@@ -24,10 +24,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from tofmap.registration.icp import normal_equations
-
-
-def _skew(c: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+from tofmap.rigid import skew
 
 
 @dataclass
@@ -66,7 +63,7 @@ def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geom
     # normal equations in the analysis twist ξ_a = (ω·L, v + ω × c): a rotation about the
     # centroid c, v_c its translation; ξ_a = to_analysis · (ω, v), the twist about the origin
     h_a, c, length = normal_equations(ps, n_src)
-    to_analysis = np.block([[np.eye(3) * length, np.zeros((3, 3))], [-_skew(c), np.eye(3)]])
+    to_analysis = np.block([[np.eye(3) * length, np.zeros((3, 3))], [-skew(c), np.eye(3)]])
     lam, vec = np.linalg.eigh(h_a / hit.sum())
     good = lam >= degenerate_eigen
     h_kept = (vec[:, good] * lam[good]) @ vec[:, good].T * hit.sum()

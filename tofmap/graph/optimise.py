@@ -86,8 +86,9 @@ class GraphResult:
 def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
     """The navigation noise model from the navigation's still calibration
     (``NavNoise.from_calibration``), the config's values where it has none."""
-    defaults = NavNoise(cfg.gyro_density, cfg.gyro_bias, cfg.gyro_scale, cfg.velocity_density, cfg.velocity_bias,
-                        cfg.velocity_scale)
+    defaults = NavNoise(gyro_density=cfg.gyro_density, gyro_bias=cfg.gyro_bias, gyro_scale=cfg.gyro_scale,
+                        velocity_density=cfg.velocity_density, velocity_bias=cfg.velocity_bias,
+                        velocity_scale=cfg.velocity_scale)
     return NavNoise.from_calibration(nav.inputs.calibration if nav is not None else None, defaults)
 
 

@@ -44,6 +44,7 @@ from tofmap.nav import attitude as att
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, _hard_iron_from_turns,
                                  _odometry_accel_world, complementary_estimate)
+from tofmap.rigid import skew
 from tofmap.units import STANDARD_GRAVITY
 
 DEG = math.pi / 180.0
@@ -124,14 +125,10 @@ def _noise(inp: NavInputs, ek: EkfConfig) -> _Noise:
     return _Noise(g, a, gw, aw)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 def _exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues: the rotation matrix of rotation vector ``phi`` (rad)."""
     a = math.sqrt(phi @ phi)
-    k = _skew(phi)
+    k = skew(phi)
     if a < 1e-9:
         return np.eye(3) + k
     return np.eye(3) + (math.sin(a) / a) * k + ((1.0 - math.cos(a)) / (a * a)) * (k @ k)
@@ -274,7 +271,7 @@ class _Filter:
                 r_mid = rot[(a + b) // 2]
                 A = np.zeros((N_ERR, N_ERR))
                 A[TH, BG] = -r_mid
-                A[VEL, TH] = -_skew(fw.mean(axis=0))
+                A[VEL, TH] = -skew(fw.mean(axis=0))
                 A[VEL, BA] = -r_mid
                 A[POS, VEL] = np.eye(3)
                 Ad = A * dt
@@ -313,7 +310,7 @@ class _Filter:
             if trust > 0:
                 u = a_odo[win].mean(axis=0) + G_UP
                 H = np.zeros((3, N_ERR))
-                H[:, TH] = R.T @ _skew(u)
+                H[:, TH] = R.T @ skew(u)
                 H[:, BA] = np.eye(3)
                 var = nz.accel ** 2 * rate / (b - win.start + 1) + (ek.accel_model_std / trust) ** 2
                 update(H, f_mean - R.T @ u - ba, var, False)
@@ -334,7 +331,7 @@ class _Filter:
                 vb = odo[win].mean(axis=0)
                 if np.isfinite(vb).all():
                     H = np.zeros((2, N_ERR))
-                    H[:, TH] = (R.T @ _skew(v))[:2]
+                    H[:, TH] = (R.T @ skew(v))[:2]
                     H[:, VEL] = R.T[:2]
                     update(H, vb - (R.T @ v)[:2], np.full(2, ek.odometry_std ** 2), True)
             if alt is not None:

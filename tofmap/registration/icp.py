@@ -28,6 +28,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from tofmap.rigid import skew
+
 reg = o3d.pipelines.registration
 
 
@@ -113,7 +115,7 @@ def _shift(d: np.ndarray) -> np.ndarray:
     """M (6 × 6) with ξ_p = M · ξ_c: a small motion as a twist (ω, v_c) about the centroid
     c, and as one (ω, v_p) about the point p = c + ``d`` (m): v_p = v_c + ω × d."""
     m = np.eye(6)
-    m[3:, :3] = -np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])  # ω × d = −[d]× ω
+    m[3:, :3] = -skew(d)  # ω × d = −[d]× ω
     return m
 
 
