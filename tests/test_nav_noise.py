@@ -1,11 +1,12 @@
-"""The still data's robust white-noise σ and the navigation noise model's still term."""
+"""The still data's robust white-noise σ and its σ with the bursts, and the navigation
+noise model's still term and burst densities."""
 import math
 
 import numpy as np
 import pytest
 
 from tofmap.nav.calibration import Calibration, SensorCalibration
-from tofmap.nav.noise import NavNoise, noise_stats, white_sigma
+from tofmap.nav.noise import NavNoise, burst_sigma, noise_stats, white_sigma
 
 
 def _bursty(rng, n=6000, sigma=1.0, burst_sigma=20.0, bursts=4, length=200):
@@ -27,6 +28,8 @@ def test_white_sigma_recovers_the_white_noise_under_bursts(seed):
     assert white_sigma(x) == pytest.approx(1.0, rel=0.06)
     stats = noise_stats(x, 200.0)
     assert stats.noise_density == pytest.approx(1.0 / math.sqrt(200.0), rel=0.06)
+    assert stats.std_with_bursts == pytest.approx(plain) == burst_sigma(x)   # the bursts kept alongside
+    assert stats.density_with_bursts == pytest.approx(plain / math.sqrt(200.0))
 
 
 def test_white_sigma_of_clean_noise_and_slow_drift():
@@ -72,3 +75,24 @@ def test_from_calibration_takes_the_accelerometer_and_the_still_period():
     assert NavNoise.from_calibration(cal).still_s is None
     partial = NavNoise.from_calibration(Calibration(0.0, 30.0, 200.0, {"gyro": sensor([1e-5] * 3)}))
     assert partial.source == "calibration (2/5), defaults" and partial.accel_density == NavNoise().accel_density
+
+
+def test_burst_densities_widen_only_the_gates_model():
+    """The calibration's burst densities reach ``information(bursts=True)`` only; where a
+    sensor's density is a default, its burst density is that default (none measured)."""
+    def sensor(density, bursts):
+        return SensorCalibration([0.0] * 3, [0.0] * 3, density, [1e-4] * 3, [1.0] * 3, [[0.0, 0.0]] * 3,
+                                 noise_density_with_bursts=bursts)
+
+    cal = Calibration(0.0, 30.0, 200.0, {"gyro": sensor([1e-5] * 3, [1e-5] * 3),
+                                         "odometry": sensor([1e-3, 1e-3, 0.0], [7e-3, 7e-3, 0.0])})
+    noise = NavNoise.from_calibration(cal)
+    assert noise.velocity_density == 1e-3 and noise.velocity_density_bursts == 7e-3
+    assert noise.accel_density_bursts == noise.accel_density == NavNoise().accel_density   # a default
+    rel = np.eye(4)
+    rel[0, 3] = 0.01
+    robust, wide = noise.information(rel, 0.2), noise.information(rel, 0.2, bursts=True)
+    np.testing.assert_allclose(wide[:3, :3], robust[:3, :3])
+    assert 1.0 / wide[3, 3] > 10 * (1.0 / robust[3, 3])          # the white-noise term 49× over 0.2 s
+    old = Calibration(0.0, 30.0, 200.0, {"odometry": sensor([1e-3] * 3, [])})   # a file without them
+    assert NavNoise.from_calibration(old).velocity_density_bursts == 1e-3

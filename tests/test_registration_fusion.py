@@ -2,7 +2,8 @@
 (tofmap.registration.icp): exact prior components are kept, zero prior information
 leaves ICP's result, weak directions keep the prior, the weights follow the
 information; and on a simulated turn the fused method 4 does not accumulate ICP's
-translation drift."""
+translation drift; the innovation gate refuses ICP's translation far beyond the
+navigation's σ and keeps it within."""
 from __future__ import annotations
 
 import numpy as np
@@ -166,3 +167,55 @@ def test_fused_method_4_does_not_accumulate_icps_translation_drift(turn):
     bound = end_error(nav) + 0.005
     assert end_error(fused) < bound
     assert end_error(icp_translation) > 2 * bound                     # the drift the fusion removes is there
+
+
+def test_the_innovation_gate_rejects_a_confident_icp_far_beyond_the_navigation():
+    """ICP against a map shifted 5 cm (a wrong, confident translation: σ²H⁻¹ and the
+    floor ~1 mm) disagrees with a navigation of σ 3 mm by 13 σ: gated. Shifted 2 mm
+    (within both σ): not gated, and the fusion's result stands."""
+    from tofmap.registration.methods import innovation_gate
+
+    room = planes([(0, 3.0, (-2.0, 2.0), -1.0), (1, 2.0, (-2.0, 2.5), -1.0), (1, -2.0, (-2.0, 2.5), 1.0),
+                   (2, 0.0, (-2.0, 2.5), 1.0), (2, 2.5, (-2.0, 2.5), -1.0), (0, -3.0, (-2.0, 2.0), 1.0)])
+    source = moved_by(room, TRUTH)
+    sigma = 3e-3                                                   # the navigation's translation σ (m)
+    info = np.diag([EXACT_INFORMATION] * 3 + [1.0 / sigma ** 2] * 3)
+    systematic = IcpConfig().systematic()
+
+    def gate(shift):
+        target = o3d.geometry.PointCloud(room).translate(shift)    # the map wrong by ``shift``
+        res = icp(source, target, TRUTH, IcpConfig(), prior_information=info, systematic=systematic)
+        assert res.accepted and res.degenerate == 0
+        d2, dof, limit = innovation_gate(res, TRUTH, info[3:, 3:], info[3:, 3:], 0.999)
+        return res, d2, dof, limit
+
+    far, d2, dof, limit = gate(np.array([0.0, 0.05, 0.0]))
+    assert dof == 3 and d2 > 10 * limit                           # ~ (50 / 3.3)² = 230 against 16.3
+    near, d2, dof, limit = gate(np.array([0.0, 0.002, 0.0]))
+    assert d2 < limit
+    assert 0 < near.T[1, 3] - TRUTH[1, 3] < 0.002                  # fused: between the navigation and ICP
+
+
+def test_the_gate_keeps_the_navigation_in_method_4(box):
+    """In the Registrar a gated frame takes the navigation's relative motion, flagged."""
+    from tofmap.nav.noise import NavNoise
+    from tofmap.registration.methods import GATED_SOURCE, Registrar, RegistrationConfig
+
+    class Frame:                                                   # the PreparedFrame fields method 4 reads
+        def __init__(self, t, cloud):
+            self.t, self.cloud, self.source = t, cloud, cloud
+            self.xyz = np.zeros((1, 1, 3))
+
+    noise = NavNoise(gyro_density=1e-4, gyro_bias=0.0, gyro_scale=0.0, velocity_density=1e-3, velocity_bias=0.0,
+                     velocity_scale=0.0)
+    nav = np.stack([np.eye(4), np.eye(4)])                         # the navigation: still
+    rows = {}
+    for name, shift in (("far", 0.05), ("near", 0.0005)):
+        moved = moved_by(box, pose([0, 0, 0], [0.0, shift, 0.0]))  # the frame seen from `shift` away
+        reg = Registrar(RegistrationConfig(method=4), nav, np.ones(2, bool), lambda f, p: None, nav_noise=noise)
+        reg.add(Frame(0.0, box))
+        reg.add(Frame(0.2, moved))
+        poses = reg.finish()
+        rows[name] = (reg.rows[1]["source"], poses[1][1, 3])
+    assert rows["far"] == (GATED_SOURCE, 0.0)
+    assert rows["near"][0] == "nav+icp" and rows["near"][1] > 0

@@ -38,7 +38,9 @@ STILL_WINDOW_S = 1.0
 @dataclass
 class SensorCalibration:
     """One sensor, per axis: bias (subtracted before fusion), noise std, white-noise
-    density (unit/√Hz), bias instability, and the range seen (min, max)."""
+    density (unit/√Hz), bias instability, and the range seen (min, max); the noise std
+    and density with the bursts of larger noise the robust ones leave out
+    (``tofmap.nav.noise.burst_sigma``; empty in files written before they were kept)."""
 
     bias: list[float]
     noise_std: list[float]
@@ -46,6 +48,8 @@ class SensorCalibration:
     bias_instability: list[float]
     allan_tau_min_s: list[float]
     range_seen: list[list[float]]
+    noise_std_with_bursts: list[float] = field(default_factory=list)
+    noise_density_with_bursts: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -174,7 +178,9 @@ def calibrate_still(table: pd.DataFrame, rate_hz: float, still: tuple[float, flo
             bias=bias, noise_std=[s.std for s in stats], noise_density=[s.noise_density for s in stats],
             bias_instability=[s.bias_instability for s in stats],
             allan_tau_min_s=[s.allan_tau_min_s for s in stats],
-            range_seen=[[float(np.nanmin(whole[:, k])), float(np.nanmax(whole[:, k]))] for k in range(3)])
+            range_seen=[[float(np.nanmin(whole[:, k])), float(np.nanmax(whole[:, k]))] for k in range(3)],
+            noise_std_with_bursts=[s.std_with_bursts for s in stats],
+            noise_density_with_bursts=[s.density_with_bursts for s in stats])
     gyro, accel, odo = (cal.sensors.get(k) for k in ("gyro", "accel", "odometry"))
     if gyro and accel:
         cal.suggested_cutoffs_hz["attitude"] = crossover_hz(

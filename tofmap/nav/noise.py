@@ -29,6 +29,9 @@ class NoiseStats:
     mean: float
     std: float                    # white-noise σ per sample (robust, from first differences: ``white_sigma``)
     noise_density: float          # white-noise density, unit/√Hz (= std / √rate)
+    #: σ per sample with the bursts: the plain std of the first differences / √2 (``burst_sigma``)
+    std_with_bursts: float
+    density_with_bursts: float    # unit/√Hz (= std_with_bursts / √rate)
     bias_instability: float       # unit, from the Allan-deviation minimum
     allan_tau_min_s: float        # averaging time of the minimum (s)
     taus_s: np.ndarray
@@ -81,6 +84,13 @@ def white_sigma(x: np.ndarray, clip: float = CLIP_SIGMAS, iterations: int = 5) -
     return spread / math.sqrt(2)
 
 
+def burst_sigma(x: np.ndarray) -> float:
+    """σ per sample of ``x`` from the plain std (ddof 1) of its first differences / √2:
+    ``white_sigma``'s σ with the bursts of larger noise it leaves out."""
+    d = np.diff(np.asarray(x, dtype=float))
+    return float(d.std(ddof=1)) / math.sqrt(2) if len(d) >= 2 else float("nan")
+
+
 def noise_stats(x: np.ndarray, rate_hz: float) -> NoiseStats:
     """Statistics of one still axis (NaN samples ignored)."""
     x = np.asarray(x, dtype=float)
@@ -88,8 +98,10 @@ def noise_stats(x: np.ndarray, rate_hz: float) -> NoiseStats:
     taus, adev = allan_deviation(x - x.mean(), rate_hz)
     k = int(np.argmin(adev)) if len(adev) else 0
     std = white_sigma(x) if len(x) > 2 else float("nan")
+    bursts = burst_sigma(x)
     return NoiseStats(
         mean=float(x.mean()), std=std, noise_density=std / math.sqrt(rate_hz),
+        std_with_bursts=bursts, density_with_bursts=bursts / math.sqrt(rate_hz),
         bias_instability=float(adev[k] / BIAS_INSTABILITY_FACTOR) if len(adev) else float("nan"),
         allan_tau_min_s=float(taus[k]) if len(taus) else float("nan"), taus_s=taus, allan_dev=adev)
 
@@ -108,6 +120,9 @@ class NavNoise:
     (``tofmap.nav.estimate.velocity_position``): there its translation is zero and its
     error the rig's own motion, bounded by what the accelerometer cannot tell from its
     white noise N_a (m/s²/√Hz), doubly integrated (N_a²·Δt_s³/3); Δt_m = Δt − Δt_s.
+    The ``*_bursts`` densities are the same sensors' with their bursts of larger noise
+    (``burst_sigma``; None: as the robust ones): the worst noise the still data showed,
+    for method 4's innovation gate, while the robust densities weigh the fusion.
     The defaults stand where a recording has no still calibration."""
 
     gyro_density: float = float(np.radians(0.005))      # rad/s/√Hz
@@ -121,12 +136,22 @@ class NavNoise:
     #: (start, end) s, camera clock: where the navigation holds the velocity at zero; None: nowhere
     still_s: tuple[float, float] | None = None
     source: str = "defaults"
+    gyro_density_bursts: float | None = None             # rad/s/√Hz
+    velocity_density_bursts: float | None = None         # m/s/√Hz
+    accel_density_bursts: float | None = None            # m/s²/√Hz
 
-    def information(self, relative: np.ndarray, dt_s: float, t_s: float | None = None) -> np.ndarray:
+    def information(self, relative: np.ndarray, dt_s: float, t_s: float | None = None,
+                    bursts: bool = False) -> np.ndarray:
         """Diagonal Λ (6 × 6; 1/rad², 1/m²) of a navigation relative motion ``relative``
         (4 × 4) over the ``dt_s`` seconds ending at ``t_s`` (camera clock, as
         ``still_s``; None: not in a still period): rotation ω, then translation v,
-        isotropic in each."""
+        isotropic in each. ``bursts``: from the densities with the bursts."""
+        if bursts:
+            from dataclasses import replace
+
+            return replace(self, **{k: max(getattr(self, k), getattr(self, k + "_bursts") or 0.0)
+                                    for k in ("gyro_density", "velocity_density", "accel_density")}
+                           ).information(relative, dt_s, t_s)
         dt = max(float(dt_s), 1e-3)
         dt_still = 0.0
         if self.still_s is not None and t_s is not None:
@@ -149,7 +174,8 @@ class NavNoise:
         where it has none; the scale factors always come from ``defaults`` (still data
         cannot show them). ``still_s``: the interval (camera clock) over which the
         navigation held the velocity at zero (its own still period, not a calibration
-        file's)."""
+        file's). The ``*_bursts`` densities: the calibration's with the bursts (at least
+        the robust ones), the robust ones where it has none."""
         d = defaults or cls()
 
         def worst(sensor: str, what: str, default: float) -> tuple[float, bool]:
@@ -164,5 +190,11 @@ class NavNoise:
         n_cal = sum(ok for _, ok in got)
         source = ("calibration" if n_cal == len(got) else "defaults" if n_cal == 0
                   else f"calibration ({n_cal}/{len(got)}), defaults")
+
+        def with_bursts(sensor: str, robust: tuple[float, bool]) -> float:
+            # only where the robust density is the calibration's: a default has no bursts measured
+            return max(worst(sensor, "noise_density_with_bursts", robust[0])[0], robust[0]) if robust[1] else robust[0]
+
         return cls(got[0][0], got[1][0], d.gyro_scale, got[2][0], got[3][0], d.velocity_scale, got[4][0],
-                   None if still_s is None else (float(still_s[0]), float(still_s[1])), source)
+                   None if still_s is None else (float(still_s[0]), float(still_s[1])), source,
+                   with_bursts("gyro", got[0]), with_bursts("odometry", got[2]), with_bursts("accel", got[4]))

@@ -14,7 +14,9 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
   (``tofmap.nav.noise.NavNoise``), ICP's from the point-to-plane normal equations plus
   its systematic frame-to-map error (``IcpConfig``). Where the geometry cannot
   constrain a direction the navigation's motion decides there; a result failing the
-  fitness/RMSE checks is replaced by the navigation's (flagged).
+  fitness/RMSE checks is replaced by the navigation's (flagged). An innovation gate
+  (``innovation_gate``) keeps the navigation's relative motion (flagged "nav (icp
+  gated)") where ICP's translation disagrees with it beyond both their uncertainties.
   With a partial navigation prior (per-frame information on some components only,
   e.g. an accelerometer's tilt: ``tofmap.nav.tilt``) method 4 starts ICP from the
   constant-velocity guess moved to the prior in the components it knows, and fuses
@@ -38,6 +40,8 @@ from tofmap.nav.noise import NavNoise
 from tofmap.registration.icp import EXACT_INFORMATION, ROTATION_KEPT, IcpConfig, IcpResult, icp
 
 METHODS = (1, 2, 3, 4)
+#: frames.csv source of a method-4 frame whose ICP translation the innovation gate refused
+GATED_SOURCE = "nav (icp gated)"
 
 
 @dataclass
@@ -60,6 +64,11 @@ class RegistrationConfig:
     #: and fuses the translation only; False fuses the rotation by information too, which
     #: lets ICP's small yaw bias leak in (workspace end yaw 0.95° against 0.53°: docs/registration.md)
     nav_rotation: bool = True
+    #: method 4 (with nav_rotation): χ² quantile of the innovation gate (``innovation_gate``):
+    #: beyond it the frame keeps the navigation's relative motion; None: no gate. 0.999: a
+    #: false gate (one frame in 1,000 where both noise models hold) costs that frame only the
+    #: navigation's own σ, a missed one puts an ICP jump into the map
+    nav_gate_quantile: float | None = 0.999
     #: method 4 with a partial prior (accelerometer tilt): "fuse" by information, "keep" the
     #: prior's components exactly, or "guess" (initial guess only)
     tilt_prior: str = "fuse"
@@ -250,7 +259,16 @@ class Registrar:
             res = icp(frame.source, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True,
                       prior_information=info, systematic=cfg.icp.systematic())
             T = res.T
-            if not res.accepted:
+            gated = False
+            if res.accepted and cfg.nav_rotation and cfg.nav_gate_quantile is not None:
+                gate_info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t, bursts=True)
+                d2, _, limit = innovation_gate(res, prev @ nav_rel, info[3:, 3:], gate_info[3:, 3:],
+                                               cfg.nav_gate_quantile)
+                gated = d2 > limit
+            if gated:
+                T = prev @ nav_rel
+                source = GATED_SOURCE
+            elif not res.accepted:
                 source = "nav (icp rejected)"
             elif res.degenerate:
                 source = f"nav+icp ({res.degenerate} directions from nav)"
@@ -265,6 +283,32 @@ class Registrar:
             return info
         projector = _range_projector(info)
         return EXACT_INFORMATION * projector if self.cfg.tilt_prior == "keep" else np.zeros((6, 6))
+
+
+def innovation_gate(res: IcpResult, prior: np.ndarray, weight_info_t: np.ndarray, gate_info_t: np.ndarray,
+                    quantile: float) -> tuple[float, int, float]:
+    """Mahalanobis test of ICP's translation against the navigation's, the rotation the
+    prior's (``nav_rotation``): returns (d², degrees of freedom, χ² limit at ``quantile``).
+    ``res``: ``icp`` fused with ``prior`` (4 × 4, T_WC) under the translation information
+    ``weight_info_t`` (3 × 3, 1/m²); ``gate_info_t``: the navigation's translation
+    information the gate assumes (its noise with the bursts). ICP's own estimate y (m,
+    world axes, from the prior) over the directions its information H (translation
+    block, floor included) constrains follows from the fused one δ: H·y = (H + Λ)·δ;
+    its innovation covariance there is Σ_nav + H⁻¹. d² = 0, 0 dof where ICP constrains
+    no translation."""
+    from scipy.stats import chi2
+
+    h = res.information[3:, 3:]
+    mu, u = np.linalg.eigh(h)
+    keep = mu > 1e-6 * max(float(mu.max()), 1e-300)       # below: ICP as good as silent there
+    if not keep.any():
+        return 0.0, 0, float("inf")
+    u, mu = u[:, keep], mu[keep]
+    delta = res.T[:3, 3] - prior[:3, 3]
+    z = (u.T @ (h + weight_info_t) @ delta) / mu            # y in ICP's constrained directions
+    s = u.T @ np.linalg.inv(gate_info_t) @ u + np.diag(1.0 / mu)
+    dof = int(keep.sum())
+    return float(z @ np.linalg.solve(s, z)), dof, float(chi2.ppf(quantile, dof))
 
 
 def _range_projector(info: np.ndarray) -> np.ndarray:

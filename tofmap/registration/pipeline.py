@@ -30,7 +30,7 @@ from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
-from tofmap.registration.methods import Registrar, RegistrationConfig, frame_row
+from tofmap.registration.methods import GATED_SOURCE, Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
 
@@ -261,6 +261,10 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     frames = pd.DataFrame(reg.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
+    if cfg.method == 4 and nav_information is None and cfg.nav_rotation and cfg.nav_gate_quantile is not None:
+        notes.append(f"innovation gate (χ² quantile {cfg.nav_gate_quantile:g}): "
+                     f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative motion "
+                     f"(frames.csv source '{GATED_SOURCE}')")
     return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered)
 
 
