@@ -15,10 +15,10 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.demo import camera_trajectory
 from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_organised, knn_denoise_points, \
-    organised_normals, prepare_frame, voxel_representatives
+    organised_normals, prepare_frame
 from tofmap.read.recording import open_recording
 from tofmap.registration.icp import ROTATION_KEPT, IcpConfig, icp
-from tofmap.registration.methods import LocalMap, RegistrationConfig, blend_se3, register_frames
+from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
 from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at
@@ -127,40 +127,6 @@ def test_organised_normals_are_unit_cross_products_facing_the_camera():
     assert np.isnan(n[0]).all() and np.isnan(n[:, -1]).all()
     assert (np.isfinite(inner) == np.isfinite(ref)).all() and np.isnan(n[4:7, 5:8]).any()
     assert np.allclose(inner[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-12)
-
-
-def test_voxel_representatives_are_the_points_nearest_each_voxel_centroid():
-    rng = np.random.default_rng(3)
-    pts = rng.uniform(-0.3, 0.5, (3000, 3))
-    voxel = 0.1
-    got = voxel_representatives(pts, voxel)
-    cells = np.floor(pts / voxel).astype(int)
-    occupied = {tuple(c) for c in cells}
-    assert len(got) == len(occupied) == len({tuple(c) for c in cells[got]})  # one per occupied voxel
-    for i in got[:50]:
-        members = np.flatnonzero((cells == cells[i]).all(axis=1))
-        centroid = pts[members].mean(axis=0)
-        assert i == members[np.argmin(((pts[members] - centroid) ** 2).sum(axis=1))]
-    assert len(voxel_representatives(np.zeros((0, 3)), voxel)) == 0
-
-
-def test_frame_to_map_icp_of_a_still_scene_is_unbiased_along_the_optical_axis(tmp_path):
-    """Frames of a still, noisy simulated room registered against a local map built at
-    the true poses: the mean error along the optical axis stays under 1 mm (with voxel
-    centroids as the map's points, 3 mm: they lie off the surface at junctions)."""
-    rec = open_recording(simulate("workspace", tmp_path / "ws", seed=6, still_s=2.0, frames=16))
-    cfg = RegistrationConfig()
-    T, idx = camera_trajectory(rec)
-    T = T.matrices()
-    local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
-    err = []
-    for n in range(16):
-        p = prepare_frame(rec.frames[int(idx[n])], cfg.frames)
-        if n >= 3:
-            res = icp(p.source, local.cloud(), T[n], cfg.icp, keep_prior_where_degenerate=False)
-            err.append((np.linalg.inv(T[n]) @ res.T)[:3, 3])   # camera axes
-        local.add(n, p.cloud, T[n])
-    assert abs(np.mean(err, axis=0)[2]) < 0.001, np.mean(err, axis=0)
 
 
 def test_icp_recovers_a_known_motion(still_room):

@@ -178,30 +178,6 @@ def organised_normals(xyz: np.ndarray) -> np.ndarray:
     return n
 
 
-def voxel_representatives(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Indices of one measured point per occupied voxel (edge ``voxel`` m, grid at the
-    coordinates' origin): the point nearest the voxel's centroid. Unlike the centroid
-    itself (``voxel_down_sample``), it lies on the surface where a voxel holds a junction
-    or corner of surfaces. Sorted by voxel."""
-    if not len(points):
-        return np.zeros(0, dtype=np.int64)
-    cell = np.floor(points / voxel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    order = np.argsort(key, kind="stable")
-    key = key[order]
-    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    counts = np.diff(np.r_[start, len(key)])
-    pts = points[order]
-    centroid = np.add.reduceat(pts, start, axis=0) / counts[:, None]
-    d2 = np.einsum("ij,ij->i", *(2 * [pts - np.repeat(centroid, counts, axis=0)]))
-    at_min = np.flatnonzero(d2 <= np.repeat(np.minimum.reduceat(d2, start), counts))
-    group = np.searchsorted(start, at_min, side="right")
-    first = at_min[np.r_[True, group[1:] != group[:-1]]]   # the first minimum of each voxel
-    return order[first]
-
-
 def pixel_stride(shape: tuple[int, int], max_pixels: int) -> int:
     """The smallest integer stride s with ceil(H/s)·ceil(W/s) ≤ ``max_pixels``."""
     h, w = shape
@@ -239,10 +215,10 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         normals = organised_normals(frame.xyz)
         good_n = kept & np.isfinite(normals).all(axis=-1)
         xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
-        pts = frame.xyz[good_n].astype(np.float64)
-        pick = voxel_representatives(pts, cfg.voxel_m)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[pick]))
-        cloud.normals = o3d.utility.Vector3dVector(normals[good_n][pick].astype(np.float64))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.xyz[good_n].astype(np.float64)))
+        cloud.normals = o3d.utility.Vector3dVector(normals[good_n].astype(np.float64))
+        cloud = cloud.voxel_down_sample(cfg.voxel_m)
+        cloud.normalize_normals()
     else:
         pts = frame.points()
         rng = np.linalg.norm(pts, axis=1)
@@ -252,7 +228,7 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         ok = knn_denoise_points(pts, cfg.knn_k, cfg.knn_radius_m)
         removed["knn"] = int((~ok).sum())
         pts = pts[ok]
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[voxel_representatives(pts, cfg.voxel_m)]))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.voxel_m)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
         cloud.orient_normals_towards_camera_location(np.zeros(3))
         xyz = pts.astype(np.float32)[:, None, :]

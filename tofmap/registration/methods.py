@@ -33,7 +33,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation, Slerp
 
-from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, voxel_representatives
+from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.icp import EXACT_INFORMATION, ROTATION_KEPT, IcpConfig, IcpResult, icp
 
@@ -79,10 +79,8 @@ def blend_se3(a: np.ndarray, b: np.ndarray, weight_a: float) -> np.ndarray:
 
 
 class LocalMap:
-    """The last few registered frames (camera-frame clouds with normals, and their
-    poses T_WC), merged in world coordinates and voxelised on demand: one measured point
-    per voxel with its own normal (``voxel_representatives``), not voxel centroids, which
-    lie off the surface at junctions and bias point-to-plane ICP."""
+    """The last few registered frames (camera-frame clouds with their poses), merged
+    in world coordinates and voxelised on demand."""
 
     def __init__(self, frames: int, voxel: float):
         self.items: deque[list] = deque(maxlen=frames)
@@ -102,13 +100,11 @@ class LocalMap:
 
     def cloud(self) -> o3d.geometry.PointCloud:
         if self._merged is None:
-            self._merged = o3d.geometry.PointCloud()
-            if self.items:
-                pts = np.vstack([np.asarray(c.points) @ T[:3, :3].T + T[:3, 3] for _, c, T in self.items])
-                normals = np.vstack([np.asarray(c.normals) @ T[:3, :3].T for _, c, T in self.items])
-                pick = voxel_representatives(pts, self.voxel)
-                self._merged.points = o3d.utility.Vector3dVector(pts[pick])
-                self._merged.normals = o3d.utility.Vector3dVector(normals[pick])
+            merged = o3d.geometry.PointCloud()
+            for _, c, T in self.items:
+                merged += o3d.geometry.PointCloud(c).transform(T)
+            self._merged = merged.voxel_down_sample(self.voxel)
+            self._merged.normalize_normals()  # voxel averaging shortens them
         return self._merged
 
 
