@@ -102,7 +102,7 @@ def open3d_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
 
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane()
-    crit = reg.ICPConvergenceCriteria(max_iteration=cfg.icp.max_iterations)
+    crit = reg.ICPConvergenceCriteria(max_iteration=30)  # open3d's default
     poses, times = [np.eye(4)], []
     prev, rel, failed = None, np.eye(4), 0
     for frame in frames:
@@ -438,11 +438,12 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
             lines.append(f"{rec['name']}: {label} ATE {m['ate'] * 100:.2f} cm below every baseline ("
                          + ", ".join(f"{b['method']} {b['ate'] * 100:.2f} cm" for b in base)
                          + f") and < 2.5 cm -> {verdict(below and m['ate'] < 0.025)}")
+    # issue 4's methods 1-4; the pose graph (issue 7) has its own cost target
     small = [x for x in rows if x.get("size") == "224×171" and x["method"].startswith("method") and "fps" in x
-             and not x["recording"].startswith("memory")]
+             and x["method"] != GRAPH and not x["recording"].startswith("memory")]
     if small:
         slow = [f"{x['recording']} {x['method']} {x['fps']:.1f}" for x in small if x["fps"] < 20]
-        lines.append(f"≥ 20 frames/s end to end for 224×171 frames (methods, {len(small)} cells): "
+        lines.append(f"≥ 20 frames/s end to end for 224×171 frames (methods 1-4, {len(small)} cells): "
                      f"min {min(x['fps'] for x in small):.1f} -> {verdict(not slow)}"
                      + (f"; below: {', '.join(slow)}" if slow else ""))
     for rec in recs:

@@ -82,12 +82,14 @@ def test_priors_shape_checked(rec):
 
 
 def test_backend_prepares_each_frame_once_and_maps_at_kiss_poses(rec, monkeypatch):
+    import tofmap.frames.prefetch as prefetch
     import tofmap.registration.pipeline as pipeline
     from tofmap.registration.methods import RegistrationConfig
 
     calls = []
-    real = pipeline.prepare_frame
-    monkeypatch.setattr(pipeline, "prepare_frame", lambda f, cfg: calls.append(f.index) or real(f, cfg))
+    real = prefetch.prepare_frame
+    monkeypatch.setattr(prefetch.PreparedFrames, "process_min_frames", 10 ** 9)  # a thread: calls counted here
+    monkeypatch.setattr(prefetch, "prepare_frame", lambda f, cfg: calls.append(f.index) or real(f, cfg))
     run = pipeline.register_recording(rec, RegistrationConfig(method=4, backend="kiss-icp"),
                                       pipeline.MapConfig(map="voxel", mesh="none"), progress=False)
     assert sorted(calls) == list(range(len(rec.frames)))  # one preparation per frame

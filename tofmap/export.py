@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import open3d as o3d
-import trimesh
 
 from tofmap.atomic import atomic_path
 from tofmap.errors import TofmapError
+
+if TYPE_CHECKING:
+    import trimesh
 
 MESH_FORMATS = (".ply", ".obj", ".glb")
 
@@ -26,6 +29,8 @@ def write_point_cloud(path: str | Path, cloud: o3d.geometry.PointCloud) -> None:
 def to_trimesh(mesh: o3d.geometry.TriangleMesh) -> trimesh.Trimesh:
     """The open3d mesh as a trimesh (vertices in metres, vertex normals and colours
     kept), unprocessed so vertex order is unchanged."""
+    import trimesh  # on first use: it takes ~0.7 s to import
+
     colors = None
     if mesh.has_vertex_colors():
         colors = (np.asarray(mesh.vertex_colors).clip(0, 1) * 255).round().astype(np.uint8)

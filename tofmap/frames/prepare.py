@@ -47,8 +47,10 @@ class FramePrepConfig:
     edge_jump_rel: float = 0.03
     voxel_m: float = 0.05          # voxel downsampling of the cloud that maps are built from
     #: ICP's source points: a random subsample of the kept raw points (voxel centroids would
-    #: bias the fit by several mm: they do not sit on the same surface spot from frame to frame)
-    source_points: int = 5000
+    #: bias the fit by several mm: they do not sit on the same surface spot from frame to frame);
+    #: 2,500 halve ICP's time against 5,000 at the simulations' ATE within ±3 mm (TUM fr1_xyz's
+    #: method 4: 2.38 → 2.45 cm; 1,500: 2.81 cm)
+    source_points: int = 2500
     normal_radius_m: float = 0.15
     normal_max_nn: int = 20
 
@@ -73,6 +75,21 @@ class PreparedFrame:
         """(M, 3) kept points."""
         flat = self.xyz.reshape(-1, 3)
         return flat[np.isfinite(flat[:, 2])]
+
+    def __getstate__(self) -> dict:
+        """Picklable (to come from a worker process): open3d's clouds as arrays."""
+        state = dict(self.__dict__)
+        state["cloud"] = (np.asarray(self.cloud.points), np.asarray(self.cloud.normals))
+        state["source"] = np.asarray(self.source.points)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        points, normals = state["cloud"]
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        if len(normals):
+            cloud.normals = o3d.utility.Vector3dVector(normals)
+        state = dict(state, cloud=cloud, source=o3d.geometry.PointCloud(o3d.utility.Vector3dVector(state["source"])))
+        self.__dict__.update(state)
 
 
 def pixel_range(xyz: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
+from tofmap.frames.prefetch import PreparedFrames
 from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
 from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
 from tofmap.mapping.mesh import TsdfMesher
@@ -26,7 +27,7 @@ from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import (MapConfig, RegistrationRun, _prepared_frames, map_model, register_recording,
+from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, register_recording,
                                           write_run)
 from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
 from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
@@ -97,9 +98,10 @@ def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = N
                           path=rec.path)
     notes: list[str] = []
     vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
-    for k, prepared in enumerate(tqdm(_prepared_frames(rec, reg_cfg), total=len(poses), desc="re-mapping",
-                                      unit="frame", disable=not progress, mininterval=0.5)):
-        integrate([prepared], poses[k:k + 1])
+    with PreparedFrames(rec.frames, reg_cfg.frames) as frames:
+        for k, prepared in enumerate(tqdm(frames, desc="re-mapping", unit="frame", disable=not progress,
+                                          mininterval=0.5)):
+            integrate([prepared], poses[k:k + 1])
     return vmap, mesher, notes
 
 

@@ -157,7 +157,7 @@ class NavNoise:
         if self.still_s is not None and t_s is not None:
             dt_still = max(0.0, min(float(t_s), self.still_s[1]) - max(float(t_s) - dt, self.still_s[0]))
         dt_move = dt - dt_still
-        angle = float(np.linalg.norm(Rotation.from_matrix(relative[:3, :3]).as_rotvec()))
+        angle = float(np.linalg.norm(Rotation.from_matrix(relative[:3, :3], assume_valid=True).as_rotvec()))
         d = float(np.linalg.norm(relative[:3, 3]))
         var_rot = self.gyro_density ** 2 * dt + (self.gyro_bias * dt) ** 2 + (self.gyro_scale * angle) ** 2
         var_rot = max(var_rot, 1e-12)

@@ -42,7 +42,11 @@ class IcpConfig:
     #: a wide gate lets pairs across depth edges and into scene parts the map has not seen yet
     #: pull the pose back toward the map (coarse to fine, as open3d's multi-scale ICP)
     refine_correspondence_m: float = 0.05
-    max_iterations: int = 30
+    #: iterations of the wide gate's stage, which only has to bring the fit within the narrow
+    #: gate, and of the narrow gate's, which converges (TUM fr1_xyz's method 4: 10 narrow-gate
+    #: iterations 2.68 cm ATE, 30: 2.45 cm; 15 wide-gate ones cost the simulations < 1 mm of ATE)
+    max_iterations: int = 15
+    refine_iterations: int = 30
     huber_m: float = 0.03              # robust kernel width
     min_fitness: float = 0.3           # fraction of source points with a correspondence
     max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected
@@ -93,7 +97,7 @@ def normal_equations(src: np.ndarray, tgt_normals: np.ndarray) -> tuple[np.ndarr
 def _twist(T_delta: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
     """(ω·L, v) of x ↦ R(x − c) + c + v, the motion T_delta."""
     R, t = T_delta[:3, :3], T_delta[:3, 3]
-    omega = Rotation.from_matrix(R).as_rotvec()
+    omega = Rotation.from_matrix(R, assume_valid=True).as_rotvec()
     return np.concatenate([omega * length, R @ c + t - c])
 
 
@@ -140,7 +144,7 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
                                   reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations))
     if 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m:
         refined = reg.registration_icp(source, target, cfg.refine_correspondence_m, result.transformation,
-                                       estimation, reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations))
+                                       estimation, reg.ICPConvergenceCriteria(max_iteration=cfg.refine_iterations))
         if len(refined.correspondence_set) >= 10:
             result = refined
     corr = np.asarray(result.correspondence_set)

@@ -88,30 +88,30 @@ def blend_se3(a: np.ndarray, b: np.ndarray, weight_a: float) -> np.ndarray:
 
 
 class LocalMap:
-    """The last few registered frames (camera-frame clouds with their poses), merged
-    in world coordinates and voxelised on demand."""
+    """The last few registered frames (camera-frame clouds placed in the world at their
+    poses), merged in world coordinates and voxelised on demand."""
 
     def __init__(self, frames: int, voxel: float):
-        self.items: deque[list] = deque(maxlen=frames)
+        self.items: deque[list] = deque(maxlen=frames)   # [frame index, world-frame cloud]
         self.voxel = voxel
         self._merged: o3d.geometry.PointCloud | None = None
 
     def add(self, frame_index: int, cloud_camera: o3d.geometry.PointCloud, T_WC: np.ndarray) -> None:
-        self.items.append([frame_index, cloud_camera, T_WC])
+        self.items.append([frame_index, o3d.geometry.PointCloud(cloud_camera).transform(T_WC)])
         self._merged = None
 
     def correct(self, correction: np.ndarray, from_frame: int) -> None:
         """Apply a world-frame correction to the entries from ``from_frame`` on."""
-        for item in self.items:
-            if item[0] >= from_frame:
-                item[2] = correction @ item[2]
+        for index, cloud in self.items:
+            if index >= from_frame:
+                cloud.transform(correction)
         self._merged = None
 
     def cloud(self) -> o3d.geometry.PointCloud:
         if self._merged is None:
             merged = o3d.geometry.PointCloud()
-            for _, c, T in self.items:
-                merged += o3d.geometry.PointCloud(c).transform(T)
+            for _, c in self.items:
+                merged += c
             self._merged = merged.voxel_down_sample(self.voxel)
             self._merged.normalize_normals()  # voxel averaging shortens them
         return self._merged

@@ -6,11 +6,9 @@ from __future__ import annotations
 import json
 import resource
 import time
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -20,7 +18,8 @@ from tqdm import tqdm
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.export import write_mesh, write_point_cloud
-from tofmap.frames.prepare import PreparedFrame, pixel_stride, prepare_frame
+from tofmap.frames.prefetch import PreparedFrames
+from tofmap.frames.prepare import PreparedFrame, pixel_stride
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
@@ -84,16 +83,19 @@ class RegistrationRun:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MB): Linux's VmHWM, which starts afresh
-    at exec — ``ru_maxrss`` would carry over the parent's peak into a child process."""
+    """Peak resident memory so far (MB): this process's (Linux's VmHWM, which starts
+    afresh at exec — ``ru_maxrss`` would carry over the parent's peak into a child
+    process) plus the largest finished child's (the frame-preparation worker,
+    ``PreparedFrames``): an upper bound of the two together."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
     try:
         with open("/proc/self/status") as f:
             for line in f:
                 if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0
+                    return int(line.split()[1]) / 1024.0 + children
     except OSError:
         pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + children
 
 
 def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
@@ -149,19 +151,6 @@ def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> Tsd
     return TsdfMesher.for_camera(rec.camera, **kw)
 
 
-def _prepared_frames(rec: Recording, cfg: RegistrationConfig, ahead: int = 2) -> Iterator[PreparedFrame]:
-    """Frames read and prepared in a worker thread, ``ahead`` frames in advance, while
-    the caller registers (numpy, scipy and open3d release the GIL: two cores work)."""
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending: deque = deque()
-        for i in range(len(rec.frames)):
-            pending.append(pool.submit(lambda i=i: prepare_frame(rec.frames[i], cfg.frames)))
-            if len(pending) > ahead:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
-
-
 def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes: list[str]):
     """An empty point map (voxel map, or None when the map is the TSDF's surface) and
     TSDF mesher (or None) for ``rec``, and ``integrate(frames, poses)`` that adds prepared
@@ -195,6 +184,13 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames to register", path=rec.path)
+    with PreparedFrames(rec.frames, cfg.frames) as prepared:  # preparing while the navigation runs
+        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared)
+
+
+def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_cfg: NavConfig | None,
+              calibration: Calibration | None, progress: bool, nav_out: Path | None,
+              prepared_frames: PreparedFrames) -> RegistrationRun:
     notes: list[str] = []
     timings: dict[str, float] = {}
     nav = None
@@ -246,7 +242,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
             raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
                               "tilt prior needs --backend open3d", path=rec.path)
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
-                                   progress, nav_files)
+                                   progress, nav_files, prepared_frames)
     if cfg.backend != "open3d":
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
     nav_noise = None  # method 4's fusion; the navigation's still period in the camera clock
@@ -258,7 +254,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
         reg.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
-    for prepared in tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc=f"registering (method {cfg.method})",
+    for prepared in tqdm(prepared_frames, desc=f"registering (method {cfg.method})",
                          unit="frame", disable=not progress, mininterval=0.5):
         for k, v in prepared.removed.items():
             removed[k] = removed.get(k, 0) + v
@@ -277,7 +273,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
 
 
 def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress,
-                        nav_files):
+                        nav_files, prepared_frames):
     """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
     navigation's relative motions as its motion prediction). One pass over the frames:
     each frame's KISS-ICP pose is final at once (KISS-ICP does not stitch segments), so
@@ -295,7 +291,7 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
     odo = KissOdometry(priors, max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, origin=origin)
     source = "kiss-icp (navigation prior)" if priors is not None else "kiss-icp"
     rows, poses = [], []
-    for k, prepared in enumerate(tqdm(_prepared_frames(rec, cfg), total=len(rec.frames), desc="KISS-ICP",
+    for k, prepared in enumerate(tqdm(prepared_frames, desc="KISS-ICP",
                                       unit="frame", disable=not progress, mininterval=0.5)):
         poses.append(odo.add(prepared))
         integrate([prepared], poses[-1][None])

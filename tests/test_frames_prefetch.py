@@ -1,0 +1,66 @@
+"""Frames prepared ahead in a worker process or thread (tofmap.frames.prefetch)."""
+from __future__ import annotations
+
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from tofmap.errors import TofmapError
+from tofmap.frames.prefetch import PreparedFrames
+from tofmap.frames.prepare import FramePrepConfig, prepare_frame
+from tofmap.read.recording import open_recording
+from tofmap.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def rec_path(tmp_path_factory):
+    return simulate("workspace", tmp_path_factory.mktemp("prefetch") / "ws", seed=3, frames=12, still_s=1.0)
+
+
+def same_frame(a, b) -> None:
+    assert (a.index, a.t, a.organised, a.removed) == (b.index, b.t, b.organised, b.removed)
+    np.testing.assert_array_equal(a.xyz, b.xyz)
+    np.testing.assert_array_equal(np.asarray(a.cloud.points), np.asarray(b.cloud.points))
+    np.testing.assert_array_equal(np.asarray(a.cloud.normals), np.asarray(b.cloud.normals))
+    np.testing.assert_array_equal(np.asarray(a.source.points), np.asarray(b.source.points))
+
+
+def test_prepared_frame_pickles_with_its_clouds(rec_path):
+    frame = prepare_frame(open_recording(rec_path).frames[4], FramePrepConfig())
+    same_frame(pickle.loads(pickle.dumps(frame)), frame)
+
+
+@pytest.mark.parametrize("min_frames, in_process", [(1, True), (10 ** 6, False)])
+def test_worker_process_and_thread_give_the_frames_in_order(rec_path, monkeypatch, min_frames, in_process):
+    monkeypatch.setattr(PreparedFrames, "process_min_frames", min_frames)
+    frames, cfg = open_recording(rec_path).frames, FramePrepConfig()
+    with PreparedFrames(frames, cfg, ahead=2) as prepared:
+        assert prepared.in_process is in_process
+        got = list(prepared)
+    assert len(got) == len(frames)
+    for i, frame in enumerate(got):
+        same_frame(frame, prepare_frame(frames[i], cfg))
+
+
+def test_a_bad_frame_in_the_worker_process_names_its_file(rec_path, tmp_path, monkeypatch):
+    monkeypatch.setattr(PreparedFrames, "process_min_frames", 1)
+    bad = tmp_path / "ws"
+    shutil.copytree(rec_path, bad)
+    victim = sorted((bad / "frames").glob("*.npz"))[5]
+    victim.write_bytes(b"not an npz file")
+    frames = open_recording(bad).frames
+    with PreparedFrames(frames, FramePrepConfig()) as prepared:
+        assert prepared.in_process
+        with pytest.raises(TofmapError, match=victim.name):
+            list(prepared)
+
+
+def test_leaving_early_stops_the_worker(rec_path, monkeypatch):
+    monkeypatch.setattr(PreparedFrames, "process_min_frames", 1)
+    prepared = PreparedFrames(open_recording(rec_path).frames, FramePrepConfig(), ahead=4)
+    proc = prepared.proc
+    assert next(iter(prepared)).index == 0
+    prepared.close()
+    assert proc.poll() is not None

@@ -1,0 +1,156 @@
+"""Frames read and prepared ahead of registration, in a worker process.
+
+open3d holds Python's GIL, so in a worker thread the preparation and the registration
+take turns more than they overlap (on the simulated 900-frame hallway a thread hid 6 s
+of the 15 s that preparation takes). Long recordings are therefore prepared in a child
+process (``python -m tofmap.frames.prefetch``: a plain subprocess, so that a user's
+script needs no ``if __name__ == "__main__"`` guard, as multiprocessing's spawn would),
+which gets the pickled frame source and configuration, then frame indices on its stdin,
+and returns each prepared frame, pickled, on a pipe of its own (open3d prints to stdout).
+Short recordings, and frame sources that cannot be pickled, use a worker thread.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Iterator
+
+from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, prepare_frame
+
+
+class PreparedFrames:
+    """The prepared frames of ``frames`` (a frame source: ``len`` and ``[i]``), in order,
+    ``ahead`` frames in advance of the caller, who iterates once. The worker starts on
+    construction: make this before other work it can overlap (a worker process takes
+    ~2 s to start). Use as a context manager; ``in_process`` tells which worker it is."""
+
+    #: frame sources with at least this many frames go to a worker process
+    process_min_frames = 200
+
+    def __init__(self, frames, frame_cfg: FramePrepConfig, ahead: int = 3):
+        self.frames, self.frame_cfg, self.n = frames, frame_cfg, len(frames)
+        self.proc: subprocess.Popen | None = None
+        self.pool: ThreadPoolExecutor | None = None
+        if self.n >= self.process_min_frames:
+            try:
+                job = pickle.dumps((frames, frame_cfg))
+            except (pickle.PicklingError, TypeError, AttributeError):
+                job = None
+            if job is not None:
+                self._start_process(job)
+        if self.proc is None:
+            self.pool = ThreadPoolExecutor(max_workers=1)
+        self.in_process = self.proc is not None
+        self.pending: deque = deque()        # frame indices (process) or futures (thread)
+        for i in range(min(ahead, self.n)):
+            self._request(i)
+        self.next = len(self.pending)
+
+    def _start_process(self, job: bytes) -> None:
+        read_fd, write_fd = os.pipe()
+        env = dict(os.environ)
+        package_root = str(Path(__file__).resolve().parents[2])  # where this tofmap is imported from
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-m", "tofmap.frames.prefetch", str(write_fd)],
+                                         stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, pass_fds=(write_fd,),
+                                         env=env)
+        except OSError:
+            os.close(read_fd)
+            return
+        finally:
+            os.close(write_fd)
+        self.results = os.fdopen(read_fd, "rb")
+        self.proc.stdin.write(job)
+        self.proc.stdin.flush()
+
+    def _request(self, i: int) -> None:
+        if self.proc is not None:
+            pickle.dump(i, self.proc.stdin)
+            self.proc.stdin.flush()
+            self.pending.append(i)
+        else:
+            self.pending.append(self.pool.submit(prepare_frame, self.frames[i], self.frame_cfg))
+
+    def _receive(self) -> PreparedFrame:
+        item = self.pending.popleft()
+        if self.proc is None:
+            return item.result()
+        try:
+            status, value = pickle.load(self.results)
+        except EOFError:
+            raise RuntimeError(f"the frame-preparation worker stopped (exit code {self.proc.wait()}) "
+                               f"before frame {item}") from None
+        if status == "error":
+            raise value
+        return value
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[PreparedFrame]:
+        while self.pending:
+            if self.next < self.n:
+                self._request(self.next)
+                self.next += 1
+            yield self._receive()
+
+    def __enter__(self) -> "PreparedFrames":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the worker (frames not yet taken are dropped)."""
+        if self.proc is not None:
+            self.results.close()          # a worker blocked writing a result gets a broken pipe
+            try:
+                self.proc.stdin.close()   # end of requests: the worker exits
+            except BrokenPipeError:
+                pass
+            self.proc.wait()
+            self.proc = None
+        elif self.pool is not None:
+            for f in self.pending:
+                f.cancel()
+            self.pool.shutdown(wait=True)
+            self.pool = None
+        self.pending.clear()
+
+
+def _serve(result_fd: int) -> None:
+    """The worker: the frame source and configuration, then frame indices, from stdin;
+    ("ok", PreparedFrame) or ("error", exception) for each, to ``result_fd``."""
+    requests, out = sys.stdin.buffer, os.fdopen(result_fd, "wb")
+    frames, frame_cfg = pickle.load(requests)
+    while True:
+        try:
+            i = pickle.load(requests)
+        except EOFError:
+            return
+        try:
+            item = ("ok", prepare_frame(frames[i], frame_cfg))
+        except Exception as exc:  # handed to the caller, raised there
+            try:
+                pickle.dumps(exc)
+                item = ("error", exc)
+            except Exception:
+                item = ("error", RuntimeError(f"frame {i}: {exc!r}"))
+        try:
+            pickle.dump(item, out)
+            out.flush()
+        except BrokenPipeError:
+            return
+
+
+if __name__ == "__main__":
+    try:
+        _serve(int(sys.argv[1]))
+    except KeyboardInterrupt:  # Ctrl-C reaches the worker too; the caller reports it
+        pass
