@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tofmap.errors import TofmapError
-from tofmap.frames.prefetch import PreparedFrames
+from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame
 from tofmap.read.recording import open_recording
 from tofmap.sim import simulate
@@ -42,6 +42,8 @@ def test_worker_process_and_thread_give_the_frames_in_order(rec_path, monkeypatc
     assert len(got) == len(frames)
     for i, frame in enumerate(got):
         same_frame(frame, prepare_frame(frames[i], cfg))
+    if in_process:  # its own peak, read before it exited: a Python with numpy and open3d, not its parent's
+        assert 100 < worker_peak_rss_mb() < vm_hwm_mb()
 
 
 def test_a_bad_frame_in_the_worker_process_names_its_file(rec_path, tmp_path, monkeypatch):

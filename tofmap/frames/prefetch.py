@@ -23,6 +23,30 @@ from typing import Iterator
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, prepare_frame
 
 
+#: the largest peak resident memory (MB) of the worker processes this process has closed
+_worker_peak_mb = 0.0
+
+
+def vm_hwm_mb(pid: int | str = "self") -> float:
+    """Peak resident memory (MB) of a live process, Linux's VmHWM (fresh at exec); 0 where
+    /proc does not tell."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
+
+
+def worker_peak_rss_mb() -> float:
+    """The largest peak resident memory (MB) of the frame-preparation worker processes
+    this process has closed so far (read from /proc before each exits: a child's
+    ``ru_maxrss`` would include its parent's memory at the fork)."""
+    return _worker_peak_mb
+
+
 class PreparedFrames:
     """The prepared frames of ``frames`` (a frame source: ``len`` and ``[i]``), in order,
     ``ahead`` frames in advance of the caller, who iterates once. The worker starts on
@@ -108,7 +132,9 @@ class PreparedFrames:
 
     def close(self) -> None:
         """Stop the worker (frames not yet taken are dropped)."""
+        global _worker_peak_mb
         if self.proc is not None:
+            _worker_peak_mb = max(_worker_peak_mb, vm_hwm_mb(self.proc.pid))
             self.results.close()          # a worker blocked writing a result gets a broken pipe
             try:
                 self.proc.stdin.close()   # end of requests: the worker exits

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.export import write_mesh, write_point_cloud
-from tofmap.frames.prefetch import PreparedFrames
+from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import PreparedFrame, pixel_stride
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
@@ -85,17 +85,10 @@ class RegistrationRun:
 def peak_rss_mb() -> float:
     """Peak resident memory so far (MB): this process's (Linux's VmHWM, which starts
     afresh at exec — ``ru_maxrss`` would carry over the parent's peak into a child
-    process) plus the largest finished child's (the frame-preparation worker,
-    ``PreparedFrames``): an upper bound of the two together."""
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024.0 + children
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 + children
+    process) plus the largest of its closed frame-preparation workers'
+    (``PreparedFrames``): an upper bound of the two together."""
+    own = vm_hwm_mb() or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return own + worker_peak_rss_mb()
 
 
 def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
