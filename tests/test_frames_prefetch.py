@@ -66,3 +66,21 @@ def test_leaving_early_stops_the_worker(rec_path, monkeypatch):
     assert next(iter(prepared)).index == 0
     prepared.close()
     assert proc.poll() is not None
+
+
+def test_a_frame_source_holding_its_arrays_stays_in_a_thread(rec_path, tmp_path, monkeypatch):
+    from tofmap.read.frames_stack import NpyStackFrames, write_npy_stack
+
+    frames = open_recording(rec_path).frames
+    xyz = np.stack([frames[i].xyz for i in range(len(frames))]).astype(np.float32)
+    write_npy_stack(tmp_path / "stack", frames.timestamps, xyz)
+    stack = NpyStackFrames(tmp_path / "stack")
+    monkeypatch.setattr(PreparedFrames, "process_min_frames", 1)
+    monkeypatch.setattr(PreparedFrames, "process_max_source_bytes", xyz.nbytes // 2)  # the memory map would be copied
+    with PreparedFrames(stack, FramePrepConfig()) as prepared:
+        assert not prepared.in_process
+        assert len(list(prepared)) == len(frames)
+    monkeypatch.setattr(PreparedFrames, "process_max_source_bytes", 2 * xyz.nbytes)
+    with PreparedFrames(stack, FramePrepConfig()) as prepared:
+        assert prepared.in_process
+        assert len(list(prepared)) == len(frames)

@@ -7,7 +7,8 @@ process (``python -m tofmap.frames.prefetch``: a plain subprocess, so that a use
 script needs no ``if __name__ == "__main__"`` guard, as multiprocessing's spawn would),
 which gets the pickled frame source and configuration, then frame indices on its stdin,
 and returns each prepared frame, pickled, on a pipe of its own (open3d prints to stdout).
-Short recordings, and frame sources that cannot be pickled, use a worker thread.
+Short recordings, and frame sources that cannot be pickled or hold their frames in
+memory (a memory-mapped stack), use a worker thread.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterator
+
+import numpy as np
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, prepare_frame
 
@@ -47,6 +50,20 @@ def worker_peak_rss_mb() -> float:
     return _worker_peak_mb
 
 
+def _job_for_worker(frames, frame_cfg: FramePrepConfig, max_bytes: int) -> bytes | None:
+    """The pickled (frame source, configuration) for a worker process; None where the
+    source cannot be pickled or is larger than ``max_bytes`` (its arrays are counted
+    before pickling, which would read a memory map whole)."""
+    held = sum(v.nbytes for v in getattr(frames, "__dict__", {}).values() if isinstance(v, np.ndarray))
+    if held > max_bytes:
+        return None
+    try:
+        job = pickle.dumps((frames, frame_cfg))
+    except (pickle.PicklingError, TypeError, AttributeError):
+        return None
+    return job if len(job) <= max_bytes else None
+
+
 class PreparedFrames:
     """The prepared frames of ``frames`` (a frame source: ``len`` and ``[i]``), in order,
     ``ahead`` frames in advance of the caller, who iterates once. The worker starts on
@@ -55,16 +72,16 @@ class PreparedFrames:
 
     #: frame sources with at least this many frames go to a worker process
     process_min_frames = 200
+    #: ... unless they hold more array data than this (bytes; e.g. a memory-mapped stack,
+    #: which pickling would copy whole): those use the thread
+    process_max_source_bytes = 8 * 2 ** 20
 
     def __init__(self, frames, frame_cfg: FramePrepConfig, ahead: int = 3):
         self.frames, self.frame_cfg, self.n = frames, frame_cfg, len(frames)
         self.proc: subprocess.Popen | None = None
         self.pool: ThreadPoolExecutor | None = None
         if self.n >= self.process_min_frames:
-            try:
-                job = pickle.dumps((frames, frame_cfg))
-            except (pickle.PicklingError, TypeError, AttributeError):
-                job = None
+            job = _job_for_worker(frames, frame_cfg, self.process_max_source_bytes)
             if job is not None:
                 self._start_process(job)
         if self.proc is None:
