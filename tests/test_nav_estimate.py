@@ -281,3 +281,31 @@ def test_nav_and_calibrate_cli(tmp_path, sims):
     bad = subprocess.run([sys.executable, str(cli), "calibrate", str(holds.path), "-o", str(tmp_path / "x.toml"),
                           "--hold", "5:1:0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "END > START" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_states_csv_as_pandas_writes_it(tmp_path):
+    """nav_states.csv's row formatter writes what pandas' to_csv did: t to the
+    microsecond, other floats to 9 digits, NaN empty, ints and flags as they are, in
+    blocks of rows (the block size made small here so that there are several)."""
+    import io
+    from types import SimpleNamespace
+
+    from tofmap.nav import outputs
+
+    rng = np.random.default_rng(3)
+    n = 257
+    states = pd.DataFrame({"t": 1.7e9 + np.cumsum(rng.uniform(0.004, 0.006, n)), "roll": rng.normal(0, 1e-4, n),
+                           "x": rng.normal(0, 30, n), "segment": np.arange(n) // 100, "still": rng.random(n) < 0.5})
+    states.loc[[0, 7, n - 1], "x"] = np.nan
+    states.loc[3, "roll"] = -0.0
+    expected = io.StringIO()
+    states.assign(t=states["t"].map("{:.6f}".format)).to_csv(expected, index=False, float_format="%.9g")
+    old = outputs.STATES_CSV_ROWS
+    outputs.STATES_CSV_ROWS = 100
+    try:
+        outputs.write_states(tmp_path / "s.csv", SimpleNamespace(states=states))
+        outputs.write_states(tmp_path / "empty.csv", SimpleNamespace(states=states.iloc[:0]))
+    finally:
+        outputs.STATES_CSV_ROWS = old
+    assert (tmp_path / "s.csv").read_text() == expected.getvalue()
+    assert (tmp_path / "empty.csv").read_text() == "t,roll,x,segment,still\n"

@@ -47,6 +47,14 @@ class IcpConfig:
     #: iterations 2.68 cm ATE, 30: 2.45 cm; 15 wide-gate ones cost the simulations < 1 mm of ATE)
     max_iterations: int = 15
     refine_iterations: int = 30
+    #: each stage stops when an iteration changes the fitness by less than converged_fitness and
+    #: the inlier RMSE by less than converged_rmse_m (open3d's test). open3d's default 1e-6 for the
+    #: fitness asks for the very same number of correspondences (one of 2,500 source points is
+    #: 4e-4), so ICP went on while points crossed the gate at the cloud's edges, often for all its
+    #: iterations; 1e-3 lets two points do so. Method 4, one run each (docs/registration.md):
+    #: hallway registration 17.0 -> 22.6 frames/s, TUM fr1_xyz ATE 2.45 -> 2.48 cm
+    converged_fitness: float = 1e-3
+    converged_rmse_m: float = 1e-6
     huber_m: float = 0.03              # robust kernel width
     min_fitness: float = 0.3           # fraction of source points with a correspondence
     max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected
@@ -58,6 +66,10 @@ class IcpConfig:
     #: truth on the simulated hallway and flight (docs/registration.md); used where ICP is fused
     systematic_rotation_rad: float = 1.1e-3
     systematic_translation_m: float = 1.3e-3
+
+    def criteria(self, iterations: int) -> "reg.ICPConvergenceCriteria":
+        """open3d's stopping rule for a stage of at most ``iterations`` iterations."""
+        return reg.ICPConvergenceCriteria(self.converged_fitness, self.converged_rmse_m, iterations)
 
     def systematic(self) -> np.ndarray:
         """Σ_s (6 × 6; rad², m²) from the two σ."""
@@ -141,10 +153,10 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
         return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
     result = reg.registration_icp(source, target, cfg.max_correspondence_m, prior, estimation,
-                                  reg.ICPConvergenceCriteria(max_iteration=cfg.max_iterations))
+                                  cfg.criteria(cfg.max_iterations))
     if 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m:
         refined = reg.registration_icp(source, target, cfg.refine_correspondence_m, result.transformation,
-                                       estimation, reg.ICPConvergenceCriteria(max_iteration=cfg.refine_iterations))
+                                       estimation, cfg.criteria(cfg.refine_iterations))
         if len(refined.correspondence_set) >= 10:
             result = refined
     corr = np.asarray(result.correspondence_set)
