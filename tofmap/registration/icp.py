@@ -52,7 +52,7 @@ class IcpConfig:
     #: fitness asks for the very same number of correspondences (one of 2,500 source points is
     #: 4e-4), so ICP went on while points crossed the gate at the cloud's edges, often for all its
     #: iterations; 1e-3 lets two points do so. Method 4, one run each (docs/registration.md):
-    #: hallway registration 17.0 -> 22.6 frames/s, TUM fr1_xyz ATE 2.45 -> 2.48 cm
+    #: main-process CPU on the hallway 81 -> 62 s, TUM fr1_xyz ATE 2.45 -> 2.48 cm
     converged_fitness: float = 1e-3
     converged_rmse_m: float = 1e-6
     huber_m: float = 0.03              # robust kernel width
