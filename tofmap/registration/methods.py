@@ -178,6 +178,13 @@ class Registrar:
         self.current.append(frame)
         self.current_idx.append(k)
 
+    @property
+    def gates_icp(self) -> bool:
+        """Whether method 4 tests ICP's translation against the full navigation's
+        (``innovation_gate``): it keeps the navigation's rotation and has a quantile."""
+        return (self.cfg.method == 4 and self.nav_information is None and self.cfg.nav_rotation
+                and self.cfg.nav_gate_quantile is not None)
+
     def set_frame_period(self, period_s: float) -> None:
         """Space the local map's frames ``cfg.local_map_spacing_s`` apart for frames
         ``period_s`` apart (every n-th frame, n ≥ 1)."""
@@ -260,7 +267,7 @@ class Registrar:
                       prior_information=info, systematic=cfg.icp.systematic())
             T = res.T
             gated = False
-            if res.accepted and cfg.nav_rotation and cfg.nav_gate_quantile is not None:
+            if res.accepted and self.gates_icp:
                 gate_info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t, bursts=True)
                 d2, _, limit = innovation_gate(res, prev @ nav_rel, info[3:, 3:], gate_info[3:, 3:],
                                                cfg.nav_gate_quantile)

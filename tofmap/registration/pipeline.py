@@ -257,7 +257,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     frames = pd.DataFrame(reg.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
-    if cfg.method == 4 and nav_information is None and cfg.nav_rotation and cfg.nav_gate_quantile is not None:
+    if reg.gates_icp:
         notes.append(f"innovation gate (χ² quantile {cfg.nav_gate_quantile:g}): "
                      f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative motion "
                      f"(frames.csv source '{GATED_SOURCE}')")
