@@ -283,7 +283,7 @@ def test_nav_and_calibrate_cli(tmp_path, sims):
     assert bad.returncode == 2 and "END > START" in bad.stderr and "Traceback" not in bad.stderr
 
 
-def test_states_csv_as_pandas_writes_it(tmp_path):
+def test_states_csv_as_pandas_writes_it(tmp_path, monkeypatch):
     """nav_states.csv's row formatter writes what pandas' to_csv did: t to the
     microsecond, other floats to 9 digits, NaN empty, ints and flags as they are, in
     blocks of rows (the block size made small here so that there are several)."""
@@ -300,12 +300,8 @@ def test_states_csv_as_pandas_writes_it(tmp_path):
     states.loc[3, "roll"] = -0.0
     expected = io.StringIO()
     states.assign(t=states["t"].map("{:.6f}".format)).to_csv(expected, index=False, float_format="%.9g")
-    old = outputs.STATES_CSV_ROWS
-    outputs.STATES_CSV_ROWS = 100
-    try:
-        outputs.write_states(tmp_path / "s.csv", SimpleNamespace(states=states))
-        outputs.write_states(tmp_path / "empty.csv", SimpleNamespace(states=states.iloc[:0]))
-    finally:
-        outputs.STATES_CSV_ROWS = old
+    monkeypatch.setattr(outputs, "STATES_CSV_ROWS", 100)
+    outputs.write_states(tmp_path / "s.csv", SimpleNamespace(states=states))
+    outputs.write_states(tmp_path / "empty.csv", SimpleNamespace(states=states.iloc[:0]))
     assert (tmp_path / "s.csv").read_text() == expected.getvalue()
     assert (tmp_path / "empty.csv").read_text() == "t,roll,x,segment,still\n"
