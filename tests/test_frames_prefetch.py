@@ -1,14 +1,16 @@
 """Frames prepared ahead in a worker process or thread (tofmap.frames.prefetch)."""
 from __future__ import annotations
 
+import fcntl
 import pickle
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tofmap.errors import TofmapError
-from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
+from tofmap.frames.prefetch import PIPE_BYTES, PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame
 from tofmap.read.recording import open_recording
 from tofmap.sim import simulate
@@ -17,6 +19,14 @@ from tofmap.sim import simulate
 @pytest.fixture(scope="module")
 def rec_path(tmp_path_factory):
     return simulate("workspace", tmp_path_factory.mktemp("prefetch") / "ws", seed=3, frames=12, still_s=1.0)
+
+
+def _pipe_max_bytes() -> int:
+    """Linux's limit on a pipe's size for unprivileged processes (0 where unknown)."""
+    try:
+        return int(Path("/proc/sys/fs/pipe-max-size").read_text())
+    except (OSError, ValueError):
+        return 0
 
 
 def same_frame(a, b) -> None:
@@ -38,6 +48,10 @@ def test_worker_process_and_thread_give_the_frames_in_order(rec_path, monkeypatc
     frames, cfg = open_recording(rec_path).frames, FramePrepConfig()
     with PreparedFrames(frames, cfg, ahead=2) as prepared:
         assert prepared.in_process is in_process
+        if in_process and hasattr(fcntl, "F_GETPIPE_SZ") and _pipe_max_bytes() >= PIPE_BYTES:
+            # a prepared frame passes in one write (Linux lets a pipe hold up to pipe-max-size)
+            assert fcntl.fcntl(prepared.results.fileno(), fcntl.F_GETPIPE_SZ) >= PIPE_BYTES
+            assert fcntl.fcntl(prepared.proc.stdin.fileno(), fcntl.F_GETPIPE_SZ) >= PIPE_BYTES
         got = list(prepared)
     assert len(got) == len(frames)
     for i, frame in enumerate(got):

@@ -129,15 +129,35 @@ def test_organised_normals_are_unit_cross_products_facing_the_camera():
     assert np.allclose(inner[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-12)
 
 
-def test_icp_recovers_a_known_motion(still_room):
+@pytest.mark.parametrize("coarse_points", [IcpConfig().coarse_source_points, 0, 100])
+def test_icp_recovers_a_known_motion(still_room, coarse_points):
     cfg = FramePrepConfig()
     f = prepare_frame(still_room.frames[10], cfg)
     target = o3d.geometry.PointCloud(f.cloud)
     truth = pose([0.01, -0.02, 0.05], [0.04, -0.03, 0.02])  # 3° and 5 cm
     moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(truth))
-    res = icp(moved, target, np.eye(4), IcpConfig(), keep_prior_where_degenerate=False)
+    assert len(moved.points) > 2 * max(coarse_points, 1)  # the wide stage sees a subset where asked
+    res = icp(moved, target, np.eye(4), IcpConfig(coarse_source_points=coarse_points),
+              keep_prior_where_degenerate=False)
     dt, dr = rel_error(truth, res.T)
     assert res.accepted and dt < 0.01 and dr < 0.5
+    every = icp(moved, target, np.eye(4), IcpConfig(coarse_source_points=0), keep_prior_where_degenerate=False)
+    dt, dr = rel_error(every.T, res.T)  # the narrow stage, on all points, ends where it ends from a full wide stage
+    assert dt < 1e-3 and dr < 0.05
+    assert abs(res.fitness - every.fitness) < 0.01
+
+
+def test_icp_without_a_narrow_stage_registers_every_source_point(still_room):
+    f = prepare_frame(still_room.frames[10], FramePrepConfig())
+    moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(pose([0.0, 0.0, 0.02], [0.03, 0.0, 0.0])))
+    one_stage = dict(refine_correspondence_m=0.0)
+    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=100, **one_stage),
+              keep_prior_where_degenerate=False)
+    every = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=0, **one_stage),
+                keep_prior_where_degenerate=False)
+    # the subset serves a wide stage that a narrow one follows (open3d's parallel sums: not bit for bit)
+    np.testing.assert_allclose(res.T, every.T, atol=1e-9)
+    assert res.fitness == every.fitness and res.T[0, 3] > 0.02
 
 
 def corridor(length=6.0, width=2.2, height=2.5, step=0.03) -> o3d.geometry.PointCloud:

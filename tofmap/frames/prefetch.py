@@ -23,6 +23,11 @@ from typing import Iterator
 
 import numpy as np
 
+try:
+    import fcntl
+except ImportError:  # not a Unix: the pipes keep their size
+    fcntl = None
+
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, prepare_frame
 
 
@@ -48,6 +53,20 @@ def worker_peak_rss_mb() -> float:
     this process has closed so far (read from /proc before each exits: a child's
     ``ru_maxrss`` would include its parent's memory at the fork)."""
     return _worker_peak_mb
+
+
+#: the size asked of the worker's pipes (bytes): Linux's default limit for unprivileged processes
+PIPE_BYTES = 2 ** 20
+
+
+def _widen_pipe(fd: int) -> None:
+    """Let the pipe ``fd`` hold up to ``PIPE_BYTES`` (Linux; elsewhere, or past the system's
+    limit, it keeps its size): a prepared frame (~0.7 MB at 224 × 171) then passes in one
+    write instead of 64 KB at a time, each a switch between the two processes."""
+    try:
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, PIPE_BYTES)
+    except (AttributeError, OSError):
+        pass
 
 
 def _job_for_worker(frames, frame_cfg: FramePrepConfig, max_bytes: int) -> bytes | None:
@@ -94,6 +113,7 @@ class PreparedFrames:
 
     def _start_process(self, job: bytes) -> None:
         read_fd, write_fd = os.pipe()
+        _widen_pipe(write_fd)
         env = dict(os.environ)
         package_root = str(Path(__file__).resolve().parents[2])  # where this tofmap is imported from
         env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
@@ -107,6 +127,7 @@ class PreparedFrames:
         finally:
             os.close(write_fd)
         self.results = os.fdopen(read_fd, "rb")
+        _widen_pipe(self.proc.stdin.fileno())  # a job under its size does not wait for the worker to start
         self.proc.stdin.write(job)
         self.proc.stdin.flush()
 

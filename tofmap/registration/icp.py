@@ -47,6 +47,12 @@ class IcpConfig:
     #: iterations 2.68 cm ATE, 30: 2.45 cm; 15 wide-gate ones cost the simulations < 1 mm of ATE)
     max_iterations: int = 15
     refine_iterations: int = 30
+    #: the wide gate's stage registers an evenly spread subset of at most this many source points
+    #: (0: all) where the narrow stage follows with all of them: it only has to bring the fit
+    #: within the narrow gate, and an iteration costs in proportion to the points. 1,000 of
+    #: 2,500: ICP's CPU time per frame −25 % on the hallway, ATE within the spread of the source
+    #: subsample's random seed (docs/registration.md, "When a stage stops")
+    coarse_source_points: int = 1000
     #: each stage stops when an iteration changes the fitness by less than converged_fitness and
     #: the inlier RMSE by less than converged_rmse_m (open3d's test). open3d's default 1e-6 for the
     #: fitness asks for the very same number of correspondences (one of 2,500 source points is
@@ -152,18 +158,24 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
         # nothing to register against (e.g. a blank or covered frame): the prior, rejected
         return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
-    result = reg.registration_icp(source, target, cfg.max_correspondence_m, prior, estimation,
+    refine = 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m
+    n = len(source.points)
+    coarse = source
+    if refine and 0 < cfg.coarse_source_points < n:
+        coarse = source.uniform_down_sample(-(-n // cfg.coarse_source_points))
+    result = reg.registration_icp(coarse, target, cfg.max_correspondence_m, prior, estimation,
                                   cfg.criteria(cfg.max_iterations))
-    if 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m:
+    registered = coarse                                # the cloud ``result`` matched
+    if refine:
         refined = reg.registration_icp(source, target, cfg.refine_correspondence_m, result.transformation,
                                        estimation, cfg.criteria(cfg.refine_iterations))
         if len(refined.correspondence_set) >= 10:
-            result = refined
+            result, registered = refined, source
     corr = np.asarray(result.correspondence_set)
     if len(corr) < 10:
         return IcpResult(prior.copy(), float(result.fitness), float("inf"), np.zeros(6), 6, False, np.eye(6))
     T = np.asarray(result.transformation)
-    src = (np.asarray(source.points)[corr[:, 0]] @ T[:3, :3].T) + T[:3, 3]
+    src = (np.asarray(registered.points)[corr[:, 0]] @ T[:3, :3].T) + T[:3, 3]
     normals = np.asarray(target.normals)[corr[:, 1]]
     H, c, length = normal_equations(src, normals)
     lam, vec = np.linalg.eigh(H)
