@@ -245,6 +245,24 @@ def test_register_and_evaluate_cli(tmp_path, flight):
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
 
 
+@pytest.mark.parametrize("change, with_nav, message", [
+    (dict(method=4), False, "method 4 needs navigation"), (dict(method=1), False, "method 1 needs navigation"),
+    (dict(method=3, backend="gtsam"), True, "unknown registration backend"),
+    (dict(method=2, backend="kiss-icp"), True, "serves methods 3 and 4")])
+def test_a_request_the_recording_cannot_serve_fails_before_the_worker_starts(flight, monkeypatch, change,
+                                                                           with_nav, message):
+    from tofmap.errors import TofmapError
+    from tofmap.registration import pipeline
+
+    def no_worker(*args, **kwargs):
+        raise AssertionError("the frame-preparation worker started")
+
+    monkeypatch.setattr(pipeline, "PreparedFrames", no_worker)
+    rec = flight if with_nav else replace(flight, navdata=None)
+    with pytest.raises(TofmapError, match=message):
+        register_recording(rec, RegistrationConfig(**change), MapConfig(mesh="none"), progress=False)
+
+
 def test_method_4_needs_navigation(tmp_path, flight):
     from tofmap.errors import TofmapError
 

@@ -28,7 +28,7 @@ from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
-from tofmap.registration.methods import GATED_SOURCE, Registrar, RegistrationConfig, frame_row
+from tofmap.registration.methods import GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
 
@@ -166,6 +166,31 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
     return vmap, mesher, integrate
 
 
+def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool]:
+    """(a full navigation: gyroscope and accelerometer in body axes, an accelerometer
+    only) of ``rec``; raises TofmapError where ``cfg``'s method or backend cannot run
+    on it."""
+    if cfg.method not in METHODS:
+        raise TofmapError(f"unknown method {cfg.method}; known: " + ", ".join(map(str, METHODS)))
+    if cfg.backend not in ("open3d", "kiss-icp"):
+        raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
+    table = rec.navdata.table if rec.navdata is not None else {}
+    has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
+        all(c in table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
+    accel_only = not has_nav and all(c in table for c in ("ax", "ay", "az"))
+    if cfg.method in (1, 2) and not has_nav or cfg.method == 4 and not (has_nav or accel_only):
+        raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
+                          "body axes" + (" (method 4: or an accelerometer)" if cfg.method == 4 else "")
+                          + "; this recording has none (use --method 3, ICP only)", path=rec.path)
+    if cfg.backend == "kiss-icp":
+        if cfg.method not in (3, 4):
+            raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
+        if cfg.method == 4 and accel_only:
+            raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
+                              "tilt prior needs --backend open3d", path=rec.path)
+    return has_nav, accel_only
+
+
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
                        progress: bool = True, nav_out: Path | None = None) -> RegistrationRun:
@@ -177,6 +202,7 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames to register", path=rec.path)
+    navigation_kind(rec, cfg)  # a request the recording cannot serve fails before the worker starts
     with PreparedFrames(rec.frames, cfg.frames) as prepared:  # preparing while the navigation runs
         return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared)
 
@@ -190,14 +216,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     nav_T_WC = covered = None
     t0 = time.perf_counter()
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
-    has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
-        all(c in rec.navdata.table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
-    accel_only = not has_nav and rec.navdata is not None and \
-        all(c in rec.navdata.table for c in ("ax", "ay", "az"))
-    if cfg.method in (1, 2) and not has_nav or cfg.method == 4 and not (has_nav or accel_only):
-        raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
-                          "body axes" + (" (method 4: or an accelerometer)" if cfg.method == 4 else "")
-                          + "; this recording has none (use --method 3, ICP only)", path=rec.path)
+    has_nav, accel_only = navigation_kind(rec, cfg)
     nav_information = None
     if cfg.method == 4 and accel_only:
         nav, nav_T_WC, covered, nav_information = tilt_prior_poses(rec, offset, cfg.max_sync_gap_s)
@@ -231,13 +250,8 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     vmap, mesher, integrate = map_model(rec, cfg, map_cfg, notes)
 
     if cfg.backend == "kiss-icp":
-        if nav_information is not None:
-            raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
-                              "tilt prior needs --backend open3d", path=rec.path)
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
                                    progress, nav_files, prepared_frames)
-    if cfg.backend != "open3d":
-        raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
     nav_noise = None  # method 4's fusion; the navigation's still period in the camera clock
     if has_nav:
         still = None if nav.inputs.still is None else tuple(t + offset for t in nav.inputs.still)
@@ -273,8 +287,6 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
     it goes into the map as it is registered."""
     from tofmap.registration.kiss import KissOdometry
 
-    if cfg.method not in (3, 4):
-        raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
     t1 = time.perf_counter()
     # frames the navigation does not cover get no prior (NaN: KISS-ICP keeps its own prediction there)
     priors = np.where(covered[:, None, None], nav_T_WC, np.nan) if cfg.method == 4 else None
