@@ -1,7 +1,6 @@
 """Frames prepared ahead in a worker process or thread (tofmap.frames.prefetch)."""
 from __future__ import annotations
 
-import fcntl
 import pickle
 import shutil
 from pathlib import Path
@@ -48,6 +47,7 @@ def test_worker_process_and_thread_give_the_frames_in_order(rec_path, monkeypatc
     frames, cfg = open_recording(rec_path).frames, FramePrepConfig()
     with PreparedFrames(frames, cfg, ahead=2) as prepared:
         assert prepared.in_process is in_process
+        fcntl = pytest.importorskip("fcntl") if in_process else None
         if in_process and hasattr(fcntl, "F_GETPIPE_SZ") and _pipe_max_bytes() >= PIPE_BYTES:
             # a prepared frame passes in one write (Linux lets a pipe hold up to pipe-max-size)
             assert fcntl.fcntl(prepared.results.fileno(), fcntl.F_GETPIPE_SZ) >= PIPE_BYTES

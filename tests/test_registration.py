@@ -129,35 +129,69 @@ def test_organised_normals_are_unit_cross_products_facing_the_camera():
     assert np.allclose(inner[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-12)
 
 
-@pytest.mark.parametrize("coarse_points", [IcpConfig().coarse_source_points, 0, 100])
-def test_icp_recovers_a_known_motion(still_room, coarse_points):
+def test_icp_recovers_a_known_motion(still_room):
     cfg = FramePrepConfig()
     f = prepare_frame(still_room.frames[10], cfg)
     target = o3d.geometry.PointCloud(f.cloud)
     truth = pose([0.01, -0.02, 0.05], [0.04, -0.03, 0.02])  # 3° and 5 cm
     moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(truth))
-    assert len(moved.points) > 2 * max(coarse_points, 1)  # the wide stage sees a subset where asked
-    res = icp(moved, target, np.eye(4), IcpConfig(coarse_source_points=coarse_points),
-              keep_prior_where_degenerate=False)
+    res = icp(moved, target, np.eye(4), IcpConfig(), keep_prior_where_degenerate=False)
     dt, dr = rel_error(truth, res.T)
     assert res.accepted and dt < 0.01 and dr < 0.5
-    every = icp(moved, target, np.eye(4), IcpConfig(coarse_source_points=0), keep_prior_where_degenerate=False)
+
+
+def _moved_frame(still_room):
+    """A prepared frame and its ICP source moved by (3, 2, 1) cm and 1.1° about z."""
+    f = prepare_frame(still_room.frames[10], FramePrepConfig())
+    return f, o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(pose([0.0, 0.0, 0.02], [0.03, 0.02, 0.01])))
+
+
+@pytest.mark.parametrize("coarse_points", [IcpConfig().coarse_source_points, 100])
+def test_icp_wide_stage_on_a_subset_ends_where_all_points_do(still_room, coarse_points):
+    f, moved = _moved_frame(still_room)
+    assert len(moved.points) > 2 * coarse_points  # the wide stage sees a subset
+    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=coarse_points))
+    every = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=0))
     dt, dr = rel_error(every.T, res.T)  # the narrow stage, on all points, ends where it ends from a full wide stage
-    assert dt < 1e-3 and dr < 0.05
+    assert res.accepted and res.T[1, 3] > 0.005 and dt < 1e-3 and dr < 0.05
     assert abs(res.fitness - every.fitness) < 0.01
 
 
-def test_icp_without_a_narrow_stage_registers_every_source_point(still_room):
-    f = prepare_frame(still_room.frames[10], FramePrepConfig())
-    moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(pose([0.0, 0.0, 0.02], [0.03, 0.0, 0.0])))
-    one_stage = dict(refine_correspondence_m=0.0)
-    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=100, **one_stage),
-              keep_prior_where_degenerate=False)
-    every = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=0, **one_stage),
-                keep_prior_where_degenerate=False)
-    # the subset serves a wide stage that a narrow one follows (open3d's parallel sums: not bit for bit)
-    np.testing.assert_allclose(res.T, every.T, atol=1e-9)
-    assert res.fitness == every.fitness and res.T[0, 3] > 0.02
+@pytest.mark.parametrize("change, keep, sizes", [
+    (dict(), True, [834, 2500]),                              # wide stage on every 3rd point, narrow on all
+    (dict(), False, [2500, 2500]),                            # ICP alone: the wide stage's path is its result
+    (dict(refine_correspondence_m=0.0), True, [2500])],       # one stage: all points
+    ids=["prior kept", "icp alone", "one stage"])
+def test_icp_gives_the_wide_stage_a_subset_only_before_a_narrow_one_and_with_a_prior(still_room, monkeypatch,
+                                                                                     change, keep, sizes):
+    from tofmap.registration import icp as icp_module
+
+    f, moved = _moved_frame(still_room)
+    assert len(moved.points) == 2500
+    seen, real = [], icp_module.reg.registration_icp
+
+    def spy(source, *args):
+        seen.append(len(source.points))
+        return real(source, *args)
+
+    monkeypatch.setattr(icp_module.reg, "registration_icp", spy)
+    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=1000, **change),
+              keep_prior_where_degenerate=keep)
+    assert seen == sizes and res.accepted
+
+
+def test_icp_whose_narrow_stage_finds_nothing_keeps_the_subsets_result(still_room):
+    f, moved = _moved_frame(still_room)
+    n = len(moved.points)
+    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=100, refine_correspondence_m=1e-9))
+    # the same as one stage on the subset: fitness, normal equations and centre all from its points
+    subset = moved.uniform_down_sample(-(-n // 100))
+    alone = icp(subset, f.cloud, np.eye(4), IcpConfig(refine_correspondence_m=0.0))
+    assert res.accepted and res.T[1, 3] > 0.005
+    np.testing.assert_allclose(res.T, alone.T, atol=1e-9)
+    assert res.fitness == alone.fitness
+    np.testing.assert_allclose(res.centre, alone.centre, atol=1e-9)
+    np.testing.assert_allclose(res.eigenvalues, alone.eigenvalues, rtol=1e-6)
 
 
 def corridor(length=6.0, width=2.2, height=2.5, step=0.03) -> o3d.geometry.PointCloud:
@@ -248,6 +282,7 @@ def test_register_and_evaluate_cli(tmp_path, flight):
 @pytest.mark.parametrize("change, with_nav, message", [
     (dict(method=4), False, "method 4 needs navigation"), (dict(method=1), False, "method 1 needs navigation"),
     (dict(method=3, backend="gtsam"), True, "unknown registration backend"),
+    (dict(method=5), True, "unknown method 5"),
     (dict(method=2, backend="kiss-icp"), True, "serves methods 3 and 4")])
 def test_a_request_the_recording_cannot_serve_fails_before_the_worker_starts(flight, monkeypatch, change,
                                                                            with_nav, message):

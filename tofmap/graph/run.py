@@ -27,8 +27,8 @@ from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, register_recording,
-                                          write_run)
+from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, navigation_kind,
+                                          register_recording, write_run)
 from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
 from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
 
@@ -165,6 +165,7 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
     loops.json where made, listed in summary.json. ``started``: ``time.perf_counter()``
     at the start (default: now), for the run's wall time and frames/s."""
     started = time.perf_counter() if started is None else started
+    navigation_kind(rec, cfg)  # a request the recording cannot serve fails before any work
     est = None
     if estimate_time_offset:
         est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)

@@ -47,11 +47,15 @@ class IcpConfig:
     #: iterations 2.68 cm ATE, 30: 2.45 cm; 15 wide-gate ones cost the simulations < 1 mm of ATE)
     max_iterations: int = 15
     refine_iterations: int = 30
-    #: the wide gate's stage registers an evenly spread subset of at most this many source points
-    #: (0: all) where the narrow stage follows with all of them: it only has to bring the fit
-    #: within the narrow gate, and an iteration costs in proportion to the points. 1,000 of
-    #: 2,500: ICP's CPU time per frame −25 % on the hallway, ATE within the spread of the source
-    #: subsample's random seed (docs/registration.md, "When a stage stops")
+    #: the wide gate's stage registers every k-th source point, at most this many (0: all), where
+    #: the narrow stage follows with all of them and the directions ICP cannot constrain keep the
+    #: prior (``keep_prior_where_degenerate``: method 4, segment stitching): it only has to bring
+    #: the fit within the narrow gate, and an iteration costs in proportion to the points. A
+    #: frame's 2,500 give 834 (k = 3): ICP's CPU per frame −25 % on the hallway, method 4's ATE
+    #: within the spread of the source subsample's seed. ICP alone (methods 2, 3) keeps every
+    #: point: where it ends along a corridor's free axis is where the wide stage's path took it,
+    #: and with the subset the hallway's method 3 drifted 64 % instead of 25 %
+    #: (docs/registration.md, "When a stage stops")
     coarse_source_points: int = 1000
     #: each stage stops when an iteration changes the fitness by less than converged_fitness and
     #: the inlier RMSE by less than converged_rmse_m (open3d's test). open3d's default 1e-6 for the
@@ -159,13 +163,13 @@ def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior:
         return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
     estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
     refine = 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m
-    n = len(source.points)
+    n_source = len(source.points)
     coarse = source
-    if refine and 0 < cfg.coarse_source_points < n:
-        coarse = source.uniform_down_sample(-(-n // cfg.coarse_source_points))
+    if refine and keep_prior_where_degenerate and 0 < cfg.coarse_source_points < n_source:  # k = ⌈n / N⌉
+        coarse = source.uniform_down_sample(-(-n_source // cfg.coarse_source_points))
     result = reg.registration_icp(coarse, target, cfg.max_correspondence_m, prior, estimation,
                                   cfg.criteria(cfg.max_iterations))
-    registered = coarse                                # the cloud ``result`` matched
+    registered = coarse  # the cloud whose indices ``result`` holds
     if refine:
         refined = reg.registration_icp(source, target, cfg.refine_correspondence_m, result.transformation,
                                        estimation, cfg.criteria(cfg.refine_iterations))
