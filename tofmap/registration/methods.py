@@ -40,6 +40,7 @@ from tofmap.nav.noise import NavNoise
 from tofmap.registration.icp import EXACT_INFORMATION, ROTATION_KEPT, IcpConfig, IcpResult, icp
 
 METHODS = (1, 2, 3, 4)
+BACKENDS = ("open3d", "kiss-icp")
 #: frames.csv source of a method-4 frame whose ICP translation the innovation gate refused
 GATED_SOURCE = "nav (icp gated)"
 

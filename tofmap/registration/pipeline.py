@@ -28,7 +28,7 @@ from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
-from tofmap.registration.methods import GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
+from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
 
@@ -172,8 +172,8 @@ def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool
     on it."""
     if cfg.method not in METHODS:
         raise TofmapError(f"unknown method {cfg.method}; known: " + ", ".join(map(str, METHODS)))
-    if cfg.backend not in ("open3d", "kiss-icp"):
-        raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: open3d, kiss-icp")
+    if cfg.backend not in BACKENDS:
+        raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: " + ", ".join(BACKENDS))
     table = rec.navdata.table if rec.navdata is not None else {}
     has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
         all(c in table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
@@ -202,21 +202,21 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames to register", path=rec.path)
-    navigation_kind(rec, cfg)  # a request the recording cannot serve fails before the worker starts
+    kind = navigation_kind(rec, cfg)  # a request the recording cannot serve fails before the worker starts
     with PreparedFrames(rec.frames, cfg.frames) as prepared:  # preparing while the navigation runs
-        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared)
+        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared, kind)
 
 
 def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_cfg: NavConfig | None,
               calibration: Calibration | None, progress: bool, nav_out: Path | None,
-              prepared_frames: PreparedFrames) -> RegistrationRun:
+              prepared_frames: PreparedFrames, kind: tuple[bool, bool]) -> RegistrationRun:
     notes: list[str] = []
     timings: dict[str, float] = {}
     nav = None
     nav_T_WC = covered = None
     t0 = time.perf_counter()
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
-    has_nav, accel_only = navigation_kind(rec, cfg)
+    has_nav, accel_only = kind  # navigation_kind's
     nav_information = None
     if cfg.method == 4 and accel_only:
         nav, nav_T_WC, covered, nav_information = tilt_prior_poses(rec, offset, cfg.max_sync_gap_s)
