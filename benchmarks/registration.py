@@ -22,7 +22,10 @@ that time and peak RSS are per run. Per recording:
   ``tofmap register [--global]`` runs, ``MapConfig(mesh="none")``) where the recording
   has navigation in body axes; otherwise method 3 and, with an accelerometer (TUM:
   camera axes, no gyro), method 4 with the accelerometer's tilt as its only prior
-  (``tofmap.nav.tilt``) and the same with the graph (ICP information only);
+  (``tofmap.nav.tilt``) and the same with the graph (ICP information only), and methods
+  3 and 4 again with ICP's source subsample drawn from other seeds (``SEED_SPREAD``):
+  TUM's ATE target lies within the ±1–2 mm that draw makes, so its verdict (the
+  default run's) is printed with the spread;
 * KISS-ICP alone (``tofmap.registration.kiss.kiss_register`` on the raw frames: KISS-ICP
   does its own range crop and voxelisation), no navigation;
 * open3d frame-to-frame point-to-plane ICP: ``tofmap.frames.prepare`` (same
@@ -70,6 +73,9 @@ QUICK_FRAMES = {"workspace": 60, "hallway": 60, "flight": 60, "door-loop": 60}
 #: the same last seconds (the turn's first 30 s; --quick: 8 s), so the same mapped volume
 MEMORY = {False: ((300, 30.0), (3000, 570.0)), True: ((60, 4.0), (200, 32.0))}
 TUM_SIZE = (224, 171)
+#: TUM's methods 3 and 4 also run with these source-subsample seeds (``FramePrepConfig.source_seed``;
+#: the default run is seed 0): its ATE moves by ±1–2 mm with the draw
+SEED_SPREAD = (1000, 2000)
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
@@ -145,8 +151,10 @@ def run_one(spec: dict) -> None:
         from tofmap.registration.pipeline import MapConfig
 
         rec = _open(spec)
-        register_to_folder(rec, out, RegistrationConfig(method=int(spec["method"])), MapConfig(mesh="none"),
-                           global_graph=bool(spec.get("graph")), started=started, progress=False)
+        cfg = RegistrationConfig(method=int(spec["method"]))
+        cfg.frames.source_seed = int(spec.get("seed", 0))
+        register_to_folder(rec, out, cfg, MapConfig(mesh="none"), global_graph=bool(spec.get("graph")),
+                           started=started, progress=False)
     elif kind == "kiss":
         from tofmap.registration.kiss import kiss_register
 
@@ -435,9 +443,14 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
                 lines.append(f"{rec['name']}: {label} has no result -> n/a")
                 continue
             below = all(m["ate"] < b["ate"] for b in base) and len(base) == 2
+            seeds = [x["ate"] for x in rows if x["recording"] == rec["name"] and x.get("ate") is not None
+                     and x["method"].startswith(label + ", seed")]
+            spread = (f"; over the source subsample's seeds 0, {', '.join(map(str, SEED_SPREAD))}: mean "
+                      f"{100 * np.mean([m['ate'], *seeds]):.2f} cm, {100 * min(m['ate'], *seeds):.2f}–"
+                      f"{100 * max(m['ate'], *seeds):.2f}") if seeds else ""
             lines.append(f"{rec['name']}: {label} ATE {m['ate'] * 100:.2f} cm below every baseline ("
                          + ", ".join(f"{b['method']} {b['ate'] * 100:.2f} cm" for b in base)
-                         + f") and < 2.5 cm -> {verdict(below and m['ate'] < 0.025)}")
+                         + f") and < 2.5 cm -> {verdict(below and m['ate'] < 0.025)}{spread}")
     # issue 4's methods 1-4; the pose graph (issue 7) has its own cost target
     small = [x for x in rows if x.get("size") == "224×171" and x["method"].startswith("method") and "fps" in x
              and x["method"] != GRAPH and not x["recording"].startswith("memory")]
@@ -550,6 +563,9 @@ def _cells(with_nav: bool, tum: bool = False) -> list[tuple[str, object]]:
         cells += [("method 3", {"kind": "tofmap", "method": 3})]
         if tum:  # an accelerometer: method 4 with its tilt as the prior (the graph: ICP edges only)
             cells += [("method 4", {"kind": "tofmap", "method": 4}), GRAPH_CELL]
+            # TUM's ATE target lies within what ICP's source subsample makes of it: the spread
+            cells += [(f"method {m}, seed {seed}", {"kind": "tofmap", "method": m, "seed": seed})
+                      for m in (3, 4) for seed in SEED_SPREAD]
     cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
     return cells
 

@@ -61,3 +61,21 @@ def test_comparison_has_a_line_per_recording_with_both_cells(bench):
     assert [ln.split()[0] for ln in lines] == ["workspace", "hallway", "flight"]   # tum, door-loop: no method 4 row
     assert "ATE 0.0200 → 0.0130 m" in lines[2] and "frames/s 20.0 → 15.0" in lines[2]
     assert "loops 2/3" in lines[2] and "20 % of the run" in lines[1]
+
+
+def test_tum_verdict_is_the_default_runs_and_the_seed_spread_is_printed_beside_it(bench):
+    base = [{"recording": "tum fr1_xyz", "method": "KISS-ICP", "ate": 0.036, "fps": 5.0},
+            {"recording": "tum fr1_xyz", "method": "open3d f2f", "ate": 0.035, "fps": 30.0}]
+    cells = [{"recording": "tum fr1_xyz", "method": "method 4", "ate": 0.0249, "fps": 30.0},
+             {"recording": "tum fr1_xyz", "method": "method 4, seed 1000", "ate": 0.0262, "fps": 30.0},
+             {"recording": "tum fr1_xyz", "method": "method 4, seed 2000", "ate": 0.0230, "fps": 30.0},
+             {"recording": "tum fr1_xyz", "method": "method 3", "ate": 0.0260, "fps": 30.0}]
+    lines = [ln for ln in bench.targets(base + cells, [{"name": "tum fr1_xyz"}]) if "below every baseline" in ln]
+    m4, m3 = lines
+    assert "ATE 2.49 cm" in m4 and "-> met;" in m4
+    assert m4.endswith("seeds 0, 1000, 2000: mean 2.47 cm, 2.30–2.62")
+    assert m3.endswith("-> NOT met")  # no seed cells: no spread
+    labels = [c for c, _ in bench._cells(False, tum=True)]
+    assert [c for c in labels if "seed" in c] == ["method 3, seed 1000", "method 3, seed 2000",
+                                                   "method 4, seed 1000", "method 4, seed 2000"]
+    assert not [c for c in [c for c, _ in bench._cells(True)] if "seed" in c]  # the simulations: the default only

@@ -84,7 +84,7 @@ def test_method_4_with_an_accelerometer_only_keeps_the_tilt(accel_only):
         T_bc = rec.camera.T_body_camera
         R_true = gt.interpolate(run.trajectory.t).rotations * Rotation.from_matrix(T_bc[:3, :3])
         err = tilt_deg(run.trajectory.rotations, R_true)
-        assert err.max() < 1.5, (mode, err.max())  # measured: fuse 0.61°, keep 0.34°
+        assert err.max() < 1.5, (mode, err.max())  # measured: fuse 0.35°, keep 0.34°
 
 
 def test_accelerometer_only_serves_method_4_alone(accel_only):
@@ -148,8 +148,86 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
     assert tilt_deg(R_out, Rotation.from_matrix(prior[:3, :3])) < 1e-5
     assert R_out.as_euler("ZYX")[0] == pytest.approx(0.5, abs=0.01)  # the guess's yaw (to ~tilt²)
     np.testing.assert_allclose(out[:3, 3], guess[:3, 3])
-    for mode in ("fuse", "keep", "guess"):  # every mode starts from that guess; only the fusion differs
+    for mode in ("fuse", "keep", "guess"):  # the first frame starts from that guess in every mode
         reg = Registrar(RegistrationConfig(method=4, tilt_prior=mode), np.stack([prior]), np.array([True]),
                         lambda f, p: None, tilt_information(np.array([0.05])))
         used = reg._prior_information(info)
         assert (np.count_nonzero(used) == 0) == (mode == "guess")
+
+
+def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
+    from tofmap.registration.methods import _towards, tilt_angle, tilt_information
+
+    guess = np.eye(4)
+    guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
+    guess[:3, 3] = [1.0, 2.0, 0.5]
+    prior = np.eye(4)
+    prior[:3, :3] = Rotation.from_euler("ZYX", [-1.0, -0.02, 0.03]).as_matrix()
+    info = tilt_information(np.array([0.05]))[0]
+    apart = tilt_angle(guess[:3, :3], prior[:3, :3])
+    np.testing.assert_allclose(_towards(guess, prior, info, 0.0), guess, atol=1e-12)
+    np.testing.assert_allclose(_towards(guess, prior, info, 1.0), _towards(guess, prior, info), atol=1e-12)
+    half = _towards(guess, prior, info, 0.5)
+    assert tilt_angle(half[:3, :3], prior[:3, :3]) == pytest.approx(apart / 2, rel=1e-6)
+    assert tilt_angle(half[:3, :3], guess[:3, :3]) == pytest.approx(apart / 2, rel=1e-6)
+    assert Rotation.from_matrix(half[:3, :3]).as_euler("ZYX")[0] == pytest.approx(0.5, abs=0.01)  # yaw kept
+    np.testing.assert_allclose(half[:3, 3], guess[:3, 3])
+    assert tilt_deg(Rotation.from_matrix(half[:3, :3]), Rotation.from_matrix(guess[:3, :3])) == pytest.approx(
+        np.degrees(apart) / 2, rel=1e-6)
+
+
+def test_the_guess_weighs_the_constant_velocity_guess_against_the_prior_by_their_variances():
+    """σ_cv² / (σ_cv² + σ_prior²) of the way to the prior's tilt: wholly before any
+    frame is registered and where the tilt is kept exactly."""
+    from tofmap.registration.methods import Registrar, tilt_information
+
+    sigma = 0.05
+    info = tilt_information(np.array([sigma]))
+    poses = np.stack([np.eye(4)])
+    for mode, var, expected in [("fuse", None, 1.0), ("fuse", sigma ** 2, 0.5), ("fuse", 3 * sigma ** 2, 0.75),
+                                ("fuse", 0.0, 0.0), ("guess", sigma ** 2, 0.5), ("keep", 0.0, 1.0)]:
+        reg = Registrar(RegistrationConfig(method=4, tilt_prior=mode), poses, np.array([True]), lambda f, p: None,
+                        info)
+        reg.cv_tilt_var = var
+        assert reg._guess_fraction(info[0]) == pytest.approx(expected), (mode, var)
+
+
+def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only):
+    """A prior whose tilt jumps ±4° about the truth from frame to frame (σ = 4°, the
+    first frame's exact), on frames whose constant-velocity guess is good to a fraction
+    of that: after the first frames ICP starts (almost) from the constant-velocity guess,
+    not from the prior; the result stays within ICP's own accuracy of the true tilt."""
+    import tofmap.registration.methods as methods
+
+    full, _ = accel_only
+    rec = open_recording(full)
+    frames = [prepare_frame(rec.frames[i], FramePrepConfig()) for i in range(len(rec.frames))]
+    gt = read_tum(full / "groundtruth.tum")
+    t = np.array([f.t for f in frames])
+    true = gt.interpolate(t - rec.camera_offset_s).matrices() @ rec.camera.T_body_camera
+    prior = true.copy()
+    for k in range(1, len(frames)):  # about world x: a tilt, + on even frames, − on odd
+        prior[k, :3, :3] = Rotation.from_rotvec([np.radians(4.0) * (-1) ** k, 0, 0]).as_matrix() @ true[k, :3, :3]
+    seen = []
+    real_icp = methods.icp
+
+    def spy(source, target, guess, *a, **kw):
+        seen.append(guess.copy())
+        return real_icp(source, target, guess, *a, **kw)
+
+    methods.icp = spy
+    try:
+        reg = methods.Registrar(RegistrationConfig(method=4), prior, np.ones(len(frames), bool), lambda f, p: None,
+                                methods.tilt_information(np.full(len(frames), np.radians(4.0))))
+        reg.set_frame_period(float(np.median(np.diff(t))))
+        for f in frames:
+            reg.add(f)
+        poses = reg.finish()
+    finally:
+        methods.icp = real_icp
+    deg = lambda a, b: np.degrees(methods.tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
+    assert deg(seen[0], prior[1]) < 1e-6  # frame 1: no history yet, the prior's tilt
+    to_prior = [deg(g, prior[k]) for k, g in enumerate(seen, 1)][5:]
+    assert min(to_prior) > 2.0, min(to_prior)  # measured: 3.6–4.4°
+    err = [deg(p, q) for p, q in zip(poses, true)][5:]
+    assert max(err) < 1.0, max(err)  # measured: 0.35°

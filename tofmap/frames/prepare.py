@@ -51,6 +51,10 @@ class FramePrepConfig:
     #: 2,500 halve ICP's time against 5,000 at the simulations' ATE within ±3 mm (TUM fr1_xyz's
     #: method 4: 2.38 → 2.45 cm; 1,500: 2.81 cm)
     source_points: int = 2500
+    #: frame k's subsample is drawn with the seed k + source_seed: runs repeat exactly, and
+    #: another value shows how much a result owes to the draw (TUM fr1_xyz's ATE moves by
+    #: ±1–2 mm: docs/registration_benchmark.md)
+    source_seed: int = 0
     normal_radius_m: float = 0.15
     normal_max_nn: int = 20
 
@@ -252,7 +256,8 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
     flat = xyz.reshape(-1, 3)
     kept_pts = flat[np.isfinite(flat[:, 2])].astype(np.float64)
     if len(kept_pts) > cfg.source_points:
-        pick = np.random.default_rng(frame.index).choice(len(kept_pts), cfg.source_points, replace=False)
+        pick = np.random.default_rng(frame.index + cfg.source_seed).choice(len(kept_pts), cfg.source_points,
+                                                                           replace=False)
         kept_pts = kept_pts[np.sort(pick)]
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kept_pts))
     return PreparedFrame(frame.index, frame.t, xyz, cloud, source, removed, frame.organised)

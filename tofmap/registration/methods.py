@@ -19,7 +19,9 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
   gated)") where ICP's translation disagrees with it beyond both their uncertainties.
   With a partial navigation prior (per-frame information on some components only,
   e.g. an accelerometer's tilt: ``tofmap.nav.tilt``) method 4 starts ICP from the
-  constant-velocity guess moved to the prior in the components it knows, and fuses
+  constant-velocity guess moved toward the prior in the components it knows, by their
+  variances (``Registrar._guess_fraction``: the constant-velocity guess's from its
+  tilt error on the frames before), and fuses
   ICP's result with the prior by their information (``tilt_prior``: "fuse"), keeps
   the prior's components exactly ("keep"), or uses the prior for the guess only
   ("guess"); the other components come from ICP as in method 3.
@@ -41,6 +43,9 @@ from tofmap.registration.icp import EXACT_INFORMATION, ROTATION_KEPT, IcpConfig,
 
 METHODS = (1, 2, 3, 4)
 BACKENDS = ("open3d", "kiss-icp")
+#: weight of each new frame in the running mean of the constant-velocity guess's tilt error
+#: (``Registrar._guess_fraction``): a memory of about the local map's ten frames
+CV_TILT_MEMORY = 0.1
 #: frames.csv source of a method-4 frame whose ICP translation the innovation gate refused
 GATED_SOURCE = "nav (icp gated)"
 
@@ -158,6 +163,7 @@ class Registrar:
             raise ValueError(f"method {cfg.method} needs navigation poses")
         self.nav, self.covered, self.on_final = nav_T_WC, covered, on_final
         self.nav_noise = nav_noise or NavNoise()
+        self.cv_tilt_var: float | None = None   # method 4, partial prior: ``_guess_fraction``
         self.local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
         self.poses: list[np.ndarray] = []
         self.rows: list[dict] = []
@@ -253,12 +259,16 @@ class Registrar:
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
         elif self.nav_information is not None:  # method 4, partial prior
-            guess = _towards(cv, nav[k], self.nav_information[k])  # every mode starts from the prior's tilt
+            guess = _towards(cv, nav[k], self.nav_information[k], self._guess_fraction(self.nav_information[k]))
             info = self._prior_information(self.nav_information[k])
             # the prior knows only some components: elsewhere ICP decides, as in method 3
             res = icp(frame.source, self.local.cloud(), guess, cfg.icp, keep_prior_where_degenerate=False,
                       prior_information=info)
             T = res.T
+            if res.accepted:  # how far the constant-velocity guess's tilt was off
+                miss = tilt_angle(cv[:3, :3], T[:3, :3]) ** 2
+                self.cv_tilt_var = miss if self.cv_tilt_var is None else (
+                    self.cv_tilt_var + CV_TILT_MEMORY * (miss - self.cv_tilt_var))
             source = "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
         else:  # method 4
             info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t)  # since the previous frame
@@ -284,6 +294,20 @@ class Registrar:
                 source = "nav+icp"
         return T, frame_row(k, frame, source, res, cov)
 
+    def _guess_fraction(self, info: np.ndarray) -> float:
+        """How far ICP's initial guess moves from the constant-velocity guess to a partial
+        prior's tilt: by their variances, σ_cv² / (σ_cv² + σ_prior²), σ_cv² the running mean
+        of the constant-velocity guess's squared tilt error against the registered poses
+        (rad²), σ_prior² from the prior's information; wholly where the tilt is kept exactly
+        (``tilt_prior`` "keep") or before any frame has been registered."""
+        if self.cfg.tilt_prior == "keep" or self.cv_tilt_var is None:
+            return 1.0
+        lam = np.linalg.eigvalsh(info[:3, :3])
+        lam = lam[lam > 1e-9 * max(float(lam.max()), 1e-300)]
+        if not len(lam):
+            return 0.0
+        var_prior = 1.0 / float(lam.mean())
+        return self.cv_tilt_var / (self.cv_tilt_var + var_prior)
 
     def _prior_information(self, info: np.ndarray) -> np.ndarray:
         """The prior's information as ``cfg.tilt_prior`` uses it."""
@@ -326,30 +350,38 @@ def _range_projector(info: np.ndarray) -> np.ndarray:
     return v @ v.T
 
 
-def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray) -> np.ndarray:
+def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: float = 1.0) -> np.ndarray:
     """``guess`` (T_WC) moved to ``prior`` in the components ``info`` informs. Rotation:
     all three informed — the prior's; two (a tilt: all but the rotation about one world
     axis n) — the smallest world rotation that makes the guess see n where the prior
     sees it (about an axis ⟂ n, so the rotation about n stays the guess's); one — the
-    rotation vector from the guess to the prior projected on it. Translation: the
-    difference projected on the informed subspace."""
+    rotation vector from the guess to the prior projected on it; of that world rotation
+    ``fraction`` (0–1) of the angle. Translation: the difference projected on the
+    informed subspace."""
     out = guess.copy()
     R_g, R_p = guess[:3, :3], prior[:3, :3]
     lam, vec = np.linalg.eigh(info[:3, :3])
     informed = lam > 1e-9 * max(float(lam.max()), 1e-300)
+    step = np.zeros(3)                                    # the world rotation (rotation vector, rad)
     if informed.all():
-        out[:3, :3] = R_p
+        step = Rotation.from_matrix(R_p @ R_g.T).as_rotvec()
     elif informed.sum() == 2:
         n = vec[:, ~informed][:, 0]                       # the axis the prior says nothing about
         seen = R_g @ (R_p.T @ n)                          # where the guess puts the prior's n
-        out[:3, :3] = up_rotation_to(seen, n) @ R_g
+        step = Rotation.from_matrix(up_rotation_to(seen, n)).as_rotvec()
     elif informed.any():
-        omega = Rotation.from_matrix(R_p @ R_g.T).as_rotvec()
         d = vec[:, informed]
-        out[:3, :3] = Rotation.from_rotvec(d @ (d.T @ omega)).as_matrix() @ R_g
+        step = d @ (d.T @ Rotation.from_matrix(R_p @ R_g.T).as_rotvec())
+    out[:3, :3] = Rotation.from_rotvec(float(np.clip(fraction, 0.0, 1.0)) * step).as_matrix() @ R_g
     if np.any(info[3:, 3:]):
         out[:3, 3] += _range_projector(info[3:, 3:]) @ (prior[:3, 3] - guess[:3, 3])
     return out
+
+
+def tilt_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle (rad) between the world's up seen from two camera rotations R_WC
+    (3 × 3): their tilt difference, blind to yaw."""
+    return float(np.arccos(np.clip(R_a[2] @ R_b[2], -1.0, 1.0)))  # Rᵀ·z is R's third row
 
 
 def up_rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
