@@ -42,8 +42,10 @@ first-pose aligned; ``–`` where the path is < 5 cm) and the end-point error (m
 body yaw after first-pose alignment, simulated recordings); wall planarity of the
 workspace map (cm, the worst of the four room walls); frames per second end to end
 (the run's wall time from opening the recording to the files written, including
-reading and preprocessing); the graph stage's share of it (pose graph + re-mapping);
-peak RSS (MB) of the run's process. After the table: the issue-4 targets, the issue-7
+reading and preprocessing); the host's CPU steal while the cell ran (% of the machine's
+CPU time given to other guests, from /proc/stat: how much of a low frames/s is a shared
+host's); the graph stage's share of the wall time (pose graph + re-mapping); peak RSS (MB) of the
+run's process. After the table: the issue-4 targets, the issue-7
 (pose graph) targets, and method 4 against method 4 + graph per recording.
 
 Clocks: every run is evaluated with the recording's *known* camera offset
@@ -301,14 +303,37 @@ def wall_planarity(map_ply: Path, T_align: np.ndarray) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------------- driver
+def host_cpu_line() -> str | None:
+    """The aggregate ``cpu`` line of /proc/stat (Linux), None elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            return f.readline()
+    except OSError:
+        return None
+
+
+def steal_percent(before: str | None, after: str | None) -> float | None:
+    """% of the CPU time between two /proc/stat ``cpu`` lines that the host gave to other
+    guests (steal: user, nice, system, idle, iowait, irq, softirq, steal are the time;
+    guest time is inside user). None where either line is missing or no time passed."""
+    if not before or not after:
+        return None
+    a, b = ([int(v) for v in line.split()[1:9]] for line in (before, after))
+    total = sum(b) - sum(a)
+    return 100.0 * (b[7] - a[7]) / total if total > 0 else None
+
+
 def _run_cell(spec: dict) -> dict:
     spec_json = json.dumps(spec)
+    before = host_cpu_line()
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "_run", spec_json], capture_output=True,
                           text=True, timeout=RUN_TIMEOUT_S, env={**os.environ, "PYTHONWARNINGS": "ignore"})
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["?"]
         return {"error": tail[0][:160]}
-    return json.loads((Path(spec["out"]) / "summary.json").read_text())
+    summary = json.loads((Path(spec["out"]) / "summary.json").read_text())
+    summary["host_steal_percent"] = steal_percent(before, host_cpu_line())
+    return summary
 
 
 def _fmt(v, spec: str, dash: str = "–") -> str:
@@ -345,7 +370,8 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
             if "error" in s:
                 row["note"] = "failed: " + s["error"]
             else:
-                row.update(frames=s["frames"], fps=s["frames_per_second"], rss=s["peak_rss_mb"], note="")
+                row.update(frames=s["frames"], fps=s["frames_per_second"], rss=s["peak_rss_mb"], note="",
+                           steal=s.get("host_steal_percent"))
                 if rec is not None:
                     ev = evaluate(out, rec)
                     row.update({k: ev[k] for k in ("ate", "ate_flag", "drift", "end_m", "yaw", "map")})
@@ -369,13 +395,14 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
             rows.append(row)
             log(f"  {r['name']:<18} {label:<16} ATE {_fmt(row.get('ate'), '.4f')}{row.get('ate_flag', '')} m  "
                 f"drift {_fmt(row.get('drift'), '.2f')} %  {_fmt(row.get('fps'), '.1f')} frames/s  "
-                f"{_fmt(row.get('rss'), '.0f')} MB  ({row['wall_s']:.0f} s) {row.get('note', '')}")
+                f"steal {_fmt(row.get('steal'), '.0f')} %  {_fmt(row.get('rss'), '.0f')} MB  ({row['wall_s']:.0f} s) "
+                f"{row.get('note', '')}")
     return rows
 
 
 COLUMNS = ["recording", "size", "method", "frames", "ATE RMSE m", "drift %", "end err m", "end yaw err °",
-           "walls cm (max)", "map acc. cm mean/p90", "complete % 2/5 cm", "frames/s", "graph % of time", "peak MB",
-           "note"]
+           "walls cm (max)", "map acc. cm mean/p90", "complete % 2/5 cm", "frames/s", "host steal %",
+           "graph % of time", "peak MB", "note"]
 
 
 def table_rows(rows: list[dict]) -> list[list[str]]:
@@ -388,7 +415,8 @@ def table_rows(rows: list[dict]) -> list[list[str]]:
                     _fmt(r.get("ate"), ".4f", "") + r.get("ate_flag", ""), _fmt(r.get("drift"), ".2f"),
                     _fmt(r.get("end_m"), ".3f"), _fmt(r.get("yaw"), ".2f"),
                     _fmt(100 * r["walls_max"] if "walls_max" in r else None, ".1f"), acc, complete,
-                    _fmt(r.get("fps"), ".1f", ""), _fmt(100 * r["graph"]["share"] if "graph" in r else None, ".0f"),
+                    _fmt(r.get("fps"), ".1f", ""), _fmt(r.get("steal"), ".0f"),
+                    _fmt(100 * r["graph"]["share"] if "graph" in r else None, ".0f"),
                     _fmt(r.get("rss"), ".0f", ""), r.get("note", "")])
     return out
 
@@ -455,10 +483,14 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
     small = [x for x in rows if x.get("size") == "224×171" and x["method"].startswith("method") and "fps" in x
              and x["method"] != GRAPH and not x["recording"].startswith("memory")]
     if small:
-        slow = [f"{x['recording']} {x['method']} {x['fps']:.1f}" for x in small if x["fps"] < 20]
+        slow = [f"{x['recording']} {x['method']} {x['fps']:.1f}"
+                + (f" (steal {x['steal']:.0f} %)" if x.get("steal") is not None else "") for x in small if x["fps"] < 20]
+        steal = [x["steal"] for x in small if x.get("steal") is not None]
         lines.append(f"≥ 20 frames/s end to end for 224×171 frames (methods 1-4, {len(small)} cells): "
                      f"min {min(x['fps'] for x in small):.1f} -> {verdict(not slow)}"
-                     + (f"; below: {', '.join(slow)}" if slow else ""))
+                     + (f"; below: {', '.join(slow)}" if slow else "")
+                     + (f"; the host took {max(steal):.0f} % of the CPU time at most in these cells (steal)"
+                        if steal else ""))
     for rec in recs:
         if rec.get("evaluate") is False:
             continue

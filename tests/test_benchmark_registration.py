@@ -3,6 +3,7 @@ on rows made up here (the benchmark itself is run by hand: `--quick` for a smoke
 from __future__ import annotations
 
 import importlib.util
+import time
 from pathlib import Path
 
 import pytest
@@ -79,3 +80,27 @@ def test_tum_verdict_is_the_default_runs_and_the_seed_spread_is_printed_beside_i
     assert [c for c in labels if "seed" in c] == ["method 3, seed 1000", "method 3, seed 2000",
                                                    "method 4, seed 1000", "method 4, seed 2000"]
     assert not [c for c in [c for c, _ in bench._cells(True)] if "seed" in c]  # the simulations: the default only
+
+
+def test_host_steal_is_the_share_of_cpu_time_between_two_proc_stat_lines(bench):
+    before = "cpu  1000 0 100 5000 10 0 5 200 0 0\n"
+    after = "cpu  1550 0 150 5300 10 0 5 300 0 0\n"      # 1,000 ticks passed, 100 of them stolen
+    assert bench.steal_percent(before, after) == pytest.approx(10.0)
+    assert bench.steal_percent(None, after) is None and bench.steal_percent(before, before) is None
+    line = bench.host_cpu_line()
+    if line is not None:                                   # Linux: the real line parses
+        time.sleep(0.05)
+        share = bench.steal_percent(line, bench.host_cpu_line())
+        assert line.startswith("cpu ") and (share is None or 0.0 <= share <= 100.0)
+
+
+def test_frames_per_second_verdict_names_the_slow_cells_and_the_hosts_steal(bench):
+    cells = [{"recording": "hallway", "method": "method 3", "size": "224×171", "fps": 18.7, "steal": 21.0},
+             {"recording": "hallway", "method": "method 4", "size": "224×171", "fps": 26.0, "steal": 2.0},
+             {"recording": "workspace", "method": "method 2", "size": "224×171", "fps": 25.0}]
+    line = next(ln for ln in bench.targets(cells, [{"name": "hallway"}, {"name": "workspace"}]) if "≥ 20" in ln)
+    assert "(methods 1-4, 3 cells): min 18.7 -> NOT met" in line
+    assert "below: hallway method 3 18.7 (steal 21 %)" in line
+    assert line.endswith("the host took 21 % of the CPU time at most in these cells (steal)")
+    table = bench.format_table(cells, markdown=True).splitlines()
+    assert "| host steal % |" in table[0] and "| 18.7 | 21 |" in table[2] and "| 25.0 | – |" in table[4]
