@@ -303,7 +303,7 @@ class Registrar:
         if self.cfg.tilt_prior == "keep" or self.cv_tilt_var is None:
             return 1.0
         lam = np.linalg.eigvalsh(info[:3, :3])
-        lam = lam[lam > 1e-9 * max(float(lam.max()), 1e-300)]
+        lam = lam[_informed(lam)]
         if not len(lam):
             return 0.0
         var_prior = 1.0 / float(lam.mean())
@@ -343,10 +343,15 @@ def innovation_gate(res: IcpResult, prior: np.ndarray, weight_info_t: np.ndarray
     return float(z @ np.linalg.solve(s, z)), dof, float(chi2.ppf(quantile, dof))
 
 
+def _informed(lam: np.ndarray) -> np.ndarray:
+    """Which eigenvalues of an information matrix inform (above 1e-9 of the largest)."""
+    return lam > 1e-9 * max(float(lam.max()), 1e-300)
+
+
 def _range_projector(info: np.ndarray) -> np.ndarray:
     """Projector (6 × 6) onto the components an information matrix informs."""
     lam, vec = np.linalg.eigh(info)
-    v = vec[:, lam > 1e-9 * max(float(lam.max()), 1e-300)]
+    v = vec[:, _informed(lam)]
     return v @ v.T
 
 
@@ -361,7 +366,7 @@ def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: f
     out = guess.copy()
     R_g, R_p = guess[:3, :3], prior[:3, :3]
     lam, vec = np.linalg.eigh(info[:3, :3])
-    informed = lam > 1e-9 * max(float(lam.max()), 1e-300)
+    informed = _informed(lam)
     step = np.zeros(3)                                    # the world rotation (rotation vector, rad)
     if informed.all():
         step = Rotation.from_matrix(R_p @ R_g.T).as_rotvec()
