@@ -44,7 +44,8 @@ workspace map (cm, the worst of the four room walls); frames per second end to e
 (the run's wall time from opening the recording to the files written, including
 reading and preprocessing); the host's CPU steal while the cell ran (% of the machine's
 CPU time given to other guests, from /proc/stat: how much of a low frames/s is a shared
-host's); the graph stage's share of the wall time (pose graph + re-mapping); peak RSS (MB) of the
+host's); the graph stage's share of the wall time (pose graph + the map built at the corrected poses:
+``--global`` maps once, after the graph); peak RSS (MB) of the
 run's process. After the table: the issue-4 targets, the issue-7
 (pose graph) targets, and method 4 against method 4 + graph per recording.
 
@@ -249,12 +250,13 @@ def graph_stats(out: Path, summary: dict) -> dict:
     doc = json.loads((out / "loops.json").read_text())
     loops = doc["loops"]
     t = summary["timings_s"]
-    graph_s = t.get("pose_graph", 0.0) + t.get("re-mapping", 0.0)
+    remap_s = t.get("re-mapping", 0.0) + t.get("mapping", 0.0)   # "mapping": the map built once, after the graph
+    graph_s = t.get("pose_graph", 0.0) + remap_s
     return {"keyframes": len(doc["keyframes"]), "candidates": len(loops),
             "accepted": sum(lp["accepted"] for lp in loops),
             "rejected_icp": sum(not lp["verified"] for lp in loops),
             "rejected_optimiser": sum(lp["verified"] and not lp["kept_by_optimiser"] for lp in loops),
-            "graph_s": graph_s, "remap_s": t.get("re-mapping", 0.0), "wall_s": summary["wall_time_s"],
+            "graph_s": graph_s, "remap_s": remap_s, "wall_s": summary["wall_time_s"],
             "share": graph_s / summary["wall_time_s"]}
 
 
@@ -371,7 +373,7 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
                 row["note"] = "failed: " + s["error"]
             else:
                 row.update(frames=s["frames"], fps=s["frames_per_second"], rss=s["peak_rss_mb"], note="",
-                           steal=s.get("host_steal_percent"))
+                           steal=s.get("host_steal_percent"), run_s=s.get("wall_time_s"))
                 if rec is not None:
                     ev = evaluate(out, rec)
                     row.update({k: ev[k] for k in ("ate", "ate_flag", "drift", "end_m", "yaw", "map")})
@@ -537,15 +539,13 @@ def graph_targets(rows: list[dict], recs: list[dict]) -> list[str]:
         d = r.get("drift")
         lines.append(f"[7] hallway {GRAPH} end-point drift < 0.3 % of the path: {_fmt(d, '.2f')} % -> "
                      f"{verdict(None if d is None else d < 0.3)}")
-        gs = r.get("graph")
-        if gs:
-            rest = gs["wall_s"] - gs["graph_s"]
-            added = gs["graph_s"] / rest if rest > 0 else None
-            lines.append(f"[7] hallway ({r['frames']} frames): the graph stage (pose graph "
-                         f"{gs['graph_s'] - gs['remap_s']:.1f} s + re-mapping {gs['remap_s']:.1f} s) adds < 30 % "
-                         "to the rest of the run: "
-                         f"{_fmt(None if added is None else 100 * added, '.0f')} % of {rest:.1f} s -> "
-                         f"{verdict(None if added is None else added < 0.30)}")
+        gs, base = r.get("graph"), (_get(rows, "hallway", "method 4") or {}).get("run_s")
+        if gs and base:
+            added = (gs["wall_s"] - base) / base
+            lines.append(f"[7] hallway ({r['frames']} frames): {GRAPH} ({gs['wall_s']:.1f} s; pose graph "
+                         f"{gs['graph_s'] - gs['remap_s']:.1f} s, then the map at the corrected poses "
+                         f"{gs['remap_s']:.1f} s) adds < 30 % to method 4's run ({base:.1f} s, same run): "
+                         f"{100 * added:.0f} % -> {verdict(added < 0.30)}")
     if "flight" in names:
         a, b = (_get(rows, "flight", "method 4") or {}).get("ate"), g("flight").get("ate")
         below = None if a is None or b is None or a <= 0 else 1.0 - b / a

@@ -19,16 +19,17 @@ def bench():
     return mod
 
 
-def rows(bench, flight_graph_ate: float, hallway_graph_s: float):
+def rows(bench, flight_graph_ate: float, hallway_graph_wall_s: float):
+    """Made-up cells; the hallway's method 4 run took 80 s, its graph cell ``hallway_graph_wall_s``."""
     g = bench.GRAPH
-    graph = lambda graph_s: {"graph_s": graph_s, "remap_s": 0.0, "wall_s": 100.0, "share": graph_s / 100.0,  # noqa: E731
-                             "accepted": 2, "candidates": 3}
+    graph = lambda graph_s, wall_s=100.0: {"graph_s": graph_s, "remap_s": 5.0, "wall_s": wall_s,  # noqa: E731
+                                           "share": graph_s / wall_s, "accepted": 2, "candidates": 3}
     return [
         {"recording": "workspace", "method": "method 4", "yaw": 0.4, "fps": 20.0},
         {"recording": "workspace", "method": g, "yaw": 0.2, "fps": 15.0, "graph": graph(10.0)},
-        {"recording": "hallway", "method": "method 4", "drift": 0.6, "fps": 20.0},
+        {"recording": "hallway", "method": "method 4", "drift": 0.6, "fps": 20.0, "run_s": 80.0},
         {"recording": "hallway", "method": g, "drift": 0.4, "frames": 900, "fps": 15.0,
-         "graph": graph(hallway_graph_s)},
+         "graph": graph(20.0, hallway_graph_wall_s)},
         {"recording": "flight", "method": "method 4", "ate": 0.020, "fps": 20.0},
         {"recording": "flight", "method": g, "ate": flight_graph_ate, "fps": 15.0, "graph": graph(10.0)},
         {"recording": "tum fr1_xyz", "method": g, "ate": 0.020, "fps": 10.0, "graph": graph(5.0)},
@@ -40,25 +41,25 @@ RECS = [{"name": n} for n in ("workspace", "hallway", "flight", "tum fr1_xyz", "
 
 
 def test_issue_7_targets_are_judged_from_the_graph_cells(bench):
-    lines = bench.graph_targets(rows(bench, 0.0130, 20.0), RECS)
+    lines = bench.graph_targets(rows(bench, 0.0130, 100.0), RECS)
     verdict = {ln.split(":")[0]: ln.rsplit("-> ", 1)[1] for ln in lines}
     assert verdict == {"[7] workspace method 4 + graph yaw error after the full turn < 0.3°": "met",
                        "[7] hallway method 4 + graph end-point drift < 0.3 % of the path": "NOT met",
-                       "[7] hallway (900 frames)": "met",          # 20 s on top of 80 s: 25 %
+                       "[7] hallway (900 frames)": "met",          # 100 s against method 4's 80 s: 25 %
                        "[7] flight method 4 + graph ATE ≥ 30 % below method 4": "met",   # 35 % below
                        "[7] tum fr1_xyz": "NOT met",
                        "[7] door-loop method 4 + graph": "met"}
-    assert any("25 % of 80.0 s" in ln for ln in lines) and any("(35 % below)" in ln for ln in lines)
-    worse = bench.graph_targets(rows(bench, 0.0150, 25.0), RECS)   # 25 % below; 25 s on 75 s: 33 %
+    assert any("(80.0 s, same run): 25 %" in ln for ln in lines) and any("(35 % below)" in ln for ln in lines)
+    worse = bench.graph_targets(rows(bench, 0.0150, 105.0), RECS)   # 25 % below; 105 s on 80 s: 31 %
     assert sum(ln.endswith("NOT met") for ln in worse) == 4
-    unclosed = rows(bench, 0.0130, 20.0)
+    unclosed = rows(bench, 0.0130, 100.0)
     unclosed[-1]["graph"]["accepted"] = 0      # 3 cm at the end, but no loop closed: not the target
     door = bench.graph_targets(unclosed, RECS)[-1]
     assert "(0 closures accepted)" in door and door.endswith("NOT met")
 
 
 def test_comparison_has_a_line_per_recording_with_both_cells(bench):
-    lines = bench.graph_comparison(rows(bench, 0.0130, 20.0))
+    lines = bench.graph_comparison(rows(bench, 0.0130, 100.0))
     assert [ln.split()[0] for ln in lines] == ["workspace", "hallway", "flight"]   # tum, door-loop: no method 4 row
     assert "ATE 0.0200 → 0.0130 m" in lines[2] and "frames/s 20.0 → 15.0" in lines[2]
     assert "loops 2/3" in lines[2] and "20 % of the run" in lines[1]

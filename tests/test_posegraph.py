@@ -308,6 +308,15 @@ def test_cli_register_global(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert "pose_graph" in summary["timings_s"]
     assert "loop_with" in (out / "frames.csv").read_text().splitlines()[0]
+    assert doc["walls"]["walls"] > 0 and any("wall directions:" in n for n in summary["notes"])
+    assert "mapping" in summary["timings_s"] and (out / "map.ply").stat().st_size > 10_000  # mapped once, after
+    cmd = [sys.executable, str(root / "cli.py"), "register", str(rec), "--method", "1", "--mesh", "none"]
+    r = subprocess.run(cmd + ["-o", str(tmp_path / "plain"), "--global", "--no-walls"], capture_output=True, text=True,
+                       cwd=root)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "plain" / "loops.json").read_text())["walls"]["edges"] == 0
+    r = subprocess.run(cmd + ["-o", str(tmp_path / "bad"), "--no-walls"], capture_output=True, text=True, cwd=root)
+    assert r.returncode == 2 and "--no-walls needs --global" in r.stderr
 
 
 TUM_FR1 = SHARED / "tum_fr1_xyz_a"
@@ -341,3 +350,29 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
     assert error_m(T_c2f) > 0.1                          # the look-alike the coarse stage leads to
     T, fitness, rmse = refine_icp(source, target, init, cfg)
     assert error_m(T) < 0.02 and fitness > 0.7 and rmse < 0.03
+
+
+@pytest.mark.slow
+def test_keyframes_kept_during_the_registration_are_those_picked_afterwards(tmp_path):
+    """``register_to_folder --global`` keeps the keyframes as the registration hands over
+    its final poses (segments stitched) and maps once, after the graph: the same graph
+    result as keyframes re-read afterwards, and a full map."""
+    from tofmap.graph.run import globally_consistent, keyframe_collector, optimise_run
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.pipeline import MapConfig, register_recording
+
+    rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=40, still_s=2.0))
+    reg_cfg, map_cfg = RegistrationConfig(method=4, segment=15), MapConfig(mesh="none")
+    cfg = GraphConfig(keyframe_max_gap=3)
+    collected = keyframe_collector(cfg)
+    run = register_recording(rec, reg_cfg, map_cfg, progress=False, keyframes=collected, build_map=False)
+    kf = select_keyframes(run.trajectory.matrices(), cfg.keyframe_max_gap, cfg.keyframe_translation_m,
+                          cfg.keyframe_rotation_rad)
+    assert sorted(collected.kept) == kf[:-1].tolist() or sorted(collected.kept) == kf.tolist()
+    assert all(collected.get(int(k)) is not None for k in kf)          # the last frame too
+    kept = optimise_run(rec, run, cfg, reg_cfg, collected=collected)
+    reread = optimise_run(rec, run, cfg, reg_cfg)
+    np.testing.assert_allclose(kept.trajectory.matrices(), reread.trajectory.matrices(), atol=1e-9)
+    assert kept.walls == reread.walls and kept.walls["walls"] > 0
+    new, _ = globally_consistent(rec, run, reg_cfg, map_cfg, cfg, collected=collected, map_built=False)
+    assert "mapping" in new.timings_s and len(new.map_cloud().points) > 1000

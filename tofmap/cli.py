@@ -115,10 +115,13 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
 @click.option("--global", "global_graph", is_flag=True,
-              help="After registration, optimise a pose graph of keyframes with navigation, ICP and loop-closure "
-                   "edges and re-map at the corrected poses (docs/posegraph.md); also writes loops.json. Off by "
-                   "default: it pays off on recordings that come back to where they have been, and takes ~40-50 %% "
-                   "of the run where it finds loops.")
+              help="After registration, optimise a pose graph of keyframes with navigation, ICP, loop-closure "
+                   "and wall-direction edges, and map at the corrected poses (docs/posegraph.md); also writes "
+                   "loops.json. Off by default: it makes TUM's hand-held desk sequence worse, and costs 13-50 %% "
+                   "more time.")
+@click.option("--no-walls", is_flag=True,
+              help="With --global: no wall-direction edges (walls seen again, or parallel or perpendicular to "
+                   "one seen before, fix the heading). For buildings whose walls are neither.")
 @_knn_options
 @click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
               help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
@@ -136,13 +139,16 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @_format_option
 @_lenient_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, estimate_time_offset: bool, global_graph: bool, knn_k: int, knn_radius: float,
+             time_offset: float | None, estimate_time_offset: bool, global_graph: bool, no_walls: bool, knn_k: int,
+             knn_radius: float,
              map_kind: str, voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
              fmt: str | None, lenient: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
+    from tofmap.graph.optimise import GraphConfig
     from tofmap.graph.run import register_to_folder
+    from tofmap.graph.walls import WallConfig
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
     from tofmap.read.recording import open_recording
@@ -151,6 +157,8 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
 
     if estimate_time_offset and time_offset is not None:
         raise click.UsageError("--estimate-time-offset and --time-offset exclude each other")
+    if no_walls and not global_graph:
+        raise click.UsageError("--no-walls needs --global")
     started = time.perf_counter()
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
@@ -159,7 +167,8 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     done = register_to_folder(recording, out, cfg, map_cfg, NavConfig(method=nav_method), calibration,
-                              estimate_time_offset=estimate_time_offset, global_graph=global_graph, started=started)
+                              estimate_time_offset=estimate_time_offset, global_graph=global_graph,
+                              graph_cfg=GraphConfig(walls=WallConfig(enabled=not no_walls)), started=started)
     if done.time_offset is not None:
         from tofmap.sync_offset import format_time_offset
 

@@ -96,14 +96,17 @@ class PreparedFrames:
     #: which pickling would copy whole): those use the thread
     process_max_source_bytes = 8 * 2 ** 20
 
-    def __init__(self, frames, frame_cfg: FramePrepConfig, ahead: int = 3):
-        self.frames, self.frame_cfg, self.n = frames, frame_cfg, len(frames)
+    def __init__(self, frames, frame_cfg: FramePrepConfig, ahead: int = 3, indices: list[int] | None = None):
+        """``indices``: the frames to prepare, in this order (default: all)."""
+        self.frames, self.frame_cfg = frames, frame_cfg
+        self.order = list(range(len(frames))) if indices is None else [int(i) for i in indices]
+        self.n = len(self.order)
         self.proc: subprocess.Popen | None = None
         self.pool: ThreadPoolExecutor | None = None
         self.pending: deque = deque()        # frame indices (process) or futures (thread)
         self._job_writer: threading.Thread | None = None
         self._job_error: BaseException | None = None
-        first = list(range(min(ahead, self.n)))
+        first = self.order[:ahead]
         if self.n >= self.process_min_frames:
             job = _job_for_worker(frames, frame_cfg, self.process_max_source_bytes)
             if job is not None:
@@ -187,7 +190,7 @@ class PreparedFrames:
     def __iter__(self) -> Iterator[PreparedFrame]:
         while self.pending:
             if self.next < self.n:
-                self._request(self.next)
+                self._request(self.order[self.next])
                 self.next += 1
             yield self._receive()
 

@@ -57,6 +57,9 @@ class FramePrepConfig:
     source_seed: int = 0
     normal_radius_m: float = 0.15
     normal_max_nn: int = 20
+    #: False: the kept points only (``xyz``, all a map needs), without the normals, the
+    #: voxel cloud and ICP's source subsample (empty clouds); organised frames only
+    clouds: bool = True
 
 
 @dataclass
@@ -233,6 +236,10 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
             keep &= ~edge
         kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
         removed["knn"] = int((keep & ~kept).sum())
+        if not cfg.clouds:
+            xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
+            empty = o3d.geometry.PointCloud()
+            return PreparedFrame(frame.index, frame.t, xyz, empty, o3d.geometry.PointCloud(), removed, True)
         normals = organised_normals(frame.xyz)
         good_n = kept & np.isfinite(normals).all(axis=-1)
         xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)

@@ -16,6 +16,10 @@ i's camera) and Λ over the twist in j's frame (tofmap.graph.information).
   (μ / (μ + eᵀΛe))², e its residual after optimisation, and open3d drops those below
   ``edge_prune_threshold``; μ is ``loop_chi2``: a loop whose Mahalanobis residual
   eᵀΛe exceeds it is rejected.
+- Wall directions (tofmap.graph.walls), where the world's z is up: vertical planes
+  seen again, or parallel or perpendicular to one seen before, tie a keyframe's
+  heading to earlier ones; information on the rotation about the vertical only,
+  ``uncertain`` like the loops.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ from tqdm import tqdm
 
 from tofmap.graph.information import point_to_plane_information
 from tofmap.graph.loops import LoopConfig, LoopResult, find_candidates, verify
+from tofmap.graph.walls import WallConfig, wall_edges
 from tofmap.nav.estimate import NavResult
 from tofmap.nav.noise import NavNoise
 from tofmap.trajectory import Trajectory
@@ -62,12 +67,14 @@ class GraphConfig:
     loop_chi2: float = 22.5
     edge_prune_threshold: float = 0.25
     loops: LoopConfig = field(default_factory=LoopConfig)
+    walls: WallConfig = field(default_factory=WallConfig)
 
 
 @dataclass
 class GraphResult:
     """Corrected camera poses of every frame, the keyframes (frame indices), their poses
-    before and after, one report per loop candidate, timings and notes."""
+    before and after, one report per loop candidate, the wall-direction edges' counts
+    (walls, families, edges, kept by the optimiser), timings and notes."""
 
     trajectory: Trajectory
     keyframes: np.ndarray
@@ -75,12 +82,18 @@ class GraphResult:
     keyframe_poses_after: np.ndarray
     loops: list[dict]
     nav_noise: NavNoise | None
+    walls: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     @property
     def accepted_loops(self) -> list[dict]:
         return [lp for lp in self.loops if lp["accepted"]]
+
+    @property
+    def moved(self) -> bool:
+        """Whether the optimiser ran: an accepted loop or a kept wall edge."""
+        return bool(self.accepted_loops) or self.walls.get("kept", 0) > 0
 
 
 def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
@@ -127,13 +140,16 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
                        nav_poses: np.ndarray | None = None, nav_covered: np.ndarray | None = None,
                        nav_noise: NavNoise | None = None, fov_deg: tuple[float, float] = (62.0, 45.0),
                        range_m: tuple[float, float] = (0.1, 4.0), extra_loops: list[LoopResult] | None = None,
+                       wall_points: list[tuple[np.ndarray, np.ndarray | None]] | None = None,
                        progress: bool = False) -> GraphResult:
     """The graph stage on frames in memory: ``t`` (N,) s, ``poses`` (N, 4, 4) T_WC,
     ``keyframes`` frame indices with their camera-frame ``clouds``; navigation camera
     poses (N, 4, 4) with their covered mask and noise model add navigation information
     to the odometry edges. ``extra_loops``: loop constraints given from outside (e.g.
     marked by hand, with their information) — not verified by ICP, the optimiser alone
-    judges them."""
+    judges them. ``wall_points``: each keyframe's points and normals for the wall search
+    (``tofmap.graph.walls.block_points``, camera frame), where the world's z is up (a
+    navigation with tilt); None: no wall-direction edges."""
     timings: dict[str, float] = {}
     notes: list[str] = []
     t0 = time.perf_counter()
@@ -169,17 +185,30 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
             graph.edges.append(reg.PoseGraphEdge(c.j, c.i, r.T_ij, r.information, uncertain=True))
     timings["loop_closures"] = time.perf_counter() - t1
 
+    t_walls = time.perf_counter()
+    # μ's scale: the odometry and loop edges (the wall edges carry no translation information)
+    mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges])) if graph.edges else 1.0
+    use_walls = wall_points is not None and cfg.walls.enabled
+    walls_edges, walls, families = wall_edges(kf_poses, wall_points, cfg.walls) if use_walls else ([], [], 0)
+    for w in walls_edges:
+        graph.edges.append(reg.PoseGraphEdge(w.j, w.i, w.T_ij, w.information, uncertain=True))
+    timings["wall_edges"] = time.perf_counter() - t_walls
+
     t2 = time.perf_counter()
     surviving: dict[tuple[int, int], float] = {}
-    if loop_info:
-        mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges]))
+    kept_walls = 0
+    if loop_info or walls_edges:
         option = reg.GlobalOptimizationOption(max_correspondence_distance=1.0,
                                               edge_prune_threshold=cfg.edge_prune_threshold,
                                               preference_loop_closure=cfg.loop_chi2 / mean_info, reference_node=0)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
                                     reg.GlobalOptimizationConvergenceCriteria(), option)
-        surviving = {(e.source_node_id, e.target_node_id): float(e.confidence) for e in graph.edges if e.uncertain}
+        # open3d removes the pruned edges; a wall edge has no translation information
+        is_wall = [e.uncertain and not np.asarray(e.information)[3:, 3:].any() for e in graph.edges]
+        surviving = {(e.source_node_id, e.target_node_id): float(e.confidence)
+                     for e, wall in zip(graph.edges, is_wall) if e.uncertain and not wall}
+        kept_walls = int(sum(is_wall))
     after = np.stack([np.asarray(n.pose) for n in graph.nodes])
     timings["optimisation"] = time.perf_counter() - t2
 
@@ -201,9 +230,15 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
             "correction_deg": float(np.degrees(Rotation.from_matrix(asked[:3, :3]).magnitude())),
         })
     if not loop_info:
-        notes.append(f"no verified loop closure among {len(results)} candidates: poses unchanged")
+        notes.append(f"no verified loop closure among {len(results)} candidates")
+    wall_counts = {"walls": len(walls), "families": families, "edges": len(walls_edges), "kept": kept_walls}
+    if use_walls:
+        notes.append(f"wall directions: {len(walls)} walls in {families} families, {kept_walls} of "
+                     f"{len(walls_edges)} wall-direction edges kept by the optimiser")
+    if not loop_info and not walls_edges:
+        notes.append("nothing to optimise: poses unchanged")
     t3 = time.perf_counter()
     corrected = spread_corrections(poses, t, keyframes, kf_poses, after)
     timings["spread"] = time.perf_counter() - t3
     return GraphResult(Trajectory.from_matrices(t, corrected), keyframes, kf_poses, after, report, nav_noise,
-                       timings, notes)
+                       wall_counts, timings, notes)

@@ -19,8 +19,10 @@ from tqdm import tqdm
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.frames.prefetch import PreparedFrames
-from tofmap.graph.keyframes import keyframe_clouds, select_keyframes
+from tofmap.frames.prepare import prepare_frame
+from tofmap.graph.keyframes import KeyframeCollector, prepared_keyframes, select_keyframes
 from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
+from tofmap.graph.walls import wall_search_points
 from tofmap.mapping.mesh import TsdfMesher
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
@@ -36,8 +38,10 @@ LOOPS_FILE = "loops.json"
 
 
 def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None = None,
-                 reg_cfg: RegistrationConfig | None = None, progress: bool = False) -> GraphResult:
-    """Keyframes of ``run.trajectory``, their clouds prepared from ``rec`` as the
+                 reg_cfg: RegistrationConfig | None = None, progress: bool = False,
+                 collected: KeyframeCollector | None = None) -> GraphResult:
+    """Keyframes of ``run.trajectory``, their clouds as ``collected`` kept them during the
+    registration (``keyframe_collector``) or else prepared from ``rec`` as the
     registration prepared them (``reg_cfg.frames``), odometry edges with ICP and (where
     ``run.nav`` covers both keyframes) navigation information, loop closures, the
     optimisation, and the corrected poses of every frame."""
@@ -50,14 +54,21 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
                           path=rec.path)
     t0 = time.perf_counter()
     keyframes = select_keyframes(poses, cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad)
-    clouds = keyframe_clouds(rec, keyframes, reg_cfg.frames, progress)
+    gravity_aligned = run.nav is not None and "tilt" in run.nav.known
+    kept = {int(k): collected.get(int(k)) for k in keyframes} if collected is not None else {}
+    missing = [int(k) for k in keyframes if kept.get(int(k)) is None]
+    for prepared in prepared_keyframes(rec, missing, reg_cfg.frames, progress):
+        kept[prepared.index] = (prepared.cloud, wall_search_points(prepared, cfg.walls.block_px))
+    clouds = [kept[int(k)][0] for k in keyframes]
+    wall_points = [kept[int(k)][1] for k in keyframes]
     t_clouds = time.perf_counter() - t0
     # navigation edges need positions: a tilt-only prior has none
     nav = run.nav if run.nav is not None and "position" in run.nav.known and run.nav_poses is not None else None
     nav_poses, covered = (run.nav_poses, run.nav_covered) if nav is not None else (None, None)
     noise = nav_noise_from(nav, cfg) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
-                                tuple(rec.camera.fov_deg), tuple(rec.camera.range_m), progress=progress)
+                                tuple(rec.camera.fov_deg), tuple(rec.camera.range_m),
+                                wall_points=wall_points if gravity_aligned else None, progress=progress)
     result.timings_s = {"keyframe_clouds": t_clouds, **result.timings_s}
     if noise is None:
         result.notes.append("no navigation: odometry edges carry ICP information only")
@@ -86,33 +97,72 @@ def graph_frames(frames: pd.DataFrame, before: np.ndarray, result: GraphResult) 
     return out
 
 
+#: in re-mapping every REMAP_IN_CALLER-th frame is prepared in the caller's process and
+#: the others by the worker: the worker's share of reading and preparing is then about
+#: the caller's share plus its integration into the map, so both cores stay busy
+REMAP_IN_CALLER = 3
+
+
+def remap_worker(rec: Recording, reg_cfg: RegistrationConfig | None = None) -> PreparedFrames:
+    """The frame-preparation worker of ``rebuild_map`` (its frames, without the
+    registration's clouds); started ahead of the pose graph, its start-up overlaps it."""
+    reg_cfg = reg_cfg or RegistrationConfig()
+    n = 0 if rec.frames is None else len(rec.frames)
+    return PreparedFrames(rec.frames, replace(reg_cfg.frames, clouds=False),
+                          indices=[k for k in range(n) if k % REMAP_IN_CALLER != REMAP_IN_CALLER - 1])
+
+
 def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = None,
-                reg_cfg: RegistrationConfig | None = None, progress: bool = False
-                ) -> tuple[VoxelMap, TsdfMesher | None, list[str]]:
+                reg_cfg: RegistrationConfig | None = None, progress: bool = False,
+                worker: PreparedFrames | None = None) -> tuple[VoxelMap, TsdfMesher | None, list[str]]:
     """The voxel map and mesher of every frame of ``rec`` re-prepared (``reg_cfg.frames``)
-    and integrated at ``poses`` (N, 4, 4, T_WC), as the registration maps them; and notes."""
+    and integrated at ``poses`` (N, 4, 4, T_WC), as the registration maps them (organised
+    frames without the registration's clouds: the map uses the kept points only); and
+    notes. ``worker``: ``remap_worker(rec, reg_cfg)`` started earlier (closed here)."""
     map_cfg = map_cfg or MapConfig()
     reg_cfg = reg_cfg or RegistrationConfig()
     if rec.frames is None or len(rec.frames) != len(poses):
+        if worker is not None:
+            worker.close()
         raise TofmapError(f"{len(poses)} poses for {0 if rec.frames is None else len(rec.frames)} frames",
                           path=rec.path)
     notes: list[str] = []
     vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
-    with PreparedFrames(rec.frames, reg_cfg.frames) as frames:
-        for k, prepared in enumerate(tqdm(frames, desc="re-mapping", unit="frame", disable=not progress,
-                                          mininterval=0.5)):
+    frame_cfg = replace(reg_cfg.frames, clouds=False)
+    with worker or remap_worker(rec, reg_cfg) as frames:
+        from_worker = iter(frames)
+        for k in tqdm(range(len(poses)), desc="re-mapping", unit="frame", disable=not progress, mininterval=0.5):
+            in_caller = k % REMAP_IN_CALLER == REMAP_IN_CALLER - 1
+            prepared = prepare_frame(rec.frames[k], frame_cfg) if in_caller else next(from_worker)
             integrate([prepared], poses[k:k + 1])
     return vmap, mesher, notes
 
 
+def keyframe_collector(cfg: GraphConfig | None = None) -> KeyframeCollector:
+    """A ``KeyframeCollector`` with the graph's keyframe settings, for ``register_recording``."""
+    cfg = cfg or GraphConfig()
+    return KeyframeCollector(cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad,
+                             cfg.walls.block_px)
+
+
 def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: RegistrationConfig, map_cfg: MapConfig,
-                        cfg: GraphConfig | None = None, progress: bool = False) -> tuple[RegistrationRun, GraphResult]:
+                        cfg: GraphConfig | None = None, progress: bool = False,
+                        collected: KeyframeCollector | None = None,
+                        map_built: bool = True) -> tuple[RegistrationRun, GraphResult]:
     """``run`` after the pose graph: corrected trajectory, the per-frame table with the
     graph's columns (``graph_frames``), the map re-built at the corrected poses (kept
-    when no loop was accepted: the poses did not change), timings and notes added."""
+    when the optimiser did not run: the poses did not change), timings and notes added.
+    ``collected``: the keyframes kept during the registration; ``map_built`` False: the
+    registration left the map empty (``register_recording(build_map=False)``), so it is
+    built here in any case (timing "mapping" instead of "re-mapping")."""
     t0 = time.perf_counter()
     before = run.trajectory.matrices()
-    result = optimise_run(rec, run, cfg, reg_cfg, progress)
+    worker = remap_worker(rec, reg_cfg)
+    try:
+        result = optimise_run(rec, run, cfg, reg_cfg, progress, collected)
+    except BaseException:
+        worker.close()
+        raise
     timings = {**run.timings_s, "pose_graph": time.perf_counter() - t0}
     accepted = result.accepted_loops
     notes = run.notes + result.notes + [
@@ -120,11 +170,13 @@ def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: Registrat
         f"accepted ({sum(not lp['verified'] for lp in result.loops)} rejected by verification, "
         f"{sum(lp['verified'] and not lp['kept_by_optimiser'] for lp in result.loops)} by the optimiser)"]
     vmap, mesher = run.voxel_map, run.mesher
-    if accepted:
+    if result.moved or not map_built:
         t1 = time.perf_counter()
-        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress)
-        timings["re-mapping"] = time.perf_counter() - t1
-        notes += map_notes
+        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress, worker)
+        timings["re-mapping" if map_built else "mapping"] = time.perf_counter() - t1
+        notes += [n for n in map_notes if n not in notes]
+    else:
+        worker.close()
     new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,
                   mesher=mesher, timings_s=timings, notes=notes)
     return new, result
@@ -136,7 +188,7 @@ def write_loops(path: str | Path, result: GraphResult) -> None:
     keyframes, as JSON, atomically."""
     doc = {"keyframes": result.keyframes.tolist(), "nav_noise": None if result.nav_noise is None
            else {k: v for k, v in vars(result.nav_noise).items()},
-           "timings_s": result.timings_s, "notes": result.notes, "loops": result.loops}
+           "timings_s": result.timings_s, "notes": result.notes, "walls": result.walls, "loops": result.loops}
     atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
 
 
@@ -171,14 +223,16 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
         est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)
         if est.observable:
             cfg = replace(cfg, time_offset_s=est.offset_s)
-    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out))
+    collected = keyframe_collector(graph_cfg) if global_graph else None
+    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out),
+                             keyframes=collected, build_map=not global_graph)  # the graph maps once, after
     extra = {}
     if est is not None:
         run.notes.append(offset_note(est))
         extra[TIME_OFFSET_FILE] = lambda path: write_time_offset(path, est)
     graph = None
     if global_graph:
-        run, graph = globally_consistent(rec, run, cfg, map_cfg, graph_cfg, progress)
+        run, graph = globally_consistent(rec, run, cfg, map_cfg, graph_cfg, progress, collected, map_built=False)
         extra[LOOPS_FILE] = lambda path: write_loops(path, graph)
     summary = write_run(Path(out), run, rec, cfg, map_cfg, started, extra)
     return RegisterOutput(summary, run, graph, est)

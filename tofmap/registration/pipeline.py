@@ -8,7 +8,7 @@ import resource
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import open3d as o3d
@@ -31,6 +31,9 @@ from tofmap.read.recording import Recording
 from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
 from tofmap.sync import nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
+
+if TYPE_CHECKING:
+    from tofmap.graph.keyframes import KeyframeCollector
 
 
 @dataclass
@@ -193,23 +196,29 @@ def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool
 
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
-                       progress: bool = True, nav_out: Path | None = None) -> RegistrationRun:
+                       progress: bool = True, nav_out: Path | None = None,
+                       keyframes: KeyframeCollector | None = None, build_map: bool = True) -> RegistrationRun:
     """Register every frame of ``rec`` by ``cfg.method`` and build the map. ``nav_out``:
     the folder the navigation's files go into as soon as its poses at the frame times are
     taken (``write_navigation_files``; the run then holds no navigation states); the
-    navdata is released then too (``Recording.release_navdata``)."""
+    navdata is released then too (``Recording.release_navdata``). ``keyframes``: given
+    each frame with its final pose as it is mapped (``tofmap.graph.keyframes``).
+    ``build_map`` False leaves the map empty, for a caller that maps the frames at other
+    poses afterwards (the pose graph: ``tofmap.graph.run``)."""
     cfg = cfg or RegistrationConfig()
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames to register", path=rec.path)
     kind = navigation_kind(rec, cfg)  # a request the recording cannot serve fails before the worker starts
     with PreparedFrames(rec.frames, cfg.frames) as prepared:  # preparing while the navigation runs
-        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared, kind)
+        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared, kind, keyframes,
+                         build_map)
 
 
 def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_cfg: NavConfig | None,
               calibration: Calibration | None, progress: bool, nav_out: Path | None,
-              prepared_frames: PreparedFrames, kind: tuple[bool, bool]) -> RegistrationRun:
+              prepared_frames: PreparedFrames, kind: tuple[bool, bool], keyframes: KeyframeCollector | None = None,
+              build_map: bool = True) -> RegistrationRun:
     notes: list[str] = []
     timings: dict[str, float] = {}
     nav = None
@@ -247,7 +256,13 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
             notes.append(f"{int((~covered).sum())} frames outside the navigation's coverage: registered by ICP")
     timings["navigation"] = time.perf_counter() - t0
 
-    vmap, mesher, integrate = map_model(rec, cfg, map_cfg, notes)
+    vmap, mesher, map_frames = map_model(rec, cfg, map_cfg, notes)
+
+    def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
+        if build_map:
+            map_frames(frames, poses)
+        if keyframes is not None:
+            keyframes.add(frames, poses)
 
     if cfg.backend == "kiss-icp":
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
