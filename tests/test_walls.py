@@ -144,7 +144,7 @@ def test_injected_heading_drift_in_a_corridor_is_removed_by_the_walls(corridor):
     kw = dict(nav_poses=drifted, nav_noise=nav_noise_from(None, cfg))
     # no loop in a straight corridor: without the walls the graph changes nothing
     plain = optimise_keyframes(*args, **kw)
-    assert not plain.accepted_loops and not plain.moved
+    assert not plain.accepted_loops and not plain.optimised
     res = optimise_keyframes(*args, wall_points=walls, **kw)
     assert res.walls["families"] == 1 and res.walls["kept"] > 0.9 * res.walls["edges"] > 0
     after = end_heading_and_position_error(res.trajectory.matrices(), T_true)
@@ -172,3 +172,17 @@ def test_block_points_lie_on_an_oblique_wall_and_skip_depth_edges():
     off = pts[on_plane] @ normal + 2.0
     assert on_plane.sum() > 1000 and abs(off.mean()) < 1e-3
     assert np.all(np.abs(nrm[on_plane] @ normal) > 0.99)
+
+
+def test_walls_are_searched_only_where_the_poses_keep_the_vertical():
+    from types import SimpleNamespace
+
+    from tofmap.graph.run import vertical_known
+    from tofmap.registration.methods import RegistrationConfig
+
+    run = SimpleNamespace(nav=SimpleNamespace(known=("tilt", "yaw", "position")))
+    assert vertical_known(run, RegistrationConfig(method=4)) is True
+    assert vertical_known(SimpleNamespace(nav=SimpleNamespace(known=("tilt",))), RegistrationConfig(method=4)) is True
+    assert "ICP's" in vertical_known(run, RegistrationConfig(method=3))
+    assert "ICP's" in vertical_known(run, RegistrationConfig(method=4, backend="kiss-icp"))
+    assert "unknown" in vertical_known(SimpleNamespace(nav=None), RegistrationConfig(method=4))

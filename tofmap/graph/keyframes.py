@@ -66,6 +66,11 @@ class KeyframeCollector:
     def _keep(self, frame: PreparedFrame) -> None:
         self.kept[frame.index] = (frame.cloud, wall_search_points(frame, self.wall_block_px))
 
+    def picks(self) -> np.ndarray:
+        """The keyframes (frame indices) picked so far, the latest frame included."""
+        keys = set(self.kept) | ({self._latest.index} if self._latest is not None else set())
+        return np.asarray(sorted(keys), dtype=int)
+
     def get(self, index: int) -> tuple[o3d.geometry.PointCloud, tuple[np.ndarray, np.ndarray]] | None:
         """The kept keyframe ``index`` (None where not kept)."""
         if index not in self.kept and self._latest is not None and self._latest.index == index:

@@ -74,7 +74,8 @@ class GraphConfig:
 class GraphResult:
     """Corrected camera poses of every frame, the keyframes (frame indices), their poses
     before and after, one report per loop candidate, the wall-direction edges' counts
-    (walls, families, edges, kept by the optimiser), timings and notes."""
+    (walls, families, edges, kept by the optimiser), whether the optimiser ran, timings
+    and notes."""
 
     trajectory: Trajectory
     keyframes: np.ndarray
@@ -83,6 +84,9 @@ class GraphResult:
     loops: list[dict]
     nav_noise: NavNoise | None
     walls: dict[str, int] = field(default_factory=dict)
+    #: whether the optimiser ran (a verified loop or a wall edge): then every pose moves, as the
+    #: odometry's navigation and ICP edges are re-weighed too
+    optimised: bool = False
     timings_s: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -90,10 +94,6 @@ class GraphResult:
     def accepted_loops(self) -> list[dict]:
         return [lp for lp in self.loops if lp["accepted"]]
 
-    @property
-    def moved(self) -> bool:
-        """Whether the optimiser ran: an accepted loop or a kept wall edge."""
-        return bool(self.accepted_loops) or self.walls.get("kept", 0) > 0
 
 
 def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
@@ -186,8 +186,6 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     timings["loop_closures"] = time.perf_counter() - t1
 
     t_walls = time.perf_counter()
-    # μ's scale: the odometry and loop edges (the wall edges carry no translation information)
-    mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges])) if graph.edges else 1.0
     use_walls = wall_points is not None and cfg.walls.enabled
     walls_edges, walls, families = wall_edges(kf_poses, wall_points, cfg.walls) if use_walls else ([], [], 0)
     for w in walls_edges:
@@ -197,14 +195,18 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     t2 = time.perf_counter()
     surviving: dict[tuple[int, int], float] = {}
     kept_walls = 0
-    if loop_info or walls_edges:
+    optimised = bool(loop_info or walls_edges)
+    if optimised:
+        # open3d's μ = preference · mean(Λ₅₅ over *all* edges), wall edges (Λ₅₅ = 0) included
+        mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges]))
         option = reg.GlobalOptimizationOption(max_correspondence_distance=1.0,
                                               edge_prune_threshold=cfg.edge_prune_threshold,
                                               preference_loop_closure=cfg.loop_chi2 / mean_info, reference_node=0)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
                                     reg.GlobalOptimizationConvergenceCriteria(), option)
-        # open3d removes the pruned edges; a wall edge has no translation information
+        # open3d removes the pruned edges; a wall edge is the uncertain edge without translation
+        # information (a loop given from outside that constrains rotation only would count too)
         is_wall = [e.uncertain and not np.asarray(e.information)[3:, 3:].any() for e in graph.edges]
         surviving = {(e.source_node_id, e.target_node_id): float(e.confidence)
                      for e, wall in zip(graph.edges, is_wall) if e.uncertain and not wall}
@@ -241,4 +243,4 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     corrected = spread_corrections(poses, t, keyframes, kf_poses, after)
     timings["spread"] = time.perf_counter() - t3
     return GraphResult(Trajectory.from_matrices(t, corrected), keyframes, kf_poses, after, report, nav_noise,
-                       wall_counts, timings, notes)
+                       wall_counts, optimised, timings, notes)

@@ -1,7 +1,8 @@
 """The pose graph on a registration run: ``optimise_run`` takes what
-``register_recording`` returned (and the recording, whose frames are re-read for the
-keyframes), ``rebuild_map`` re-reads and re-prepares every frame and maps it at the
-corrected poses (the registration keeps only two segments of frames in memory).
+``register_recording`` returned (with the keyframes it kept, or the recording, whose
+frames are then re-read for the keyframes), ``rebuild_map`` re-reads and re-prepares
+every frame and maps it at the corrected poses (the registration keeps only two
+segments of frames in memory).
 ``register_to_folder`` is what ``tofmap register`` runs: the clock offset, the
 registration, the graph and the files, each stage as asked."""
 from __future__ import annotations
@@ -53,8 +54,10 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
                           f"{0 if rec.frames is None else len(rec.frames)} frames: not the run of this recording",
                           path=rec.path)
     t0 = time.perf_counter()
-    keyframes = select_keyframes(poses, cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad)
-    gravity_aligned = run.nav is not None and "tilt" in run.nav.known
+    picked = collected.picks() if collected is not None else np.zeros(0, dtype=int)
+    keyframes = picked if len(picked) and picked[-1] == len(poses) - 1 else \
+        select_keyframes(poses, cfg.keyframe_max_gap, cfg.keyframe_translation_m, cfg.keyframe_rotation_rad)
+    vertical = vertical_known(run, reg_cfg)
     kept = {int(k): collected.get(int(k)) for k in keyframes} if collected is not None else {}
     missing = [int(k) for k in keyframes if kept.get(int(k)) is None]
     for prepared in prepared_keyframes(rec, missing, reg_cfg.frames, progress):
@@ -68,13 +71,26 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     noise = nav_noise_from(nav, cfg) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
                                 tuple(rec.camera.fov_deg), tuple(rec.camera.range_m),
-                                wall_points=wall_points if gravity_aligned else None, progress=progress)
+                                wall_points=wall_points if vertical is True else None, progress=progress)
     result.timings_s = {"keyframe_clouds": t_clouds, **result.timings_s}
+    if vertical is not True and cfg.walls.enabled:
+        result.notes.append(f"wall directions: not searched ({vertical})")
     if noise is None:
         result.notes.append("no navigation: odometry edges carry ICP information only")
     else:
         result.notes.append(f"navigation noise from {noise.source}")
     return result
+
+
+def vertical_known(run: RegistrationRun, reg_cfg: RegistrationConfig) -> bool | str:
+    """True where the run's poses keep the world's z up (the wall search needs it), else
+    why not: a navigation with tilt whose tilt the registration keeps or fuses (methods
+    1, 2 and 4 with the open3d backend; method 3's and KISS-ICP's tilt is ICP's own)."""
+    if run.nav is None or "tilt" not in run.nav.known:
+        return "no navigation tilt: the world's vertical is unknown"
+    if reg_cfg.method == 3 or reg_cfg.backend != "open3d":
+        return f"method {reg_cfg.method} with {reg_cfg.backend}: the poses' tilt is ICP's"
+    return True
 
 
 def graph_frames(frames: pd.DataFrame, before: np.ndarray, result: GraphResult) -> pd.DataFrame:
@@ -97,19 +113,27 @@ def graph_frames(frames: pd.DataFrame, before: np.ndarray, result: GraphResult) 
     return out
 
 
-#: in re-mapping every REMAP_IN_CALLER-th frame is prepared in the caller's process and
-#: the others by the worker: the worker's share of reading and preparing is then about
+#: in mapping every REMAP_IN_CALLER-th frame is prepared in the caller's process and the
+#: others by the worker process: the worker's share of reading and preparing is then about
 #: the caller's share plus its integration into the map, so both cores stay busy
 REMAP_IN_CALLER = 3
 
 
 def remap_worker(rec: Recording, reg_cfg: RegistrationConfig | None = None) -> PreparedFrames:
     """The frame-preparation worker of ``rebuild_map`` (its frames, without the
-    registration's clouds); started ahead of the pose graph, its start-up overlaps it."""
+    registration's clouds), which may be started ahead so that its start-up overlaps other
+    work: in a worker process, every frame but each REMAP_IN_CALLER-th (the caller
+    prepares those); where it would be a thread (short recordings, frame sources that
+    cannot be pickled), every frame, as the caller must then not read frames itself."""
     reg_cfg = reg_cfg or RegistrationConfig()
+    frame_cfg = replace(reg_cfg.frames, clouds=False)
     n = 0 if rec.frames is None else len(rec.frames)
-    return PreparedFrames(rec.frames, replace(reg_cfg.frames, clouds=False),
-                          indices=[k for k in range(n) if k % REMAP_IN_CALLER != REMAP_IN_CALLER - 1])
+    worker = PreparedFrames(rec.frames, frame_cfg,
+                            indices=[k for k in range(n) if k % REMAP_IN_CALLER != REMAP_IN_CALLER - 1])
+    if not worker.in_process:
+        worker.close()
+        worker = PreparedFrames(rec.frames, frame_cfg)
+    return worker
 
 
 def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = None,
@@ -121,19 +145,19 @@ def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = N
     notes. ``worker``: ``remap_worker(rec, reg_cfg)`` started earlier (closed here)."""
     map_cfg = map_cfg or MapConfig()
     reg_cfg = reg_cfg or RegistrationConfig()
-    if rec.frames is None or len(rec.frames) != len(poses):
-        if worker is not None:
-            worker.close()
-        raise TofmapError(f"{len(poses)} poses for {0 if rec.frames is None else len(rec.frames)} frames",
-                          path=rec.path)
-    notes: list[str] = []
-    vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
-    frame_cfg = replace(reg_cfg.frames, clouds=False)
-    with worker or remap_worker(rec, reg_cfg) as frames:
-        from_worker = iter(frames)
-        for k in tqdm(range(len(poses)), desc="re-mapping", unit="frame", disable=not progress, mininterval=0.5):
-            in_caller = k % REMAP_IN_CALLER == REMAP_IN_CALLER - 1
-            prepared = prepare_frame(rec.frames[k], frame_cfg) if in_caller else next(from_worker)
+    n = 0 if rec.frames is None else len(rec.frames)
+    with worker if worker is not None else remap_worker(rec, reg_cfg) as frames:
+        if n != len(poses):
+            raise TofmapError(f"{len(poses)} poses for {n} frames", path=rec.path)
+        notes: list[str] = []
+        vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
+        frame_cfg = replace(reg_cfg.frames, clouds=False)
+        from_worker, served = iter(frames), set(frames.order)
+        for k in tqdm(range(n), desc="mapping", unit="frame", disable=not progress, mininterval=0.5):
+            prepared = next(from_worker, None) if k in served else prepare_frame(rec.frames[k], frame_cfg)
+            if prepared is None or prepared.index != k:
+                raise RuntimeError(f"the mapping worker returned frame "
+                                   f"{None if prepared is None else prepared.index} for frame {k}")
             integrate([prepared], poses[k:k + 1])
     return vmap, mesher, notes
 
@@ -157,11 +181,13 @@ def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: Registrat
     built here in any case (timing "mapping" instead of "re-mapping")."""
     t0 = time.perf_counter()
     before = run.trajectory.matrices()
-    worker = remap_worker(rec, reg_cfg)
+    # the map is built in any case: its worker starts now, its start-up overlapping the graph
+    worker = remap_worker(rec, reg_cfg) if not map_built else None
     try:
         result = optimise_run(rec, run, cfg, reg_cfg, progress, collected)
     except BaseException:
-        worker.close()
+        if worker is not None:
+            worker.close()
         raise
     timings = {**run.timings_s, "pose_graph": time.perf_counter() - t0}
     accepted = result.accepted_loops
@@ -170,13 +196,11 @@ def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: Registrat
         f"accepted ({sum(not lp['verified'] for lp in result.loops)} rejected by verification, "
         f"{sum(lp['verified'] and not lp['kept_by_optimiser'] for lp in result.loops)} by the optimiser)"]
     vmap, mesher = run.voxel_map, run.mesher
-    if result.moved or not map_built:
+    if result.optimised or not map_built:
         t1 = time.perf_counter()
         vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress, worker)
         timings["re-mapping" if map_built else "mapping"] = time.perf_counter() - t1
         notes += [n for n in map_notes if n not in notes]
-    else:
-        worker.close()
     new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,
                   mesher=mesher, timings_s=timings, notes=notes)
     return new, result

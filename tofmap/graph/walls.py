@@ -21,9 +21,10 @@ rotation corrected by that yaw, information only on the rotation about the world
 vertical in the source keyframe's frame (1/rad²; nothing on the other two rotations
 or on translation), from the two plane fits' azimuth σ and ``wall_sigma_rad`` (how
 far real walls are from exactly parallel or perpendicular), divided among the
-member's anchors. The edges go to the pose graph as uncertain edges, so the line
-process drops those the rest of the graph contradicts (a wall that is not in fact
-parallel).
+member wall's anchors. The edges go to the pose graph as uncertain edges; the line
+process drops those the rest of the graph contradicts grossly (a wall a few degrees off
+parallel: a member's edges share its weight, so each alone asks little), and the gate
+and the flatness test keep the rest out.
 """
 from __future__ import annotations
 
@@ -52,16 +53,20 @@ class WallConfig:
     #: catch two parallel surfaces a step apart (a wall and a shelf's back 2 cm proud of it)
     #: scores below the wall alone
     ransac_distance_m: float = 0.005
-    #: the least-squares refit keeps points within 3 robust σ of the plane, at most this
-    #: far (half a typical 2 cm step: a shelf, a door frame)
+    #: the least-squares refit keeps points within 3 robust σ of the plane, at least 3 mm
+    #: and at most this far (half a typical 2 cm step: a shelf, a door frame)
     plane_distance_m: float = 0.01
     ransac_iterations: int = 100        # two-point hypotheses per plane
     min_points: int = 100               # inliers (block points) of a plane at least
     min_fraction: float = 0.05          # ... and this fraction of the keyframe's block points
-    min_extent_m: float = 0.5           # horizontal extent along the wall (RMS spread × 2) at least
+    #: 2 × the RMS spread of the wall's points along it (horizontally) at least: 0.87 m of
+    #: wall seen evenly
+    min_extent_m: float = 0.5
     max_tilt_rad: float = float(np.radians(10.0))   # normal from horizontal at most
     max_sigma_rad: float = float(np.radians(1.0))   # azimuth σ of the plane fit at most
-    gate_rad: float = float(np.radians(2.0))        # from the family's latest azimuth (mod 90°)
+    #: a wall joins a family within this of the family's latest azimuth (mod 90°): the latest,
+    #: not the first, so that a family follows the heading's drift between sightings
+    gate_rad: float = float(np.radians(2.0))
     #: a plane is flat where the mean residual of each point's ``structure_neighbours``
     #: nearest inliers stays near what noise alone leaves (RMS residual / √k: 0.29 for
     #: k = 12); a step along the wall (a shelf's back, a door frame, a fit tilted to
@@ -110,8 +115,9 @@ def wrap_quarter(angle: np.ndarray | float) -> np.ndarray | float:
 def block_points(xyz: np.ndarray, block: int, spread: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """Points and normals (camera frame) for the wall search from an organised frame's
     kept points (H, W, 3; NaN where removed): the mean of each ``block`` × ``block``
-    pixel block whose pixels are all kept and lie within ``spread`` of their mean range
-    (a fraction; a wall seen at 80° incidence spans 11 % over 4 pixels), and
+    pixel block whose pixels are all kept and whose ranges span at most ``spread`` of
+    the block's mean range (a fraction; a wall seen at 80° incidence spans 11 % over 4
+    pixels, a depth edge more), and
     its normal from the block image (``organised_normals``). A pixel-block mean is a
     point of the plane at any angle; a voxel centroid averages the part of the noisy
     sheet of points its cube cuts, which is off the wall where the wall crosses the grid
@@ -155,23 +161,25 @@ def detect_walls(points: np.ndarray, normals: np.ndarray | None, T_WC: np.ndarra
     rng = np.random.default_rng(keyframe)
     walls: list[Wall] = []
     for _ in range(cfg.max_planes):
-        if len(rest) < max(need, 2):
+        if len(rest) < max(need, 3):
             break
         pairs = rng.integers(0, len(rest), size=(cfg.ransac_iterations, 2))
         a, b = rest[pairs[:, 0]], rest[pairs[:, 1]]
-        normals = np.cross(b - a, up_C)              # vertical planes through both points
-        length = np.linalg.norm(normals, axis=1)
+        hypotheses = np.cross(b - a, up_C)           # normals of vertical planes through both points
+        length = np.linalg.norm(hypotheses, axis=1)
         ok = length > 1e-6
-        normals, a = normals[ok] / length[ok, None], a[ok]
+        hypotheses, a = hypotheses[ok] / length[ok, None], a[ok]
         if not len(a):
             break
-        offsets = np.einsum("hj,hj->h", normals, a)
-        counts = (np.abs(rest @ normals.T - offsets) < cfg.ransac_distance_m).sum(axis=0)
+        offsets = np.einsum("hj,hj->h", hypotheses, a)
+        counts = (np.abs(rest @ hypotheses.T - offsets) < cfg.ransac_distance_m).sum(axis=0)
         best = int(np.argmax(counts))
-        inliers = np.abs(rest @ normals[best] - offsets[best]) < cfg.ransac_distance_m
-        for _refit in range(3):   # least squares, then its own inliers within 3σ (robust σ)
+        inliers = np.abs(rest @ hypotheses[best] - offsets[best]) < cfg.ransac_distance_m
+        for _refit in range(3):   # least squares, then its own points within 3 robust σ (3 mm–1 cm)
+            if inliers.sum() < 3:          # no plane to fit (the size test follows the refit)
+                break
             centre = rest[inliers].mean(axis=0)
-            _, s, vt = np.linalg.svd(rest[inliers] - centre, full_matrices=False)
+            vt = np.linalg.svd(rest[inliers] - centre, full_matrices=False)[2]
             off = (rest - centre) @ vt[2]
             sigma_pt = 1.4826 * np.median(np.abs(off[inliers]))
             inliers = np.abs(off) < min(cfg.plane_distance_m, max(3 * sigma_pt, 3e-3))

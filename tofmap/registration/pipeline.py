@@ -169,6 +169,16 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
     return vmap, mesher, integrate
 
 
+def registration_timing(build_map: bool) -> str:
+    """The timings key of the registration pass: with the map, or without (built later)."""
+    return "registration_and_mapping" if build_map else "registration"
+
+
+def registration_seconds(timings: dict[str, float]) -> float:
+    """The registration pass's time (s) from a run's timings, with or without the map."""
+    return timings.get("registration_and_mapping", timings.get("registration", float("nan")))
+
+
 def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool]:
     """(a full navigation: gyroscope and accelerometer in body axes, an accelerometer
     only) of ``rec``; raises TofmapError where ``cfg``'s method or backend cannot run
@@ -266,7 +276,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
 
     if cfg.backend == "kiss-icp":
         return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
-                                   progress, nav_files, prepared_frames)
+                                   progress, nav_files, prepared_frames, build_map)
     nav_noise = None  # method 4's fusion; the navigation's still period in the camera clock
     if has_nav:
         still = None if nav.inputs.still is None else tuple(t + offset for t in nav.inputs.still)
@@ -282,7 +292,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
             removed[k] = removed.get(k, 0) + v
         reg.add(prepared)
     poses = reg.finish()
-    timings["registration_and_mapping"] = time.perf_counter() - t1
+    timings[registration_timing(build_map)] = time.perf_counter() - t1
     frames = pd.DataFrame(reg.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
@@ -295,11 +305,11 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
 
 
 def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress,
-                        nav_files, prepared_frames):
+                        nav_files, prepared_frames, build_map=True):
     """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
     navigation's relative motions as its motion prediction). One pass over the frames:
     each frame's KISS-ICP pose is final at once (KISS-ICP does not stitch segments), so
-    it goes into the map as it is registered."""
+    it goes to ``integrate`` (the map, unless it is built later) as it is registered."""
     from tofmap.registration.kiss import KissOdometry
 
     t1 = time.perf_counter()
@@ -317,7 +327,7 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
         integrate([prepared], poses[-1][None])
         rows.append(frame_row(k, prepared, source, None, covered is not None and bool(covered[k])))
     poses = np.stack(poses)
-    timings["registration_and_mapping"] = time.perf_counter() - t1
+    timings[registration_timing(build_map)] = time.perf_counter() - t1
     notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     return RegistrationRun(traj, pd.DataFrame(rows), [], nav, vmap, mesher, timings, notes, nav_T_WC, covered,
@@ -367,7 +377,7 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     summary = {
         "recording": str(Path(rec.path).resolve()), "method": cfg.method, "frames": int(len(fr)),
         "frames_per_second": round(len(fr) / total, 2) if total > 0 else None,
-        "registration_frames_per_second": round(len(fr) / run.timings_s["registration_and_mapping"], 2),
+        "registration_frames_per_second": round(len(fr) / registration_seconds(run.timings_s), 2),
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "wall_time_s": round(total, 2), "timings_s": {k: round(v, 3) for k, v in run.timings_s.items()},
         "map_points": len(cloud.points), "map": "tsdf" if run.voxel_map is None else "voxel",
