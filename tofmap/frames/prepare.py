@@ -236,13 +236,12 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
             keep &= ~edge
         kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
         removed["knn"] = int((keep & ~kept).sum())
+        xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
         if not cfg.clouds:
-            xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
-            empty = o3d.geometry.PointCloud()
-            return PreparedFrame(frame.index, frame.t, xyz, empty, o3d.geometry.PointCloud(), removed, True)
+            return PreparedFrame(frame.index, frame.t, xyz, o3d.geometry.PointCloud(), o3d.geometry.PointCloud(),
+                                 removed, True)
         normals = organised_normals(frame.xyz)
         good_n = kept & np.isfinite(normals).all(axis=-1)
-        xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.xyz[good_n].astype(np.float64)))
         cloud.normals = o3d.utility.Vector3dVector(normals[good_n].astype(np.float64))
         cloud = cloud.voxel_down_sample(cfg.voxel_m)

@@ -95,7 +95,6 @@ class GraphResult:
         return [lp for lp in self.loops if lp["accepted"]]
 
 
-
 def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
     """The navigation noise model from the navigation's still calibration
     (``NavNoise.from_calibration``), the config's values where it has none."""
