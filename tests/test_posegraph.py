@@ -18,13 +18,7 @@ from tofmap.nav.noise import NavNoise
 from tofmap.read.recording import open_recording
 from tofmap.sim import simulate
 from shared_data import SHARED
-
-
-def pose(rotvec=(0.0, 0.0, 0.0), t=(0.0, 0.0, 0.0)) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
+from poses import pose
 
 
 def plane_cloud(x, y, z, normal) -> tuple[np.ndarray, np.ndarray]:

@@ -22,15 +22,9 @@ from tofmap.registration.methods import RegistrationConfig, blend_se3, register_
 from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at
+from poses import pose
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def pose(rotvec, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
 
 
 def rel_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

@@ -12,13 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tofmap.registration.icp import EXACT_INFORMATION, IcpConfig, icp
-
-
-def pose(rotvec, t) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
+from poses import pose
 
 
 def planes(spec, step=0.04) -> o3d.geometry.PointCloud:

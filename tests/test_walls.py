@@ -16,13 +16,7 @@ from tofmap.graph.optimise import GraphConfig, nav_noise_from, optimise_keyframe
 from tofmap.graph.walls import WallConfig, block_points, detect_walls, wall_edges, wrap_quarter
 from tofmap.read.recording import open_recording
 from tofmap.sim import simulate
-
-
-def yaw_pose(yaw_deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
-    T[:3, 3] = t
-    return T
+from poses import yaw_pose
 
 
 def box_room(rng: np.random.Generator, wall_yaw_deg: float = 0.0, shelf: bool = False) -> np.ndarray:
