@@ -2,21 +2,16 @@
 on rows made up here (the benchmark itself is run by hand: `--quick` for a smoke test)."""
 from __future__ import annotations
 
-import importlib.util
 import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmark_scripts import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("registration_benchmark", ROOT / "benchmarks" / "registration.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("registration")
 
 
 def rows(bench, flight_graph_ate: float, hallway_graph_wall_s: float):
