@@ -121,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=4, help="pixel stride of the points (default %(default)s)")
     args = ap.parse_args(argv)
 
+    from tofmap.errors import TofmapError
     from tofmap.evaluation.trajectory import ate
     from tofmap.read.tum_rgbd import TumDepthFrames
     from tofmap.trajectory import Trajectory, read_tum
@@ -141,6 +142,18 @@ def main(argv: list[str] | None = None) -> int:
         shifted = gt.interpolate(t + s)
         print(f"  {1000 * s:+.0f} ms: {100 * ate(Trajectory(t, shifted.positions, shifted.rotations), truth)['rmse']:.2f} cm")
 
+    given = {}
+    for path in args.trajectory:   # checked before the registrations below
+        try:
+            traj = read_tum(path)
+        except TofmapError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if len(traj) != len(t) or not np.allclose(traj.t, t):
+            print(f"error: {path}: its times are not the {len(t)} depth timestamps of {folder}", file=sys.stderr)
+            return 2
+        given[path] = traj.matrices()
+
     sets = {"ground truth": truth.matrices()}
     sets.update({f"ground truth {1000 * s:+.0f} ms": gt.interpolate(t + s).matrices() for s in offsets})
     with tempfile.TemporaryDirectory() as work:
@@ -149,12 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             traj = read_tum(run_tofmap(folder, Path(work) / name.replace(" ", "_"), graph))
             print(f"# {name}: registered in {time.perf_counter() - started:.0f} s", flush=True)
             sets[name] = traj.matrices()
-    for path in args.trajectory:
-        traj = read_tum(path)
-        if len(traj) != len(t) or not np.allclose(traj.t, t):
-            print(f"error: {path}: its times are not the {len(t)} depth timestamps of {folder}", file=sys.stderr)
-            return 2
-        sets[path] = traj.matrices()
+    sets.update(given)
 
     points, pixels = frame_points(frames, args.stride)
     print("| poses | ATE cm | residual RMS mm | median mm | points |")
