@@ -15,9 +15,8 @@ A lower figure means the depth data prefers those poses.
 Pose sets: the ground truth at the depth timestamps, and shifted by ``--offsets`` (s;
 the truth interpolated that much later); tofmap's method 4 (``tofmap register``,
 run here) and ``--global``; any ``--trajectory`` TUM files (world ← camera, depth
-timestamps). Printed with each: its ATE against the ground truth. Also printed: the ATE
-that a clock offset alone makes (the ground truth shifted in time against itself), and
-the depth multipliers per 32 × 32-pixel block that would put each point on the map of the
+timestamps). Printed with each: its ATE against the ground truth (for the shifted
+ground truth: the ATE a clock offset alone makes). Also printed: the depth multipliers per 32 × 32-pixel block that would put each point on the map of the
 other frames at the ground-truth poses (what a depth self-calibration could learn there).
 """
 from __future__ import annotations
@@ -137,10 +136,6 @@ def main(argv: list[str] | None = None) -> int:
     offsets = [float(s) for s in args.offsets.split(",") if s.strip()]
 
     print(f"# {folder.name}: {len(t)} frames; judged every {args.every}th, map ≥ {args.gap} s away")
-    print("# ATE a clock offset alone makes (ground truth shifted against itself):")
-    for s in offsets:
-        shifted = gt.interpolate(t + s)
-        print(f"  {1000 * s:+.0f} ms: {100 * ate(Trajectory(t, shifted.positions, shifted.rotations), truth)['rmse']:.2f} cm")
 
     given = {}
     for path in args.trajectory:   # checked before the registrations below

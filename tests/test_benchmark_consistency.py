@@ -29,11 +29,17 @@ def room(rng: np.random.Generator) -> np.ndarray:
     return pts + rng.normal(0, 0.001, pts.shape)
 
 
-def test_points_agree_best_at_the_poses_they_were_seen_from(bench):
-    rng = np.random.default_rng(3)
+def seen_room(seed: int) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """30 frames at 10 Hz turning 2° and moving 3 cm a frame: times (s), true poses
+    (world ← camera) and each frame's own samples of the room in camera axes."""
+    rng = np.random.default_rng(seed)
     t = np.arange(30) * 0.1
     true = np.stack([pose((0, 0, np.radians(2.0 * k)), (0.03 * k, 0.01 * k, 0)) for k in range(len(t))])
-    points = [(room(rng) - T[:3, 3]) @ T[:3, :3] for T in true]   # camera ← world: each frame's own samples
+    return t, true, [(room(rng) - T[:3, 3]) @ T[:3, :3] for T in true]
+
+
+def test_points_agree_best_at_the_poses_they_were_seen_from(bench):
+    t, true, points = seen_room(3)
     drifted = np.stack([pose((0, 0, np.radians(0.05 * k))) @ T for k, T in enumerate(true)])
     at_truth = bench.leave_out_residuals(points, t, true, every=5, gap_s=1.0)
     at_drift = bench.leave_out_residuals(points, t, drifted, every=5, gap_s=1.0)
@@ -43,10 +49,7 @@ def test_points_agree_best_at_the_poses_they_were_seen_from(bench):
 
 
 def test_depth_multiplier_finds_a_depth_scale_error(bench):
-    rng = np.random.default_rng(4)
-    t = np.arange(30) * 0.1
-    true = np.stack([pose((0, 0, np.radians(2.0 * k)), (0.03 * k, 0.01 * k, 0)) for k in range(len(t))])
-    points = [(room(rng) - T[:3, 3]) @ T[:3, :3] for T in true]
+    t, true, points = seen_room(4)
     judged = set(range(1, len(t), 2))   # every=2 judges the odd frames; the maps hold the even ones
     points = [p * 1.01 if i in judged else p for i, p in enumerate(points)]   # those frames read 1 % long
     pixels = [np.zeros((len(p), 2), int) for p in points]                      # one block
