@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.demo import camera_trajectory
 from tofmap.errors import TofmapError
-from tofmap.export import write_mesh, write_point_cloud
+from tofmap.export import canonical_order, write_mesh, write_point_cloud
 from tofmap.mapping import TsdfMesher, VoxelMap, poisson_mesh
 from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, CameraModel, open_recording
 from tofmap.sim import simulate
@@ -237,8 +237,14 @@ def test_point_cloud_export_round_trips(tmp_path, room_views, suffix):
     path = tmp_path / f"map{suffix}"
     write_point_cloud(path, vm.to_open3d())
     back = np.asarray(o3d.io.read_point_cloud(str(path)).points)
-    np.testing.assert_allclose(back, vm.points(), atol=1e-9)
+    points = vm.points()
+    np.testing.assert_allclose(back, points[canonical_order(points)], atol=1e-9)
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
+    # the same points in another order give the same bytes
+    shuffled = vm.to_open3d().select_by_index(np.random.default_rng(1).permutation(len(points)).tolist())
+    again = tmp_path / "again" / path.name
+    write_point_cloud(again, shuffled)
+    assert again.read_bytes() == path.read_bytes()
 
 
 @pytest.fixture(scope="module")
@@ -262,6 +268,29 @@ def test_mesh_export_round_trips(tmp_path, plane_mesh, suffix):
     back = o3d.io.read_triangle_mesh(str(path))
     assert len(back.triangles) == n_faces
     np.testing.assert_allclose(back.get_min_bound(), lo, atol=1e-5)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_mesh_export_is_canonical(tmp_path, plane_mesh, suffix):
+    """The same mesh with its vertices and triangles in another order: the same bytes,
+    every triangle's winding kept."""
+    rng = np.random.default_rng(2)
+    perm = rng.permutation(len(plane_mesh.vertices))
+    rank = np.empty_like(perm)
+    rank[perm] = np.arange(len(perm))
+    tri = rank[np.asarray(plane_mesh.triangles)][rng.permutation(len(plane_mesh.triangles))]
+    tri = np.roll(tri, 1, axis=1)  # each triangle from its next vertex: the same winding
+    other = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(plane_mesh.vertices)[perm]),
+                                      o3d.utility.Vector3iVector(tri))
+    other.vertex_normals = o3d.utility.Vector3dVector(np.asarray(plane_mesh.vertex_normals)[perm])
+    write_mesh(tmp_path / f"a{suffix}", plane_mesh)
+    write_mesh(tmp_path / f"b{suffix}", other)
+    assert (tmp_path / f"a{suffix}").read_bytes() == (tmp_path / f"b{suffix}").read_bytes()
+    back = o3d.io.read_triangle_mesh(str(tmp_path / f"a{suffix}"))
+    back.compute_triangle_normals()
+    plane_mesh.compute_triangle_normals()
+    assert np.allclose(np.asarray(back.triangle_normals).mean(axis=0),
+                       np.asarray(plane_mesh.triangle_normals).mean(axis=0), atol=1e-6)
 
 
 def test_write_mesh_refuses_empty_meshes_and_unknown_formats(tmp_path, plane_mesh):

@@ -84,8 +84,10 @@ def test_refuses_bad_arguments(tmp_path):
         simulate("garden", tmp_path / "x")
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
-    with pytest.raises(TofmapError, match="not an empty folder"):
+    with pytest.raises(TofmapError, match="output folder exists.*--overwrite"):
         simulate("workspace", tmp_path / "full", frames=2, still_s=0.2)
+    with pytest.raises(TofmapError, match="not a tofmap run"):  # not replaced even when asked
+        simulate("workspace", tmp_path / "full", frames=2, still_s=0.2, overwrite=True)
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
     with pytest.raises(TofmapError, match="frames must be"):
         simulate("workspace", tmp_path / "y", frames=100000, still_s=0.2)

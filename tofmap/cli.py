@@ -20,6 +20,11 @@ def _format_option(f):
                         help="Recording layout (default: detected from the files).")(f)
 
 
+def _overwrite_option(f):
+    return click.option("--overwrite", is_flag=True,
+                        help="Replace an existing output (a run folder is replaced whole).")(f)
+
+
 def _lenient_option(f):
     return click.option("--lenient", is_flag=True,
                         help="Skip and count malformed navdata lines instead of stopping at the first.")(f)
@@ -56,18 +61,25 @@ def _calibration_option(f):
 @click.option("--method", type=click.Choice(["complementary", "ekf"]), default="complementary", show_default=True)
 @_calibration_option
 @click.option("--states", "states_name", default="nav_states.csv", show_default=True,
-              help="File name of the states table (.csv, or .parquet with pyarrow installed).")
+              help="File name of the states table in OUT (.csv, or .parquet with pyarrow installed).")
 @_format_option
 @_lenient_option
+@_overwrite_option
 def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, fmt: str | None,
-        lenient: bool):
+        lenient: bool, overwrite: bool):
     """Fuse REC's navdata into attitude, velocity and position; write them to OUT."""
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
     from tofmap.nav.estimate import estimate_navigation
     from tofmap.nav.outputs import format_navigation_summary, write_navigation
     from tofmap.read.recording import open_recording
+    from tofmap.runfolder import refuse_inputs, run_folder
 
+    if Path(states_name).name != states_name or Path(states_name).suffix not in (".csv", ".parquet"):
+        raise click.BadParameter(f"'{states_name}': a file name ending in .csv or .parquet (it is written in OUT)",
+                                 param_hint="--states")
+    inputs = [rec, calibration_path]
+    refuse_inputs(out, inputs, replaces_folder=True)
     recording = open_recording(rec, format=fmt, lenient=lenient)
     if recording.navdata is None:
         raise TofmapError("the recording has no navdata", path=rec)
@@ -75,8 +87,9 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     cfg = NavConfig(method=method)
     if calibration is not None:
         cfg = calibration.apply_to(cfg)
-    result = estimate_navigation(recording.navdata, cfg, calibration)
-    summary = write_navigation(out, result, recording, cfg, states_name)
+    with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
+        result = estimate_navigation(recording.navdata, cfg, calibration)
+        summary = write_navigation(tmp, result, recording, cfg, states_name)
     for line in format_navigation_summary(summary):
         click.echo(line)
     click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"]]))
@@ -138,11 +151,12 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @_calibration_option
 @_format_option
 @_lenient_option
+@_overwrite_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
              time_offset: float | None, estimate_time_offset: bool, global_graph: bool, no_walls: bool, knn_k: int,
              knn_radius: float,
              map_kind: str, voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
-             fmt: str | None, lenient: bool):
+             fmt: str | None, lenient: bool, overwrite: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
@@ -154,21 +168,25 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, format_run_summary
+    from tofmap.runfolder import refuse_inputs, run_folder
 
     if estimate_time_offset and time_offset is not None:
         raise click.UsageError("--estimate-time-offset and --time-offset exclude each other")
     if no_walls and not global_graph:
         raise click.UsageError("--no-walls needs --global")
     started = time.perf_counter()
+    inputs = [rec, calibration_path]
+    refuse_inputs(out, inputs, replaces_folder=True)
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
                              time_offset_s=time_offset, tilt_prior=tilt_prior)
     cfg = _frames_config(cfg, knn_k, knn_radius)
     map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
     calibration = Calibration.load(calibration_path) if calibration_path else None
-    done = register_to_folder(recording, out, cfg, map_cfg, NavConfig(method=nav_method), calibration,
-                              estimate_time_offset=estimate_time_offset, global_graph=global_graph,
-                              graph_cfg=GraphConfig(walls=WallConfig(enabled=not no_walls)), started=started)
+    with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
+        done = register_to_folder(recording, tmp, cfg, map_cfg, NavConfig(method=nav_method), calibration,
+                                  estimate_time_offset=estimate_time_offset, global_graph=global_graph,
+                                  graph_cfg=GraphConfig(walls=WallConfig(enabled=not no_walls)), started=started)
     if done.time_offset is not None:
         from tofmap.sync_offset import format_time_offset
 
@@ -222,9 +240,11 @@ def evaluate(out: Path, gt_path: Path | None, gt_frame: str, time_offset: float 
     """Compare the trajectory in OUT (from `tofmap register`) with a ground truth: ATE, RPE, drift
     (and, with --scene, the map against the true surface)."""
     from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
+    from tofmap.runfolder import folder_lock
 
-    result = evaluate_against_recording(out, ground_truth=gt_path, gt_frame=gt_frame, time_offset=time_offset,
-                                        scene=scene, plot=not no_plot)
+    with folder_lock(out):
+        result = evaluate_against_recording(out, ground_truth=gt_path, gt_frame=gt_frame, time_offset=time_offset,
+                                            scene=scene, plot=not no_plot)
     for line in format_evaluation(result):
         click.echo(line)
     click.echo(f"wrote {out}/evaluation.json" + ("" if no_plot else f", {out}/trajectory_top.png"))
@@ -233,11 +253,18 @@ def evaluate(out: Path, gt_path: Path | None, gt_frame: str, time_offset: float 
 @cli.command()
 @click.argument("out", type=REC)
 @click.option("-o", "--output", "html_path", type=REC, default=None, help="HTML file (default: OUT/report.html).")
-def report(out: Path, html_path: Path | None):
+@_overwrite_option
+def report(out: Path, html_path: Path | None, overwrite: bool):
     """Write a self-contained HTML page of run OUT: summary, accuracy, plots, tables."""
     from tofmap.inspect.report import write_report
+    from tofmap.runfolder import folder_lock, refuse_existing_file
 
-    click.echo(f"wrote {write_report(out, html_path)}")
+    if html_path is not None and Path(html_path).resolve() != (Path(out) / "report.html").resolve():
+        if Path(html_path).suffix.lower() not in (".html", ".htm"):
+            raise click.BadParameter(f"'{html_path}': an HTML file name (.html)", param_hint="-o/--output")
+        refuse_existing_file(html_path, overwrite, "report")
+    with folder_lock(out):
+        click.echo(f"wrote {write_report(out, html_path)}")
 
 
 @cli.command()
@@ -250,11 +277,19 @@ def report(out: Path, html_path: Path | None):
                    "With holds, the weights x, w_tilt, w_yaw and the hard-iron offset are fitted.")
 @_format_option
 @_lenient_option
-def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], fmt: str | None, lenient: bool):
+@_overwrite_option
+def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], fmt: str | None, lenient: bool,
+              overwrite: bool):
     """Compute sensor biases, noise and Allan statistics from still recording REC."""
     from tofmap.nav.calibration import calibrate_still, format_calibration
     from tofmap.nav.fit import Hold, fit_to_holds
     from tofmap.read.recording import open_recording
+    from tofmap.runfolder import refuse_existing_file, refuse_inputs
+
+    if Path(out).suffix.lower() != ".toml":
+        raise click.BadParameter(f"'{out}': a calibration file name ending in .toml", param_hint="-o/--out")
+    refuse_inputs(out, [rec])
+    refuse_existing_file(out, overwrite, "calibration file")
 
     recording = open_recording(rec, format=fmt, lenient=lenient)
     nav_data = recording.navdata
@@ -285,7 +320,9 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], f
 @click.option("--still", "still_s", type=click.FloatRange(min=0), default=30.0, show_default=True,
               help="Length of the still period at the start, seconds.")
 @click.option("--no-amplitude", is_flag=True, help="Leave the amplitude images out (smaller recordings).")
-def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float, no_amplitude: bool):
+@_overwrite_option
+def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float, no_amplitude: bool,
+             overwrite: bool):
     """Write a synthetic recording of SCENARIO to OUT, with exact ground truth."""
     from dataclasses import replace
 
@@ -294,7 +331,8 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
     config = SimConfig()
     if no_amplitude:
         config = replace(config, camera=replace(config.camera, write_amplitude=False))
-    path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config)
+    path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config,
+               overwrite=overwrite)
     click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
 
 
@@ -329,16 +367,20 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
               "(ToF recordings: their navdata).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the odometry-prior noise.")
 @click.option("--lenient", is_flag=True, help="Skip and count malformed lines instead of stopping at the first.")
+@_overwrite_option
 def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str | None, prior: str, coarse: str,
            no_keyscan: bool, key_translation: float, key_rotation: float, grid_resolution: float,
-           max_range: float | None, band: float, bearing_step: float, ekf: bool, seed: int, lenient: bool):
+           max_range: float | None, band: float, bearing_step: float, ekf: bool, seed: int, lenient: bool,
+           overwrite: bool):
     """Planar odometry and map from the 2D laser scans in LOG (or scans cut from a ToF recording)."""
     import math
 
     from tofmap.scan2d.output import format_summary, write_run
     from tofmap.scan2d.pipeline import OdometryConfig, run_odometry
+    from tofmap.runfolder import refuse_inputs, run_folder
     from tofmap.scan2d.read import detect_format, read_scans
 
+    refuse_inputs(out, [log], replaces_folder=True)
     noise = None
     if odom_noise is not None:
         try:
@@ -365,8 +407,9 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
     cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
                          key_rotation_rad=math.radians(key_rotation), odom_noise=noise, odom_prior=prior == "odom",
                          coarse=coarse, seed=seed, ekf=ekf)
-    result = run_odometry(scans, cfg, progress=True)
-    summary = write_run(out, scans, result, grid_resolution_m=grid_resolution)
+    with run_folder(out, inputs=[log], overwrite=overwrite, command=_command_line()) as tmp:
+        result = run_odometry(scans, cfg, progress=True)
+        summary = write_run(tmp, scans, result, grid_resolution_m=grid_resolution)
     for line in format_summary(summary):
         click.echo(line)
     click.echo(f"wrote {out}/: " + ", ".join(summary["files"]))
@@ -376,11 +419,19 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
 @click.option("--rec", type=REC, default=None, help="Recording to use (default: the bundled data/demo).")
 @click.option("-o", "--out", type=REC, default=Path("out/demo"), show_default=True, help="Output folder.")
 def demo(rec: Path | None, out: Path):
-    """Run the pipeline, as far as it exists, on the bundled recording."""
-    from tofmap.demo import run_demo
+    """Run the whole pipeline on the bundled recording (or --rec); an earlier demo run in
+    OUT is replaced whole."""
+    from tofmap.demo import BUNDLED, run_demo
+    from tofmap.runfolder import run_folder
 
-    for line in run_demo(rec, out):
-        click.echo(line)
+    with run_folder(out, inputs=[rec or BUNDLED], overwrite=True, command=_command_line()) as tmp:
+        for line in run_demo(rec, tmp, shown_as=out):
+            click.echo(line)
+
+
+def _command_line() -> str:
+    """The command being run, as typed (recorded in the run folder's marker)."""
+    return " ".join(["tofmap", *sys.argv[1:]])
 
 
 def main(argv: list[str] | None = None) -> None:

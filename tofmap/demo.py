@@ -49,9 +49,12 @@ def ground_truth_map(rec: Recording, voxel: float = MAP_VOXEL_M) -> o3d.geometry
     return merged.voxel_down_sample(voxel)
 
 
-def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
-    """Run the demo and yield the lines it prints."""
+def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> Iterator[str]:
+    """Run the demo into the folder ``out`` and yield the lines it prints, which name the
+    folder ``shown_as`` (default ``out``: the CLI writes into a temporary folder that
+    becomes ``shown_as`` at the end)."""
     started = time.perf_counter()
+    shown = out if shown_as is None else shown_as
     rec = open_recording(rec_path or BUNDLED)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarise(rec)
@@ -64,7 +67,7 @@ def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
     method = 4 if rec.navdata is not None and rec.navdata.axes == "body" else 3
     cfg, map_cfg = RegistrationConfig(method=method), MapConfig()
     run = register_recording(rec, cfg, map_cfg)
-    yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), out)
+    yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), shown)
     if rec.ground_truth is not None:
         yield ""
         # the recording's ground truth, and its scene.ply (simulations) for the map's accuracy
@@ -72,6 +75,7 @@ def run_demo(rec_path: Path | None, out: Path) -> Iterator[str]:
         write_point_cloud(out / "groundtruth_map.ply", ground_truth_map(rec))
         yield "wrote groundtruth_map.ply: the frames placed by the ground truth, to compare with map.ply"
     yield ""
-    yield f"wrote the report {write_report(out)} (open it in a browser)"
-    yield f"demo done in {time.perf_counter() - started:.1f} s; open {out}/map.ply or {out}/mesh.glb in a " \
-          f"viewer (MeshLab, CloudCompare, Blender), or load the run in Python: tofmap.load_run(\"{out}\")"
+    write_report(out, title=shown)
+    yield f"wrote the report {shown / 'report.html'} (open it in a browser)"
+    yield f"demo done in {time.perf_counter() - started:.1f} s; open {shown}/map.ply or {shown}/mesh.glb in a " \
+          f"viewer (MeshLab, CloudCompare, Blender), or load the run in Python: tofmap.load_run(\"{shown}\")"

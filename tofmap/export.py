@@ -1,7 +1,9 @@
 """Writing models a user opens: point clouds (binary PLY/PCD) and triangle meshes
-(PLY/OBJ/GLB), atomically."""
+(PLY/OBJ/GLB), atomically, checked and in a canonical order (the same model gives
+the same bytes: points and vertices sorted by coordinates, triangles by vertex)."""
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -15,15 +17,105 @@ if TYPE_CHECKING:
     import trimesh
 
 MESH_FORMATS = (".ply", ".obj", ".glb")
+CLOUD_FORMATS = (".ply", ".pcd")
+
+
+def canonical_order(points: np.ndarray, *more: np.ndarray | None) -> np.ndarray:
+    """The permutation sorting rows by x, then y, then z (then the columns of ``more``,
+    e.g. normals, for equal points)."""
+    keys = [points] + [m for m in more if m is not None and len(m) == len(points)]
+    columns = np.hstack(keys)
+    return np.lexsort(columns.T[::-1]) if len(columns) else np.zeros(0, dtype=int)
+
+
+def _cloud_arrays(cloud: o3d.geometry.PointCloud) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    points = np.asarray(cloud.points, dtype=np.float64)
+    normals = np.asarray(cloud.normals, dtype=np.float64) if cloud.has_normals() else None
+    colors = (np.asarray(cloud.colors).clip(0, 1) * 255).round().astype(np.uint8) if cloud.has_colors() else None
+    order = canonical_order(points, normals)
+    return points[order], None if normals is None else normals[order], None if colors is None else colors[order]
+
+
+def _ply_cloud(points, normals, colors) -> tuple[bytes, np.ndarray]:
+    fields = [(c, "<f8") for c in "xyz"] + ([(c, "<f8") for c in ("nx", "ny", "nz")] if normals is not None else []) \
+        + ([(c, "u1") for c in ("red", "green", "blue")] if colors is not None else [])
+    rows = np.empty(len(points), dtype=fields)
+    for k, c in enumerate("xyz"):
+        rows[c] = points[:, k]
+    if normals is not None:
+        for k, c in enumerate(("nx", "ny", "nz")):
+            rows[c] = normals[:, k]
+    if colors is not None:
+        for k, c in enumerate(("red", "green", "blue")):
+            rows[c] = colors[:, k]
+    kinds = {"<f8": "double", "u1": "uchar"}
+    header = "ply\nformat binary_little_endian 1.0\ncomment tofmap: world frame, metres\n" \
+             f"element vertex {len(points)}\n" + "".join(f"property {kinds[t]} {n}\n" for n, t in fields) + "end_header\n"
+    return header.encode("ascii"), rows
+
+
+def _pcd_cloud(points, normals, colors) -> tuple[bytes, np.ndarray]:
+    names = ["x", "y", "z"] + (["normal_x", "normal_y", "normal_z"] if normals is not None else [])
+    fields = [(n, "<f4") for n in names] + ([("rgb", "<u4")] if colors is not None else [])
+    rows = np.empty(len(points), dtype=fields)
+    for k, c in enumerate("xyz"):
+        rows[c] = points[:, k]
+    if normals is not None:
+        for k, c in enumerate(("normal_x", "normal_y", "normal_z")):
+            rows[c] = normals[:, k]
+    if colors is not None:  # PCL's packed rgb: 0x00RRGGBB stored in a float field
+        c = colors.astype(np.uint32)
+        rows["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
+    n_fields = len(fields)
+    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+              f"FIELDS {' '.join(n for n, _ in fields)}\nSIZE {' '.join(['4'] * n_fields)}\n"
+              f"TYPE {' '.join(['F'] * n_fields)}\nCOUNT {' '.join(['1'] * n_fields)}\n"
+              f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n")
+    return header.encode("ascii"), rows
 
 
 def write_point_cloud(path: str | Path, cloud: o3d.geometry.PointCloud) -> None:
-    """Write a binary PLY or PCD (by the extension) atomically; open3d's silent
-    failure becomes an error."""
+    """Write a binary PLY (double x y z, nx ny nz, uchar red green blue) or PCD (float
+    fields, PCL's packed rgb) by the extension, atomically, points in canonical order;
+    the size written is checked before the file takes its name."""
     path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_FORMATS:
+        raise TofmapError(f"cannot write a point cloud as '{suffix}'; use one of {', '.join(CLOUD_FORMATS)}",
+                          path=path)
+    header, rows = (_ply_cloud if suffix == ".ply" else _pcd_cloud)(*_cloud_arrays(cloud))
     with atomic_path(path) as tmp:
-        if not o3d.io.write_point_cloud(str(tmp), cloud, write_ascii=False, compressed=False):
-            raise TofmapError("could not write the point cloud", path=path)
+        with open(tmp, "wb") as fh:
+            fh.write(header)
+            fh.write(rows.tobytes())
+        _check_size(tmp, path, len(header) + rows.nbytes)
+
+
+def _check_size(tmp: Path, path: Path, expected: int) -> None:
+    size = tmp.stat().st_size
+    if size != expected:
+        raise TofmapError(f"could not write: {size} of {expected} bytes were written; nothing was left under "
+                          "this name", path=path)
+
+
+def canonical_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
+    """``mesh`` with vertices in canonical order, each triangle starting at its smallest
+    vertex index (winding kept) and triangles sorted."""
+    vertices = np.asarray(mesh.vertices)
+    normals = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None
+    order = canonical_order(vertices, normals)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    tri = rank[np.asarray(mesh.triangles)]
+    first = tri.argmin(axis=1)
+    tri = np.take_along_axis(tri, (first[:, None] + np.arange(3)) % 3, axis=1)
+    tri = tri[np.lexsort(tri.T[::-1])]
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(tri))
+    if normals is not None:
+        out.vertex_normals = o3d.utility.Vector3dVector(normals[order])
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    return out
 
 
 def to_trimesh(mesh: o3d.geometry.TriangleMesh) -> trimesh.Trimesh:
@@ -41,16 +133,34 @@ def to_trimesh(mesh: o3d.geometry.TriangleMesh) -> trimesh.Trimesh:
 
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
     """Write a triangle mesh as binary PLY, OBJ or binary glTF (.glb), by the
-    extension, atomically. An empty mesh is an error, not an empty file."""
+    extension, atomically, in canonical order (``canonical_mesh``); the file is read
+    back (vertex and triangle counts; a GLB's stated length) before it takes its name.
+    An empty mesh is an error, not an empty file."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_FORMATS:
         raise TofmapError(f"cannot write a mesh as '{suffix}'; use one of {', '.join(MESH_FORMATS)}", path=path)
     if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
         raise TofmapError("the mesh is empty (no triangles): nothing was reconstructed to write", path=path)
-    tm = to_trimesh(mesh)
+    tm = to_trimesh(canonical_mesh(mesh))
     with atomic_path(path) as tmp:
         try:
             tm.export(str(tmp), file_type=suffix[1:])
+        except OSError:
+            raise
         except Exception as exc:  # trimesh raises assorted errors; the user needs the file named
             raise TofmapError(f"could not write the mesh: {exc}", path=path) from exc
+        _check_mesh(tmp, path, len(mesh.vertices), len(mesh.triangles))
+
+
+def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_triangles: int) -> None:
+    if tmp.suffix.lower() == ".glb":
+        with open(tmp, "rb") as fh:
+            head = fh.read(12)
+        length = struct.unpack("<I", head[8:12])[0] if len(head) == 12 and head[:4] == b"glTF" else -1
+        _check_size(tmp, path, length)
+        return
+    back = o3d.io.read_triangle_mesh(str(tmp))
+    if len(back.triangles) != n_triangles or len(back.vertices) < n_vertices:
+        raise TofmapError(f"could not write: read back {len(back.vertices)} vertices and {len(back.triangles)} "
+                          f"triangles of {n_vertices} and {n_triangles}; nothing was left under this name", path=path)

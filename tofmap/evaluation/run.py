@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tofmap.atomic import atomic_write_text
+from tofmap.runfolder import refuse_inputs, run_fingerprint
 from tofmap.errors import TofmapError
 from tofmap.evaluation.map_accuracy import evaluate_map, first_pose_alignment
 from tofmap.evaluation.plots import plot_trajectory_top
@@ -95,7 +96,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         "frames_evaluated": len(est_m),
         "frames_estimated": len(est),
         "compared": {
-            "estimate": str(est_path), "ground_truth": gt_source,
+            "estimate": est_name, "ground_truth": gt_source,
             "poses": "world <- camera (T_WC)",
             "ground_truth_frame": gt_frame,
             "T_body_camera": None if gt_frame == "camera" else np.asarray(T_body_camera, float).tolist(),
@@ -112,6 +113,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
                   else end_yaw_error_deg(est_m, gt_m, T_body_camera)},
         "plot": None,
         "notes": list(notes or []),
+        "computed_from": {"trajectory": est_name, "run_fingerprint": run_fingerprint(out, est_name)},
     }
     if scene is not None:
         d["map"] = evaluate_map(out / "map.ply", scene, est_m, gt_m, fov_deg, range_m)
@@ -203,6 +205,9 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
     if isinstance(scene, str) and scene == "auto":
         folder = None if rec is None else (Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent)
         scene = folder / "scene.ply" if folder is not None and (folder / "scene.ply").exists() else None
+    inputs = [None if rec is None else rec.path, ground_truth, scene]
+    for name in (EVALUATION_FILE, PLOT_FILE):
+        refuse_inputs(out / name, inputs)
     view = {} if rec is None else {"T_body_camera": rec.camera.T_body_camera, "fov_deg": tuple(rec.camera.fov_deg),
                                    "range_m": tuple(rec.camera.range_m)}
     return evaluate_run(out, ground_truth, gt_frame=gt_frame, time_offset=time_offset, plot=plot, scene=scene,

@@ -10,6 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from tofmap.atomic import atomic_write_text
+from tofmap.runfolder import refuse_inputs, resolved, run_fingerprint
 from tofmap.inspect.run import Run, load_run
 
 REPORT_FILE = "report.html"
@@ -114,16 +115,28 @@ def figures(run: Run) -> tuple[list[tuple[Path, str]], list[str]]:
     return made, skipped
 
 
-def write_report(out: str | Path, path: str | Path | None = None) -> Path:
-    """Write the HTML report of the run folder ``out`` (default ``out/report.html``)."""
+def write_report(out: str | Path, path: str | Path | None = None, title: str | Path | None = None) -> Path:
+    """Write the HTML report of the run folder ``out`` (default ``out/report.html``; a
+    ``path`` elsewhere must not be one of the run's files or lie inside its recording).
+    ``title``: the folder the page names (default ``out``). The page records the run's
+    fingerprint (``tofmap.runfolder.run_fingerprint``) and lists files of the folder
+    computed from another run instead of showing them."""
     run = load_run(out)
     path = Path(path) if path is not None else run.path / REPORT_FILE
+    if resolved(path) != resolved(run.path / REPORT_FILE):
+        run_files = [p for p in run.path.iterdir() if p.name != REPORT_FILE]
+        refuse_inputs(path, [run.summary.recording, *run_files])
     s, ev = run.summary, run.evaluation
     made, skipped = figures(run)
-    parts = [f"<!doctype html><html><head><meta charset=utf-8><title>tofmap run {html.escape(run.path.name)}"
-             f"</title><style>{STYLE}</style></head><body>",
-             f"<h1>tofmap run: {html.escape(str(run.path.resolve()))}</h1>",
-             "<h2>Summary</h2>",
+    shown = Path(title) if title is not None else run.path
+    parts = [f"<!doctype html><html><head><meta charset=utf-8><title>tofmap run {html.escape(shown.name)}"
+             f"</title><meta name=tofmap-run-fingerprint content={run_fingerprint(run.path)}>"
+             f"<style>{STYLE}</style></head><body>",
+             f"<h1>tofmap run: {html.escape(str(shown.resolve()))}</h1>"]
+    if run.stale:
+        parts.append("<ul>" + "".join(f"<li class=note>not shown: {html.escape(x)}</li>" for x in run.stale)
+                     + "</ul>")
+    parts += ["<h2>Summary</h2>",
              _table([("recording", s.recording), ("method", s.method), ("frames", s.frames),
                      ("frames/s (end to end)", s.frames_per_second), ("peak memory MB", s.peak_rss_mb),
                      ("wall time s", s.wall_time_s), ("camera path m", s.path_length_m),
@@ -132,7 +145,9 @@ def write_report(out: str | Path, path: str | Path | None = None) -> Path:
     if s.notes:
         parts.append("<ul>" + "".join(f"<li class=note>{html.escape(str(n))}</li>" for n in s.notes) + "</ul>")
     parts.append("<h2>Accuracy against ground truth</h2>")
-    if ev is None:
+    if ev is None and run.stale:
+        parts.append("<p>The evaluation.json here is not this run's: run <code>tofmap evaluate OUT</code> again.</p>")
+    elif ev is None:
         parts.append("<p>No evaluation.json: run <code>tofmap evaluate OUT --ground-truth GT.tum</code>.</p>")
     else:
         parts.append(_table([("frames evaluated", ev.frames_evaluated), ("ATE RMSE m", ev.ate_rmse_m),

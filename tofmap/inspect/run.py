@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 from tofmap.errors import TofmapError
 from tofmap.evaluation.run import ALIGNMENT_NAMES, _body_to_camera
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
+from tofmap.runfolder import run_fingerprint
 from tofmap.trajectory import Trajectory, read_tum
 
 REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
@@ -163,6 +164,7 @@ class Run:
     evaluation: Evaluation | None
     info: dict | None
     loops: dict | None = None           # loops.json: keyframes, loops (one dict per candidate), notes …
+    stale: list[str] = field(default_factory=list)  # files in the folder computed from another run, and why
 
     @property
     def name(self) -> str:
@@ -375,10 +377,27 @@ def load_run(out: str | Path) -> Run:
     nav = _read_csv(out / "nav_states.csv", NAV_COLUMNS) if (out / "nav_states.csv").exists() else None
     ev_path = out / "evaluation.json"
     evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
+    stale = []
+    if evaluation is not None and not matches_run(evaluation.raw, out):
+        stale.append("evaluation.json (and its trajectory_top.png) was computed from another trajectory or "
+                     "configuration than this run's: run `tofmap evaluate` again")
+        evaluation = None
     info = _read_json(out / "info.json") if (out / "info.json").exists() else None
     trajectory = trajectory_table(read_tum(out / "trajectory.tum"))
     loops = _read_loops(out / "loops.json", len(trajectory)) if (out / "loops.json").exists() else None
-    return Run(out, summary, frames, trajectory, nav, evaluation, info, loops)
+    return Run(out, summary, frames, trajectory, nav, evaluation, info, loops, stale)
+
+
+def matches_run(derived: dict, out: Path) -> bool:
+    """Whether a file derived from the run folder ``out`` (its JSON ``derived``) records
+    the run it was computed from (``computed_from``) and that is ``out``'s run as it is now."""
+    made = derived.get("computed_from") if isinstance(derived, dict) else None
+    if not isinstance(made, dict) or not isinstance(made.get("trajectory"), str):
+        return False
+    name = made["trajectory"]
+    if Path(name).name != name or not (out / name).is_file():
+        return False
+    return made.get("run_fingerprint") == run_fingerprint(out, name)
 
 
 def _read_loops(path: Path, n_frames: int) -> dict:

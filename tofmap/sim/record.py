@@ -2,21 +2,19 @@
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import tomli_w
 from tqdm import tqdm
 
 from tofmap import __version__
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
+from tofmap.export import write_mesh
 from tofmap.read.frames_npz import write_frame_index, write_npz_frame
 from tofmap.read.navdata_text import write_navdata_text
+from tofmap.runfolder import run_folder
 from tofmap.sim import scenes, sensors
 from tofmap.sim.camera import ToFCamera
 from tofmap.sim.config import SimConfig
@@ -47,20 +45,19 @@ def frame_times(duration_s: float, fps: float) -> np.ndarray:
 
 
 def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None = None, still_s: float = 30.0,
-             progress: bool = False, config: SimConfig | None = None) -> Path:
-    """Simulate ``scenario`` and write the recording folder ``out`` atomically.
+             progress: bool = False, config: SimConfig | None = None, overwrite: bool = False) -> Path:
+    """Simulate ``scenario`` and write the recording folder ``out`` whole or not at all
+    (``tofmap.runfolder.run_folder``; ``overwrite`` replaces a recording tofmap wrote there).
 
     ``frames`` truncates the recording to that many camera frames (duration frames/fps,
     the still period first); ``still_s`` is the still period at the start (s).
-    Returns ``out``. Raises TofmapError for an unknown scenario, a non-empty ``out`` or
-    more frames than the scenario has.
+    Returns ``out``. Raises TofmapError for an unknown scenario, a non-empty ``out``
+    (without ``overwrite``) or more frames than the scenario has.
     """
     cfg = config or SimConfig()
     if scenario not in SCENARIOS:
         raise TofmapError(f"unknown scenario '{scenario}'; known: {', '.join(SCENARIOS)}")
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise TofmapError("output exists and is not an empty folder", path=out)
     motion = build_motion(scenario, still_s)
     fps = cfg.camera.fps
     available = len(frame_times(motion.duration_s, fps))
@@ -70,27 +67,17 @@ def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None =
     duration = motion.duration_s if frames is None else frames / fps
     scene = _SCENES[scenario]()
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        tmp.chmod(0o777 & ~umask)          # mkdtemp makes 0700; the recording is an ordinary folder
+    with run_folder(out, overwrite=overwrite, command=f"tofmap simulate {scenario} --seed {seed}") as tmp:
         nav = sensors.synthesize(motion, scene, cfg, np.random.default_rng([seed, 0]), duration)
         write_navdata_text(tmp / "navdata.txt", nav.table, sensors.FILE_UNITS)
         gt = motion.trajectory(cfg.clock.t0, nav.true_t - cfg.clock.t0)
         write_tum(tmp / "groundtruth.tum", gt, comment=(
             f"ground truth of tofmap simulate '{scenario}' seed {seed}: world <- body\n"
             "time: true time = the navdata clock without its jitter (s)"))
-        if not o3d.io.write_triangle_mesh(str(tmp / "scene.ply"), scene.mesh):
-            raise TofmapError("could not write the scene mesh", path=tmp / "scene.ply")
+        write_mesh(tmp / "scene.ply", scene.mesh)
         stamps = _write_frames(tmp / "frames", motion, scene, cfg, seed, duration, progress)
         atomic_write_text(tmp / "recording.toml", tomli_w.dumps(
             _metadata(scenario, seed, still_s, duration, len(stamps), cfg, motion, nav)))
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
