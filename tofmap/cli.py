@@ -438,8 +438,8 @@ def main(argv: list[str] | None = None) -> None:
     """Entry point: user errors print one line on stderr and exit 2, never a traceback."""
     try:
         cli.main(args=argv, prog_name="tofmap", standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("aborted", err=True)
+    except click.exceptions.Abort:  # click's form of a KeyboardInterrupt (Ctrl-C)
+        click.echo("interrupted", err=True)
         sys.exit(130)
     except click.ClickException as exc:
         exc.show()

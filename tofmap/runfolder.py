@@ -165,9 +165,18 @@ def run_folder(out: str | Path, *, inputs: Iterable[str | Path | None] = (), ove
             yield tmp
             (tmp / MARKER).write_text(json.dumps({"command": command}) + "\n")
             _replace(tmp, out)
-        except BaseException:
+        except BaseException as exc:
             shutil.rmtree(tmp, ignore_errors=True)
+            _name_final(exc, tmp, given)
             raise
+
+
+def _name_final(exc: BaseException, tmp: Path, out: Path) -> None:
+    """An error about a file in the temporary folder names it as it would be in ``out``."""
+    attr = "path" if isinstance(exc, TofmapError) else "filename" if isinstance(exc, OSError) else None
+    where = getattr(exc, attr, None) if attr else None
+    if isinstance(where, str) and _inside(Path(where), tmp):
+        setattr(exc, attr, str(out / Path(where).relative_to(tmp)))
 
 
 def _replace(tmp: Path, out: Path) -> None:
