@@ -159,5 +159,5 @@ def evaluate_map(map_path: str | Path, scene_path: str | Path, est: Trajectory, 
         raise TofmapError(f"no part of {scene_path.name} is visible from the true poses (field of view "
                           f"{fov_deg[0]:g}° × {fov_deg[1]:g}°, range {range_m[0]:g}–{range_m[1]:g} m): is it this "
                           "recording's scene?", path=scene_path)
-    return result | {"map": str(map_path), "scene": str(scene_path), "alignment": "first",
+    return result | {"map": map_path.name, "scene": str(scene_path), "alignment": "first",
                      "T_scene_map": T.tolist(), "fov_deg": list(fov_deg), "range_m": list(range_m)}
