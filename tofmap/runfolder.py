@@ -95,7 +95,7 @@ def folder_lock(out: str | Path) -> Iterator[None]:
     """Hold ``.NAME.tofmap.lock`` beside the folder ``out`` (an advisory ``flock``,
     released when the process ends, even by SIGKILL); TofmapError when another process
     holds it."""
-    out = resolved(out)
+    shown, out = Path(out), resolved(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     lock_path = out.parent / f".{out.name}.tofmap.lock"
     while True:
@@ -106,7 +106,7 @@ def folder_lock(out: str | Path) -> Iterator[None]:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
             raise TofmapError(f"another tofmap process (pid {holder}) is writing this folder; wait for it to "
-                              f"end, or choose another output (lock: {lock_path})", path=out) from None
+                              f"end, or choose another output (lock: {lock_path})", path=shown) from None
         # the holder before us may have removed the file after we opened it: lock the file that is there
         try:
             same = os.fstat(fd).st_ino == os.stat(lock_path).st_ino
@@ -130,19 +130,20 @@ def is_run_folder(path: Path) -> bool:
     return path.is_dir() and any((path / name).exists() for name in (MARKER, *RUN_FILES))
 
 
-def _check_replaceable(out: Path, overwrite: bool) -> None:
+def _check_replaceable(out: Path, overwrite: bool, shown: Path) -> None:
+    """TofmapError (naming ``shown``) unless ``out`` may become the new run folder."""
     if not out.exists() and not out.is_symlink():
         return
     if not out.is_dir():
-        raise TofmapError("the output exists and is not a folder: choose another output", path=out)
+        raise TofmapError("the output exists and is not a folder: choose another output", path=shown)
     if not any(out.iterdir()):
         return
     if not overwrite:
         raise TofmapError("the output folder exists; a run folder is written whole: give --overwrite to replace "
-                          "it, or choose another output", path=out)
+                          "it, or choose another output", path=shown)
     if not is_run_folder(out):
         raise TofmapError(f"the output folder is not a tofmap run (no {MARKER} or summary file), so it is not "
-                          "replaced even with --overwrite: choose another output", path=out)
+                          "replaced even with --overwrite: choose another output", path=shown)
 
 
 @contextlib.contextmanager
@@ -158,7 +159,7 @@ def run_folder(out: str | Path, *, inputs: Iterable[str | Path | None] = (), ove
     refuse_inputs(given, inputs, replaces_folder=True)
     with folder_lock(out):
         remove_stale_temporaries(out)
-        _check_replaceable(out, overwrite)
+        _check_replaceable(out, overwrite, given)
         tmp = out.parent / f".{out.name}{TEMP_TAG}{os.getpid()}-{os.urandom(3).hex()}"
         tmp.mkdir(mode=0o777)
         try:
