@@ -216,13 +216,16 @@ def _simulate_memory_workspace(work: Path, frames: int, still_s: float) -> Path:
 
 
 def _tum_subset(src: Path, dst: Path, n: int) -> Path:
-    """A TUM folder with the first n depth images (symlinks), for --quick."""
+    """A TUM folder with the first n depth images (copies: tofmap reads no file listed in
+    depth.txt that resolves outside the folder), for --quick."""
     if REUSE and (dst / "depth.txt").exists():
         return dst
-    dst.mkdir(parents=True)
+    (dst / "depth").mkdir(parents=True)
     lines = [ln for ln in (src / "depth.txt").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     (dst / "depth.txt").write_text("\n".join(lines[:n]) + "\n")
-    for name in ("depth", "groundtruth.txt", "accelerometer.txt", "recording.toml"):
+    for line in lines[:n]:
+        shutil.copy(src / line.split()[1], dst / line.split()[1])
+    for name in ("groundtruth.txt", "accelerometer.txt", "recording.toml"):
         if (src / name).exists():
             os.symlink((src / name).resolve(), dst / name)
     return dst

@@ -95,12 +95,11 @@ def test_lenient_skips_and_counts(tmp_path):
     assert nav.lines.tolist() == [2, 5]
 
 
-def test_nan_gaps_and_order_are_reported(tmp_path):
+def test_nan_gaps_and_duplicates_are_reported(tmp_path):
     rows = [f"{100 + k * 0.005:.3f}:1:1:0:0:3" for k in range(20)]
     rows[3] = "100.015:nan:1:0:0:3"         # NaN value
     rows[5] = "100.025:1:inf:0:0:3"         # inf value
     rows[8] = rows[7]                        # duplicate timestamp
-    rows[10], rows[11] = rows[11], rows[10]  # backwards
     rows[15:] = [f"{101 + k * 0.005:.3f}:1:1:0:0:3" for k in range(5)]  # a gap of ~0.9 s
     nav = read_navdata_text(write(tmp_path, HEADER + "\n" + "\n".join(rows) + "\n"))
     rep = nav.report
@@ -109,7 +108,6 @@ def test_nan_gaps_and_order_are_reported(tmp_path):
     assert rep.count("navdata", "non-finite values in 'ax' (kept as NaN)") == 1
     assert np.isnan(nav.table["ax"].iloc[5])  # inf is kept as NaN, not as inf
     assert rep.count("navdata", "duplicate timestamps") == 1
-    assert rep.count("navdata", "timestamps going backwards") == 1
     assert rep.count("navdata", "gaps") == 1
     assert rep.findings[("navdata", "gaps")].positions == [17]
     assert len(nav.table) == 20  # nothing dropped
@@ -130,7 +128,7 @@ def test_empty_and_missing(tmp_path):
         read_navdata_text(write(tmp_path, "\n# nothing\n"))
     with pytest.raises(TofmapError, match="no valid navdata samples"):
         read_navdata_text(write(tmp_path, HEADER + "\n"))
-    with pytest.raises(TofmapError, match="cannot read navdata"):
+    with pytest.raises(TofmapError, match="file not found"):
         read_navdata_text(tmp_path / "absent.txt")
 
 

@@ -63,9 +63,11 @@ def test_own_layout(tmp_path):
 
 def test_frames_are_read_lazily(tmp_path, monkeypatch):
     rec = open_recording(make_recording(tmp_path / "rec", n_frames=5))
+    import tofmap.read.frames_npz as frames_npz
+
     opened = []
-    real_load = np.load
-    monkeypatch.setattr(np, "load", lambda p, *a, **k: (opened.append(str(p)), real_load(p, *a, **k))[1])
+    real_load = frames_npz.load_npz
+    monkeypatch.setattr(frames_npz, "load_npz", lambda p, *a: (opened.append(str(p)), real_load(p, *a))[1])
     rec.frames[3]  # frame 0 is read once too: its shape is the one every frame must have
     assert sorted(Path(p).name for p in opened) == ["000000.npz", "000003.npz"]
     opened.clear()
@@ -99,9 +101,9 @@ def test_frame_list_must_increase(tmp_path):
 
 
 @pytest.mark.parametrize("toml, match", [
-    ("[camera]\nwidht = 3\n", "unknown \\[camera\\] keys \\['widht'\\]"),
+    ("[camera]\nwidht = 3\n", "\\[camera\\] unknown key 'widht' \\(did you mean 'width'\\?\\)"),
     ("[camera\n", "not valid TOML"),
-    ("[camera]\nT_body_camera = [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n", "rigid transform"),
+    ("[camera]\nT_body_camera = [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\n", "camera.T_body_camera'.*rigid"),
 ])
 def test_bad_recording_toml(tmp_path, toml, match):
     folder = make_recording(tmp_path / "rec")

@@ -123,7 +123,6 @@ def test_accelerometer_findings(tmp_path):
     path = tmp_path / "accelerometer.txt"
     rows = [f"{100 + 0.01 * k:.6f} 0.1 -9.8 0.2" for k in range(20)]
     rows[5] = rows[4]                              # duplicate
-    rows[12] = "100.050000 0 -9.8 0"               # backwards
     rows[15:] = [f"{101 + 0.01 * k:.6f} 0 -9.8 0" for k in range(5)]  # gap before file line 18
     path.write_text("# accelerometer data\n# timestamp ax ay az\n" + "\n".join(rows) + "\n")
     nav = read_tum_accelerometer(path)
@@ -132,7 +131,6 @@ def test_accelerometer_findings(tmp_path):
     assert nav.table["ay"].iloc[0] == 9.8 and nav.table["ax"].iloc[0] == -0.1 and nav.table["az"].iloc[0] == 0.2
     assert nav.lines[0] == 3 and nav.axes == "camera"
     assert nav.report.count("navdata", "duplicate timestamps") == 1
-    assert nav.report.count("navdata", "timestamps going backwards") == 1
     assert 18 in nav.report.findings[("navdata", "gaps")].positions
     path.write_text("1.0 0 0 9.8\n1.1 0 x 9.8\n1.2 0 0\n1.3 0 0 9.8\n")
     with pytest.raises(TofmapError, match="'x' is not a number") as e:

@@ -49,13 +49,12 @@ class Trajectory:
 
 
 def read_tum(path: str | Path) -> Trajectory:
-    """Read a TUM trajectory (``t tx ty tz qx qy qz qw``, '#' comments)."""
+    """Read a TUM trajectory (``t tx ty tz qx qy qz qw``, '#' comments; UTF-8 text)."""
+    from tofmap.read.text import read_text
+
     path = Path(path)
     rows = []
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise TofmapError(f"cannot read trajectory: {exc.strerror}", path=path) from exc
+    text = read_text(path)
     for lineno, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):

@@ -8,7 +8,6 @@ biases are their means. Biases and noise are in SI units (m/s², rad/s, m/s, T).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -97,17 +96,18 @@ class Calibration:
 
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
+        """Read calib.toml; an unknown key (with the closest known one), a missing
+        one, or a value of the wrong type or not finite is a TofmapError naming it."""
+        from tofmap.read.schema import check_calibration_toml
+        from tofmap.read.text import read_toml
+
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except OSError as exc:
-            raise TofmapError(f"cannot read calibration: {exc.strerror}", path=path) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise TofmapError(f"not valid TOML: {exc}", path=path) from None
+        data = read_toml(path)
+        check_calibration_toml(data, path, tuple(SENSORS))
         try:
             sensors = {k: SensorCalibration(**v) for k, v in data.pop("sensors", {}).items()}
             return cls(sensors=sensors, **data)
-        except TypeError as exc:
+        except TypeError as exc:  # a required key is missing
             raise TofmapError(f"not a tofmap calibration file: {exc}", path=path) from None
 
 

@@ -69,6 +69,8 @@ class FrameSource:
     path: Path
     timestamps: np.ndarray  # (N,) float64 seconds, camera clock
     expected_shape: tuple[int, int] | None = None
+    #: (height, width) in pixels stated by recording.toml [camera] (None where not stated)
+    declared_shape: tuple[int | None, int | None] = (None, None)
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -86,6 +88,7 @@ class FrameSource:
         except Exception as exc:  # an unreadable file is the user's data, not our bug
             raise TofmapError(f"cannot read frame: {exc}", path=self.describe(i), frame=i) from exc
         if frame.organised:
+            self._check_declared(frame, i)
             if i == 0 and self.expected_shape is None:
                 self.expected_shape = frame.shape
             expected = self.first_shape()
@@ -98,6 +101,14 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self[i]
+
+    def _check_declared(self, frame: Frame, i: int) -> None:
+        h, w = frame.shape
+        dh, dw = self.declared_shape
+        if (dh is not None and dh != h) or (dw is not None and dw != w):
+            said = ", ".join(f"{k} = {v}" for k, v in (("width", dw), ("height", dh)) if v is not None)
+            raise TofmapError(f"frame is {w}×{h} pixels (width × height), but recording.toml [camera] says "
+                              f"{said}", path=self.describe(i), frame=i)
 
     def describe(self, i: int) -> str:
         """The file holding frame i, for messages."""

@@ -13,6 +13,7 @@ import open3d as o3d
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource
 from tofmap.read.frames_npz import INDEX_NAME, read_frame_index
+from tofmap.read.text import check_regular_file
 
 SUFFIXES = (".ply", ".pcd")
 
@@ -36,8 +37,7 @@ class CloudFrames(FrameSource):
 
     def _read(self, i: int) -> Frame:
         where = self.describe(i)
-        if not Path(where).is_file():
-            raise TofmapError("point-cloud file not found", path=where, frame=i)
+        check_regular_file(where, i)
         # open3d does not raise on a bad file: it warns and returns an empty cloud
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             cloud = o3d.io.read_point_cloud(where, remove_nan_points=True, remove_infinite_points=True)

@@ -25,6 +25,7 @@ from scipy import io as sio
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, normalise_confidence
 from tofmap.read.frames_npz import INDEX_NAME, read_frame_index, xyz_from_arrays
+from tofmap.read.text import check_regular_file
 
 XYZ_NAMES = ("X", "Y", "Z")
 CONFIDENCE_NAMES = ("confidence", "depthConfidence")
@@ -36,7 +37,9 @@ V73_ADVICE = ("MATLAB v7.3 (HDF5) .mat files are not supported; re-save them as 
 
 
 def _mat(call, path: Path, frame: int | None, **kwargs):
-    """Run scipy.io.whosmat/loadmat on ``path``, turning its failures into TofmapError."""
+    """Run scipy.io.whosmat/loadmat on ``path`` (a regular file), turning its failures
+    into TofmapError."""
+    check_regular_file(path, frame)
     try:
         return call(str(path), **kwargs)
     except NotImplementedError:  # scipy's answer to a v7.3 file

@@ -11,6 +11,10 @@ and read as NaN.
 """
 from __future__ import annotations
 
+import difflib
+import io
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +22,15 @@ import numpy as np
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
+from tofmap.read.paths import inside
 from tofmap.read.pinhole import pixel_rays
+from tofmap.read.text import check_regular_file, read_text
 
 INDEX_NAME = "frames.txt"
+#: the arrays a frame file may hold
+ARRAY_NAMES = ("xyz", "xyz_scale", "X", "Y", "Z", "depth", "depth_scale", "intrinsics", "confidence", "amplitude")
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+_ZIP_ERRORS = (OSError, ValueError, EOFError, RuntimeError, NotImplementedError, zipfile.BadZipFile, zlib.error)
 
 
 def parse_timestamp(text: str, path: Path, lineno: int) -> float:
@@ -35,12 +45,10 @@ def parse_timestamp(text: str, path: Path, lineno: int) -> float:
 
 
 def read_frame_index(index: Path) -> tuple[np.ndarray, list[str]]:
-    """Read a ``t name`` list ('#' comments), as TUM's depth.txt and tofmap's frames.txt."""
+    """Read a ``t name`` list ('#' comments), as TUM's depth.txt and tofmap's frames.txt;
+    every name must lie inside the list's folder (``tofmap.read.paths.inside``)."""
     times, names = [], []
-    try:
-        text = index.read_text()
-    except OSError as exc:
-        raise TofmapError(f"cannot read frame list: {exc.strerror}", path=index) from exc
+    text = read_text(index)
     for lineno, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
@@ -49,12 +57,71 @@ def read_frame_index(index: Path) -> tuple[np.ndarray, list[str]]:
         if len(parts) != 2:
             raise TofmapError(f"expected 't file', found {len(parts)} fields", path=index, line=lineno)
         times.append(parse_timestamp(parts[0], index, lineno))
+        inside(index.parent, parts[1], index, lineno)
         names.append(parts[1])
     t = np.asarray(times, dtype=np.float64)
     if len(t) > 1 and np.any(np.diff(t) <= 0):
         k = int(np.argmax(np.diff(t) <= 0)) + 1
         raise TofmapError(f"frame timestamps are not increasing at frame {k}", path=index, frame=k)
     return t, names
+
+
+def load_npz(path: str | Path, frame: int | None = None) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` file, read strictly: each member whole (its CRC-32
+    checked), holding exactly one ``.npy`` array of numbers (no pickled objects)."""
+    check_regular_file(path, frame)
+    with open(path, "rb") as fh:
+        if fh.read(4) not in _ZIP_MAGIC:
+            raise TofmapError("not an .npz frame file (it does not start like a zip archive)", path=path, frame=frame)
+    arrays = {}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            for info in zf.infolist():
+                name = info.filename.removesuffix(".npy")
+                buf = io.BytesIO(zf.read(info))
+                try:
+                    arrays[name] = np.lib.format.read_array(buf, allow_pickle=False)
+                except ValueError as exc:
+                    objects = "allow_pickle" in str(exc)
+                    raise ValueError(f"array '{name}' " + ("holds Python objects, not numbers" if objects else
+                                                           f"is not a .npy array: {exc}")) from None
+                if buf.tell() != len(buf.getbuffer()):
+                    raise ValueError(f"array '{name}' has {len(buf.getbuffer()) - buf.tell()} bytes after its data")
+    except _ZIP_ERRORS as exc:
+        raise TofmapError(f"not an .npz frame file ({exc})", path=path, frame=frame) from None
+    return arrays
+
+
+def check_frame_arrays(arrays: dict, where: str, frame: int) -> None:
+    """Refuse an array a frame file may not hold (naming the closest allowed one), or
+    one that does not hold numbers."""
+    for name in arrays:
+        if name not in ARRAY_NAMES:
+            match = difflib.get_close_matches(name, ARRAY_NAMES, n=1)
+            hint = f" (did you mean '{match[0]}'?)" if match else f"; allowed: {', '.join(ARRAY_NAMES)}"
+            raise TofmapError(f"unknown array '{name}'{hint}", path=where, frame=frame)
+        if arrays[name].dtype.kind not in "iuf":
+            raise TofmapError(f"array '{name}' holds {arrays[name].dtype}, expected numbers", path=where, frame=frame)
+
+
+def _scale(arrays, key: str, where: str, frame: int) -> np.float32:
+    """A scale factor array (metres per unit): one finite positive number."""
+    scale = np.asarray(arrays[key])
+    if scale.size != 1 or not np.isfinite(scale).all() or not float(scale.ravel()[0]) > 0:
+        raise TofmapError(f"'{key}' must be one finite number > 0 (metres per unit), found {scale.ravel()[:4]}",
+                          path=where, frame=frame)
+    return np.float32(scale.ravel()[0])
+
+
+def _image(arrays, key: str, shape: tuple[int, int], where: str, frame: int) -> np.ndarray | None:
+    """An optional per-pixel array (``confidence``, ``amplitude``), which must be (H, W)."""
+    if key not in arrays:
+        return None
+    arr = np.asarray(arrays[key])
+    if arr.shape != shape:
+        raise TofmapError(f"'{key}' has shape {arr.shape}, expected {shape} like the frame's points",
+                          path=where, frame=frame)
+    return arr
 
 
 def xyz_from_arrays(arrays, where: str, frame: int) -> np.ndarray:
@@ -78,7 +145,7 @@ def xyz_from_arrays(arrays, where: str, frame: int) -> np.ndarray:
     if np.issubdtype(xyz.dtype, np.integer):
         if "xyz_scale" not in keys:
             raise TofmapError("integer 'xyz' needs 'xyz_scale' (metres per unit)", path=where, frame=frame)
-        xyz = xyz.astype(np.float32) * np.float32(arrays["xyz_scale"])
+        xyz = xyz.astype(np.float32) * _scale(arrays, "xyz_scale", where, frame)
     return clean_xyz(xyz)
 
 
@@ -95,7 +162,7 @@ def _xyz_from_depth(arrays, keys: set, where: str, frame: int) -> np.ndarray:
     if np.issubdtype(depth.dtype, np.integer):
         if "depth_scale" not in keys:
             raise TofmapError("integer 'depth' needs 'depth_scale' (metres per unit)", path=where, frame=frame)
-        z = depth.astype(np.float32) * np.float32(arrays["depth_scale"])
+        z = depth.astype(np.float32) * _scale(arrays, "depth_scale", where, frame)
     else:
         z = depth.astype(np.float32)
     rays = _rays(depth.shape, tuple(intr))
@@ -127,14 +194,13 @@ class NpzFrames(FrameSource):
 
     def _read(self, i: int) -> Frame:
         where = self.describe(i)
-        try:
-            with np.load(where, allow_pickle=False) as z:
-                xyz = xyz_from_arrays(z, where, i)
-                conf = normalise_confidence(z["confidence"]) if "confidence" in z else None
-                amp = z["amplitude"].astype(np.float32) if "amplitude" in z else None
-        except (OSError, ValueError) as exc:
-            raise TofmapError(f"unreadable frame file: {exc}", path=where, frame=i) from exc
-        return Frame(i, float(self.timestamps[i]), xyz, conf, amp)
+        arrays = load_npz(where, i)
+        check_frame_arrays(arrays, where, i)
+        xyz = xyz_from_arrays(arrays, where, i)
+        conf = _image(arrays, "confidence", xyz.shape[:2], where, i)
+        amp = _image(arrays, "amplitude", xyz.shape[:2], where, i)
+        return Frame(i, float(self.timestamps[i]), xyz, normalise_confidence(conf),
+                     None if amp is None else amp.astype(np.float32))
 
 
 def write_npz_frame(path: str | Path, xyz: np.ndarray, confidence: np.ndarray | None = None,

@@ -13,6 +13,7 @@ from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
 from tofmap.read.frames_npz import parse_timestamp
+from tofmap.read.text import check_regular_file, read_text
 
 INDEX_NAME = "frames.txt"
 XYZ_NAME = "frames.npy"
@@ -22,10 +23,7 @@ AMPLITUDE_NAME = "amplitude.npy"
 
 def read_stack_index(index: Path) -> np.ndarray:
     """Timestamps (s) from a ``t`` or ``t index`` list; the index must count 0, 1, 2, …"""
-    try:
-        text = index.read_text()
-    except OSError as exc:
-        raise TofmapError(f"cannot read frame list: {exc.strerror}", path=index) from exc
+    text = read_text(index)
     times: list[float] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         parts = line.split()
@@ -46,6 +44,7 @@ def read_stack_index(index: Path) -> np.ndarray:
 
 
 def _open_npy(path: Path) -> np.ndarray:
+    check_regular_file(path)
     try:
         return np.load(path, mmap_mode="r", allow_pickle=False)
     except (OSError, ValueError) as exc:

@@ -1,11 +1,37 @@
-"""What a recording holds, as a dict (for ``--json``) and as text for people."""
+"""What a recording holds, as a dict (for ``--json``) and as text for people. Cheap: the
+frame files are only looked up (stat), and one frame is read."""
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 
 from tofmap.nav.outliers import outlier_mask
 from tofmap.read.recording import Recording
 from tofmap.read.report import Finding
+from tofmap.sync import Coverage, describe_coverage
+
+#: missing frame files named in the summary (the rest are counted)
+MISSING_NAMED = 5
+
+
+def missing_frame_files(rec: Recording) -> dict:
+    """The frame files the recording's frame index lists that are not on disk (stat
+    only): how many files, how many frames they hold, the first ``MISSING_NAMED`` names
+    (relative to the recording) and the missing frames' indices."""
+    exists: dict[str, bool] = {}        # file → on disk
+    missing = []
+    for i in range(len(rec.frames)):
+        f = rec.frames.describe(i)
+        if f not in exists:
+            exists[f] = os.path.exists(f)
+        if not exists[f]:
+            missing.append(i)
+    files = [f for f, there in exists.items() if not there]
+    root = Path(rec.path)
+    return {"files": len(files), "frames": len(missing), "indices": missing,
+            "first": [os.path.relpath(f, root) if Path(f).is_relative_to(root) else f for f in files[:MISSING_NAMED]]}
 
 
 def summarise(rec: Recording) -> dict:
@@ -34,21 +60,28 @@ def summarise(rec: Recording) -> dict:
     frames = rec.frames
     if frames is not None and len(frames):
         ts = frames.timestamps
-        first = frames[0]
-        h, w = first.shape
+        missing = missing_frame_files(rec)
         out["frames"] = {
             "count": len(frames),
             "format": frames.format_name,
             "rate_hz": round(float(1 / np.median(np.diff(ts))), 3) if len(ts) > 1 else None,
             "start_s": float(ts[0]),
             "duration_s": round(float(ts[-1] - ts[0]), 3),
-            "resolution": [w, h] if first.organised else None,
-            "organised": first.organised,
-            "points_first_frame": int(first.valid.sum()),
-            "valid_fraction_first_frame": round(float(first.valid.mean()), 4),
-            "has_confidence": first.confidence is not None,
-            "has_amplitude": first.amplitude is not None,
+            "missing_files": {k: v for k, v in missing.items() if k != "indices"},
         }
+        if not missing["indices"] or missing["indices"][0] != 0:  # the first frame (the reader checks against it)
+            first = frames[0]
+            h, w = first.shape
+            out["frames"].update({
+                "resolution": [w, h] if first.organised else None,
+                "organised": first.organised,
+                "points_first_frame": int(first.valid.sum()),
+                "valid_fraction_first_frame": round(float(first.valid.mean()), 4),
+                "has_confidence": first.confidence is not None,
+                "has_amplitude": first.amplitude is not None,
+            })
+        if nav is not None and len(nav.t):
+            out["navdata"]["coverage"] = Coverage.of(nav.t, ts, rec.camera_offset_s).to_dict()
     else:
         out["frames"] = None
     gt = rec.ground_truth
@@ -78,10 +111,20 @@ def format_summary(s: dict) -> str:
         lines.append("navdata    none")
     fr = s["frames"]
     if fr:
-        res = f"{fr['resolution'][0]}×{fr['resolution'][1]}" if fr["resolution"] else "unorganised"
         rate = f" at {fr['rate_hz']:.2f} Hz" if fr["rate_hz"] else ""
-        lines.append(f"frames     {fr['count']} frames{rate} over {fr['duration_s']:.1f} s, {res} ({fr['format']}), "
-                     f"first frame {fr['points_first_frame']} valid points ({100 * fr['valid_fraction_first_frame']:.1f} %)")
+        line = f"frames     {fr['count']} frames{rate} over {fr['duration_s']:.1f} s ({fr['format']})"
+        if "resolution" in fr:
+            res = f"{fr['resolution'][0]}×{fr['resolution'][1]}" if fr["resolution"] else "unorganised"
+            line += (f", {res}, first frame {fr['points_first_frame']} valid points "
+                     f"({100 * fr['valid_fraction_first_frame']:.1f} %)")
+        lines.append(line)
+        gone = fr["missing_files"]
+        if gone["files"]:
+            lines.append(f"  missing  {gone['files']} frame files listed in the frame index are not on disk "
+                         f"({gone['frames']} of {fr['count']} frames): " + ", ".join(gone["first"])
+                         + (", …" if gone["files"] > len(gone["first"]) else ""))
+        if nav and "coverage" in nav:
+            lines.append("  coverage " + describe_coverage(nav["coverage"]))
     else:
         lines.append("frames     none")
     gt = s["ground_truth"]

@@ -2,7 +2,8 @@
 
 The first field is the NTP-synchronised timestamp. Values are converted to SI on
 reading (see ``tofmap.units``); unknown columns are kept. Malformed lines are errors
-naming the line and field, or, with ``lenient=True``, skipped and counted.
+naming the line and field, or, with ``lenient=True``, skipped and counted. A clock
+that goes back is an error in either mode. The file is UTF-8 (a byte-order mark is dropped).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import pandas as pd
 from tofmap.atomic import atomic_path
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
+from tofmap.read.text import read_bytes, text_bytes
 from tofmap.units import TEXT_UNIT, known_units, si_scale
 
 STREAM = "navdata"
@@ -114,23 +116,16 @@ def read_navdata_text(path: str | Path, lenient: bool = False) -> NavData:
 
     Strict (default): the first malformed line raises TofmapError with line and field.
     ``lenient``: malformed lines are skipped and counted in ``report``.
-    Non-finite values, non-increasing or duplicate timestamps and gaps are reported
+    A timestamp smaller than the previous one raises TofmapError in either mode
+    (``check_time``). Non-finite values, duplicate timestamps and gaps are reported
     (count and line numbers) in either mode; non-finite values are kept as NaN.
     """
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise TofmapError(f"cannot read navdata: {exc.strerror}", path=path) from exc
-    lines = raw.split(b"\n")
+    lines = text_bytes(read_bytes(path), path).split(b"\n")
     header_idx = next((i for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith(b"#")), None)
     if header_idx is None:
         raise TofmapError("empty navdata file: no header line", path=path)
-    try:
-        header = lines[header_idx].decode("utf-8")
-    except UnicodeDecodeError:
-        raise TofmapError("header line is not text", path=path, line=header_idx + 1) from None
-    columns = parse_header(header, path)
+    columns = parse_header(lines[header_idx].decode("utf-8"), path)
     ncol = len(columns)
     report = ReadReport()
 
@@ -209,7 +204,9 @@ def _parse_rows(lines: list[bytes], idx: list[int], columns: list[Column]) -> pd
 
 def check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenient: bool,
                 report: ReadReport) -> tuple[pd.DataFrame, np.ndarray]:
-    """Drop (lenient) or reject rows without a finite time; report order problems and gaps."""
+    """Drop (lenient) or reject rows without a finite time; reject a clock that goes
+    back (a time below the previous sample's, in either mode: a reset or a glitch of
+    the clock, which no later stage can undo); report duplicates and gaps."""
     t = table["t"].to_numpy()
     bad = ~np.isfinite(t)
     if bad.any():
@@ -221,6 +218,12 @@ def check_time(table: pd.DataFrame, line_numbers: np.ndarray, path: Path, lenien
         table = table[~bad].reset_index(drop=True)
         t = table["t"].to_numpy()
         line_numbers = line_numbers[~bad]
+    back = np.flatnonzero(np.diff(t) < 0)
+    if len(back):
+        k = int(back[0]) + 1
+        raise TofmapError(f"the clock goes back by {t[k - 1] - t[k]:.6g} s, to {t[k]:.6f} s from "
+                          f"{t[k - 1]:.6f} s on line {int(line_numbers[k - 1])}; time must not decrease",
+                          path=path, line=int(line_numbers[k]), field="t")
     report_time_order(t, [int(n) for n in line_numbers], report)
     return table, line_numbers
 

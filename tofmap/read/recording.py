@@ -2,7 +2,6 @@
 layout the folder uses (docs/recording.md). ``open_recording`` picks the reader."""
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,7 +10,10 @@ import numpy as np
 from tofmap.errors import TofmapError
 from tofmap.read.frames import FrameSource
 from tofmap.read.navdata_text import NavData, read_navdata_text
+from tofmap.read.paths import inside
 from tofmap.read.report import ReadReport
+from tofmap.read.schema import check_recording_toml
+from tofmap.read.text import read_text, read_toml
 from tofmap.trajectory import Trajectory, read_tum
 
 FORMATS = ("tofmap", "ardrone-mat", "npz", "npy-stack", "mat", "cloud", "tum")
@@ -41,18 +43,11 @@ class CameraModel:
     distortion: list[float] | None = None
 
     @classmethod
-    def from_toml(cls, section: dict, path: Path) -> "CameraModel":
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(section) - known)
-        if unknown:
-            raise TofmapError(f"unknown [camera] keys {unknown}; known: {sorted(known)}", path=path)
+    def from_toml(cls, section: dict) -> "CameraModel":
+        """The camera of a ``[camera]`` section checked by ``check_recording_toml``."""
         cam = cls(**{k: v for k, v in section.items() if k != "T_body_camera"})
         if "T_body_camera" in section:
-            T = np.asarray(section["T_body_camera"], dtype=float)
-            if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
-                    or not np.isclose(np.linalg.det(T[:3, :3]), 1.0, atol=1e-6):
-                raise TofmapError("[camera] T_body_camera must be a 4×4 rigid transform", path=path)
-            cam.T_body_camera = T
+            cam.T_body_camera = np.asarray(section["T_body_camera"], dtype=float)
         return cam
 
 
@@ -115,13 +110,13 @@ Recording.ground_truth = property(_get_ground_truth, _set_ground_truth)
 
 
 def _load_meta(folder: Path) -> dict:
+    """``recording.toml`` checked against the schema (tofmap.read.schema); {} without one."""
     toml_path = folder / "recording.toml"
     if not toml_path.exists():
         return {}
-    try:
-        return tomllib.loads(toml_path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise TofmapError(f"not valid TOML: {exc}", path=toml_path) from None
+    meta = read_toml(toml_path)
+    check_recording_toml(meta, toml_path)
+    return meta
 
 
 def _frames_folder(folder: Path) -> Path:
@@ -130,7 +125,7 @@ def _frames_folder(folder: Path) -> Path:
 
 def _index_suffix(index: Path) -> str:
     """Suffix of the first file named in a ``t file`` list ('' when none)."""
-    for line in index.read_text().splitlines():
+    for line in read_text(index).splitlines():
         s = line.strip()
         if s and not s.startswith("#"):
             parts = s.split()
@@ -213,7 +208,8 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
     fmt = format or detect_format(path)
     folder = path if path.is_dir() else path.parent
     meta = _load_meta(folder)
-    camera = CameraModel.from_toml(meta.get("camera", {}), folder / "recording.toml")
+    toml_path = folder / "recording.toml"
+    camera = CameraModel.from_toml(meta.get("camera", {}))
     report = ReadReport()
     navdata: NavData | None = None
     ground_truth: Trajectory | None = None
@@ -227,7 +223,10 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
         frames = None
     else:
         frames = _open_frames(fmt, path, camera)
-        nav_file = folder / meta.get("navdata", {}).get("file", "navdata.txt")
+        if frames is not None:
+            frames.declared_shape = tuple(meta.get("camera", {}).get(k) for k in ("height", "width"))
+        nav_name = meta.get("navdata", {}).get("file")
+        nav_file = inside(folder, nav_name, toml_path) if nav_name else folder / "navdata.txt"
         if nav_file.exists():
             navdata, navdata_file = read_navdata_text(nav_file, lenient=lenient), nav_file
         elif fmt == "tum" and (folder / "accelerometer.txt").exists():
@@ -238,9 +237,9 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
         report.merge(navdata.report)
 
     gt_name = meta.get("ground_truth", {}).get("file")
-    candidates = [gt_name] if gt_name else ["groundtruth.tum", "groundtruth.txt"]
-    ground_truth_file = next((folder / name for name in candidates if (folder / name).exists()), None) \
-        if ground_truth is None else None
+    candidates = [inside(folder, gt_name, toml_path)] if gt_name else [folder / "groundtruth.tum",
+                                                                        folder / "groundtruth.txt"]
+    ground_truth_file = next((p for p in candidates if p.exists()), None) if ground_truth is None else None
     if frames is not None and len(frames) > 1:
         dt = np.diff(frames.timestamps)
         period = float(np.median(dt))

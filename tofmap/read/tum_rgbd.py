@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pandas as pd
 
 from tofmap.errors import TofmapError
@@ -19,7 +18,9 @@ from tofmap.read.frames import Frame, FrameSource
 from tofmap.read.frames_npz import read_frame_index
 from tofmap.read.navdata_text import Column, NavData, check_time, check_values
 from tofmap.read.pinhole import pixel_rays
+from tofmap.read.png import read_png
 from tofmap.read.report import ReadReport
+from tofmap.read.text import read_text
 from tofmap.trajectory import Trajectory, read_tum
 
 DEPTH_INDEX = "depth.txt"
@@ -131,12 +132,8 @@ class TumDepthFrames(FrameSource):
 
     def _depth(self, i: int) -> np.ndarray:
         where = self.describe(i)
-        if not Path(where).is_file():
-            raise TofmapError("depth image not found", path=where, frame=i)
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            image = o3d.io.read_image(where)
-        depth = np.asarray(image)
-        if image.is_empty() or depth.ndim != 2:
+        depth = read_png(where, i)
+        if depth.ndim != 2:
             raise TofmapError("unreadable depth image (expected a single-channel 16-bit PNG)", path=where, frame=i)
         if depth.dtype != np.uint16:
             raise TofmapError(f"depth image is {depth.dtype}, expected uint16", path=where, frame=i)
@@ -172,13 +169,11 @@ def read_tum_accelerometer(path: str | Path, lenient: bool = False) -> NavData:
     turned from the Kinect's device axes by ``KINECT_TO_CAMERA``), as the specific
     force (at rest: +1 g up); not the body frame of conventions.md (``axes="camera"``).
     Columns ``t ax ay az``. Malformed lines are errors naming the line, or with
-    ``lenient`` skipped and counted; time order problems and gaps are reported.
+    ``lenient`` skipped and counted; a clock going back is an error (``check_time``),
+    duplicates and gaps are reported.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise TofmapError(f"cannot read accelerometer file: {exc}", path=path) from exc
+    text = read_text(path)
     names = ["t", "ax", "ay", "az"]
     rows, line_numbers = [], []
     report = ReadReport()

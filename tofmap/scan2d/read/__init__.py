@@ -2,25 +2,16 @@
 recordings. ``read_scans`` picks the loader (by ``format`` or from the path)."""
 from __future__ import annotations
 
-import gzip
 from pathlib import Path
 
 from tofmap.errors import TofmapError
-from tofmap.scan2d.read.log import ScanLog
+from tofmap.scan2d.read.log import ScanLog, read_log_text
 
 FORMATS = ("carmen", "text", "tof")
 
 
 def _first_line(path: Path) -> str:
-    opener = gzip.open if path.suffix == ".gz" else open
-    try:
-        with opener(path, "rt", errors="replace") as f:
-            for line in f:
-                if line.strip() and not line.startswith("#"):
-                    return line
-    except (OSError, EOFError) as exc:
-        raise TofmapError(f"cannot read: {exc}", path=path) from None
-    return ""
+    return next((line for line in read_log_text(path).splitlines() if line.strip() and not line.startswith("#")), "")
 
 
 def detect_format(path: Path) -> str:

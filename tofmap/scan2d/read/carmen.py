@@ -16,14 +16,13 @@ in ACES); otherwise every positive reading is kept.
 """
 from __future__ import annotations
 
-import gzip
 from pathlib import Path
 
 import numpy as np
 
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.scan2d.read.log import ScanLog, is_number
+from tofmap.scan2d.read.log import ScanLog, is_number, read_log_text
 from tofmap.scan2d.scan import Scan
 
 MAX_RANGE_REPEATS = 10
@@ -46,30 +45,25 @@ def read_carmen(path: str | Path, max_range_m: float | None = None, lenient: boo
     """Read a CARMEN log; malformed FLASER/ODOM lines raise TofmapError (file, line, field),
     or with ``lenient`` are skipped and counted."""
     path = Path(path)
-    opener = gzip.open if path.suffix == ".gz" else open
     report = ReadReport()
     rows: list[tuple[int, float, np.ndarray, np.ndarray]] = []
     odom: list[tuple[float, float, float, float]] = []
-    try:
-        with opener(path, "rt", errors="replace") as f:
-            for lineno, line in enumerate(f, start=1):
-                parts = line.split()
-                if not parts or parts[0].startswith("#"):
-                    continue
-                kind = parts[0]
-                try:
-                    if kind == "FLASER":
-                        rows.append((lineno, *_flaser(parts, path, lineno)))
-                    elif kind == "ODOM":
-                        odom.append(_odom(parts, path, lineno))
-                    else:
-                        report.add("log", f"{kind} messages ignored", lineno)
-                except TofmapError:
-                    if not lenient:
-                        raise
-                    report.add("log", f"malformed {kind} lines skipped", lineno)
-    except (OSError, EOFError) as exc:
-        raise TofmapError(f"cannot read the log: {exc}", path=path) from None
+    for lineno, line in enumerate(read_log_text(path).splitlines(), start=1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        kind = parts[0]
+        try:
+            if kind == "FLASER":
+                rows.append((lineno, *_flaser(parts, path, lineno)))
+            elif kind == "ODOM":
+                odom.append(_odom(parts, path, lineno))
+            else:
+                report.add("log", f"{kind} messages ignored", lineno)
+        except TofmapError:
+            if not lenient:
+                raise
+            report.add("log", f"malformed {kind} lines skipped", lineno)
     if not rows:
         raise TofmapError("no FLASER scans in the log", path=path)
 

@@ -1,12 +1,16 @@
 """What a scan loader returns: the scans in time order, odometry if any, what was repaired."""
 from __future__ import annotations
 
+import gzip
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
+from tofmap.read.text import decode_text, read_bytes
 from tofmap.scan2d.scan import Scan
 
 
@@ -43,6 +47,18 @@ class ScanLog:
     @property
     def has_poses(self) -> bool:
         return bool(self.scans) and all(s.pose is not None for s in self.scans)
+
+
+def read_log_text(path: Path) -> str:
+    """A scan log's text, plain or gzip (``.gz``): UTF-8, byte-order mark dropped
+    (tofmap.read.text)."""
+    data = read_bytes(path)
+    if path.suffix == ".gz":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error) as exc:
+            raise TofmapError(f"not a readable gzip file ({exc})", path=path) from None
+    return decode_text(data, path)
 
 
 def is_number(v: str) -> bool:

@@ -7,11 +7,10 @@ One scan per line, whitespace-separated, '#' starts a comment line:
 timestamp in s, angles in rad (bearing of reading k = angle_min + k·angle_increment,
 counter-clockwise from the scanner's +x), ranges in m; ``nan``, ``inf`` or a value ≤ 0
 is "no return". An optional ``; x y theta`` gives the scan's pose in the world (m, m,
-rad), e.g. a ground truth. Scans must be in time order. Plain or gzip (``.gz``).
+rad), e.g. a ground truth. Scans must be in time order. Plain or gzip (``.gz``), UTF-8.
 """
 from __future__ import annotations
 
-import gzip
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ import numpy as np
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.scan2d.read.log import ScanLog, is_number
+from tofmap.scan2d.read.log import ScanLog, is_number, read_log_text
 from tofmap.scan2d.scan import Scan
 
 HEADER = "# tofmap scan2d text: timestamp angle_min angle_increment r1 … rn [; x y theta]  (s, rad, rad, m)"
@@ -37,15 +36,9 @@ def read_scan_text(path: str | Path, lenient: bool = False) -> ScanLog:
     """Read a scan text file; a malformed line raises TofmapError naming file, line and field,
     or with ``lenient`` is skipped and counted."""
     path = Path(path)
-    opener = gzip.open if path.suffix == ".gz" else open
     report = ReadReport()
     scans: list[Scan] = []
-    try:
-        with opener(path, "rt", errors="replace") as f:
-            lines = list(f)
-    except (OSError, EOFError) as exc:
-        raise TofmapError(f"cannot read: {exc}", path=path) from None
-    for lineno, line in enumerate(lines, start=1):
+    for lineno, line in enumerate(read_log_text(path).splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
