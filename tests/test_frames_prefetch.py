@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import pickle
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tofmap.errors import TofmapError
+from tofmap.frames import prefetch
 from tofmap.frames.prefetch import PIPE_BYTES, PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame
 from tofmap.read.recording import open_recording
@@ -130,3 +132,130 @@ def test_an_error_writing_the_job_reaches_the_caller(rec_path, monkeypatch):
         list(prepared)
     prepared.proc.kill()
     prepared.close()
+
+
+class _Interrupt:
+    """Raise KeyboardInterrupt at the n-th call of ``wrapped`` (calls before pass through)."""
+
+    def __init__(self, wrapped, n: int = 1):
+        self.wrapped, self.n = wrapped, n
+
+    def __call__(self, *args, **kwargs):
+        self.n -= 1
+        if self.n == 0:
+            raise KeyboardInterrupt
+        return self.wrapped(*args, **kwargs)
+
+
+def _started_workers(monkeypatch) -> list:
+    """The worker processes PreparedFrames starts from now on (their Popen objects)."""
+    import subprocess
+
+    started = []
+
+    class Recorded(subprocess.Popen):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            started.append(self)
+
+    monkeypatch.setattr(prefetch.subprocess, "Popen", Recorded)
+    return started
+
+
+@pytest.mark.parametrize("step", ["pickling the job", "widening the worker's stdin", "starting the job writer",
+                                  "in the first frame's wait", "in the caller's loop"])
+def test_an_interrupt_during_start_up_or_use_stops_and_reaps_the_worker(rec_path, monkeypatch, step):
+    """KeyboardInterrupt injected at each step (no timing): it reaches the caller as it
+    is, the worker process is terminated and reaped, and no helper thread is left or
+    raised (the job is padded beyond the pipe, so its writer is still writing)."""
+    monkeypatch.setattr(PreparedFrames, "process_min_frames", 1)
+    thread_errors = []
+    monkeypatch.setattr(threading, "excepthook", thread_errors.append)
+    started = _started_workers(monkeypatch)
+    frames = open_recording(rec_path).frames
+    frames.padding = b"x" * (3 * PIPE_BYTES)
+    if step == "pickling the job":
+        monkeypatch.setattr(prefetch, "_job_for_worker", _Interrupt(prefetch._job_for_worker))
+    elif step == "widening the worker's stdin":  # the first call widens the result pipe, the second stdin
+        monkeypatch.setattr(prefetch, "_widen_pipe", _Interrupt(prefetch._widen_pipe, n=2))
+    elif step == "starting the job writer":
+        monkeypatch.setattr(prefetch.threading.Thread, "start", _Interrupt(threading.Thread.start, n=1))
+    elif step == "in the first frame's wait":
+        monkeypatch.setattr(prefetch.pickle, "load", _Interrupt(pickle.load))
+    writers_before = threading.active_count()
+    with pytest.raises(KeyboardInterrupt):
+        with PreparedFrames(frames, FramePrepConfig()) as prepared:
+            for _ in prepared:
+                raise KeyboardInterrupt
+    assert threading.active_count() == writers_before
+    assert thread_errors == []
+    assert len(started) == (0 if step == "pickling the job" else 1)
+    for proc in started:
+        assert proc.returncode is not None           # reaped
+        assert proc.returncode != 0 or step == "in the caller's loop"
+
+
+INTERRUPTED_CLI = """
+import sys, time
+from tofmap.frames import prefetch
+from tofmap.cli import main
+
+prefetch.PreparedFrames.process_min_frames = 1
+where = sys.argv[1]
+original = getattr(prefetch.PreparedFrames, where)
+
+def reached(self, *args):
+    result = original(self, *args)
+    print(f"worker {self.proc.pid}", flush=True)   # the test interrupts now
+    time.sleep(120)
+    return result
+
+setattr(prefetch.PreparedFrames, where, reached)
+main(["register", sys.argv[2], "-o", sys.argv[3], "--method", "3", "--mesh", "none"])
+"""
+
+
+def _catches_sigint(pid: int) -> bool:
+    """Whether process ``pid`` has a SIGINT handler (Python installs its
+    KeyboardInterrupt handler early in start-up; before, SIGINT ends it silently)."""
+    import signal
+
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGINT - 1) & 1)
+    return False
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("where", ["_start_process", "_receive"])
+def test_ctrl_c_to_the_process_group_ends_tofmap_register_cleanly(rec_path, tmp_path, where):
+    """SIGINT to the whole process group (as a terminal's Ctrl-C), sent once the worker
+    process has started (``_start_process``) or given its first frame (``_receive``):
+    exit code 130, no traceback from the CLI, a helper thread or the worker, and the
+    worker gone."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-c", INTERRUPTED_CLI, where, str(rec_path), str(tmp_path / "out")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        marker = proc.stdout.readline()
+        assert marker.startswith("worker "), proc.communicate(timeout=60)[1]
+        worker = int(marker.split()[1])
+        while not _catches_sigint(worker):     # its Python is up: a SIGINT now would raise in it
+            assert proc.poll() is None and Path(f"/proc/{worker}").exists()
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err, err
+    deadline = time.monotonic() + 5
+    while Path(f"/proc/{worker}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{worker}").exists()

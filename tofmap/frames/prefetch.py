@@ -7,6 +7,9 @@ process (``python -m tofmap.frames.prefetch``: a plain subprocess, so that a use
 script needs no ``if __name__ == "__main__"`` guard, as multiprocessing's spawn would),
 which gets the pickled frame source and configuration, then frame indices on its stdin,
 and returns each prepared frame, pickled, on a pipe of its own (open3d prints to stdout).
+The worker runs in a session (process group) of its own, so a terminal's Ctrl-C (SIGINT
+to the foreground process group) reaches the caller only: its KeyboardInterrupt, at any
+point of start-up or use, terminates and reaps the worker and goes on up unchanged.
 Short recordings, and frame sources that cannot be pickled or hold their frames in
 memory (a memory-mapped stack), use a worker thread.
 """
@@ -102,13 +105,23 @@ class PreparedFrames:
         self.order = list(range(len(frames))) if indices is None else [int(i) for i in indices]
         self.n = len(self.order)
         self.proc: subprocess.Popen | None = None
+        self.results = None                  # the worker process's result pipe (a file)
         self.pool: ThreadPoolExecutor | None = None
         self.pending: deque = deque()        # frame indices (process) or futures (thread)
         self._job_writer: threading.Thread | None = None
         self._job_error: BaseException | None = None
-        first = self.order[:ahead]
+        try:
+            self._start(self.order[:ahead])
+        except BaseException:                # an interrupt or error half-way: no worker is left behind
+            self.close(terminate=True)
+            raise
+        self.in_process = self.proc is not None
+        self.next = len(self.pending)
+
+    def _start(self, first: list[int]) -> None:
+        """Start the worker process (or thread) and ask for the ``first`` frames."""
         if self.n >= self.process_min_frames:
-            job = _job_for_worker(frames, frame_cfg, self.process_max_source_bytes)
+            job = _job_for_worker(self.frames, self.frame_cfg, self.process_max_source_bytes)
             if job is not None:
                 self._start_process(job + b"".join(pickle.dumps(i) for i in first))
         if self.proc is None:
@@ -117,30 +130,31 @@ class PreparedFrames:
                 self._request(i)
         else:
             self.pending.extend(first)
-        self.in_process = self.proc is not None
-        self.next = len(self.pending)
 
     def _start_process(self, job: bytes) -> None:
         read_fd, write_fd = os.pipe()
-        _widen_pipe(write_fd)
+        self.results = os.fdopen(read_fd, "rb")
         env = dict(os.environ)
         package_root = str(Path(__file__).resolve().parents[2])  # where this tofmap is imported from
         env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
         try:
+            _widen_pipe(write_fd)
+            # a session of its own: the terminal's SIGINT to the caller's process group passes it by
             self.proc = subprocess.Popen([sys.executable, "-m", "tofmap.frames.prefetch", str(write_fd)],
                                          stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, pass_fds=(write_fd,),
-                                         env=env)
+                                         env=env, start_new_session=True)
         except OSError:
-            os.close(read_fd)
+            self.results.close()
+            self.results = None
             return
         finally:
             os.close(write_fd)
-        self.results = os.fdopen(read_fd, "rb")
         _widen_pipe(self.proc.stdin.fileno())
         # the job and the first requests, from a thread: one larger than the pipe would
         # otherwise hold the caller until the worker has started (~2 s) and read it
-        self._job_writer = threading.Thread(target=self._write_job, args=(job,), daemon=True)
-        self._job_writer.start()
+        writer = threading.Thread(target=self._write_job, args=(job,), daemon=True)
+        writer.start()
+        self._job_writer = writer            # once started: ``close`` joins it
 
     def _write_job(self, job: bytes) -> None:
         try:
@@ -197,15 +211,23 @@ class PreparedFrames:
     def __enter__(self) -> "PreparedFrames":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(terminate=exc_type is not None)
 
-    def close(self) -> None:
-        """Stop the worker (frames not yet taken are dropped)."""
+    def close(self, terminate: bool = False) -> None:
+        """Stop the worker (frames not yet taken are dropped) and reap it. ``terminate``
+        (an interrupt or error is on its way up): at once, without waiting for the job to
+        be read or the frame in hand to be prepared, and without raising the job's error."""
         global _worker_peak_mb
         if self.proc is not None:
-            self._wait_for_job()
             _worker_peak_mb = max(_worker_peak_mb, vm_hwm_mb(self.proc.pid))
+            if terminate:
+                self.proc.terminate()     # the job writer, if still writing, gets a broken pipe
+                if self._job_writer is not None:
+                    self._job_writer.join()
+                    self._job_writer = None
+            else:
+                self._wait_for_job()
             self.results.close()          # a worker blocked writing a result gets a broken pipe
             try:
                 self.proc.stdin.close()   # end of requests: the worker exits
@@ -213,6 +235,8 @@ class PreparedFrames:
                 pass
             self.proc.wait()
             self.proc = None
+        elif self.results is not None:    # interrupted before the worker process started
+            self.results.close()
         elif self.pool is not None:
             for f in self.pending:
                 f.cancel()
@@ -225,7 +249,10 @@ def _serve(result_fd: int) -> None:
     """The worker: the frame source and configuration, then frame indices, from stdin;
     ("ok", PreparedFrame) or ("error", exception) for each, to ``result_fd``."""
     requests, out = sys.stdin.buffer, os.fdopen(result_fd, "wb")
-    frames, frame_cfg = pickle.load(requests)
+    try:
+        frames, frame_cfg = pickle.load(requests)
+    except EOFError:          # the caller stopped before it sent the job
+        return
     while True:
         try:
             i = pickle.load(requests)
@@ -247,7 +274,4 @@ def _serve(result_fd: int) -> None:
 
 
 if __name__ == "__main__":
-    try:
-        _serve(int(sys.argv[1]))
-    except KeyboardInterrupt:  # Ctrl-C reaches the worker too; the caller reports it
-        pass
+    _serve(int(sys.argv[1]))

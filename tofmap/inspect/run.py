@@ -30,7 +30,10 @@ from tofmap.trajectory import Trajectory, read_tum
 REQUIRED = ("summary.json", "trajectory.tum", "frames.csv")
 #: frames.csv columns the plots and the report read (``tofmap.registration.methods.frame_row``)
 FRAME_COLUMNS = ("frame", "t", "source", "fitness", "rmse_m", "icp_accepted", "degenerate_directions", "nav_covered")
-#: nav_states.csv columns the attitude plot reads (``tofmap.nav.outputs.write_states``)
+#: frames.csv columns every row fills, and those holding numbers (where filled)
+FRAME_FILLED = ("frame", "t", "source", "nav_covered", "degenerate_directions")
+FRAME_NUMERIC = ("frame", "t", "fitness", "rmse_m", "degenerate_directions")
+#: nav_states.csv columns the attitude plot reads (``tofmap.nav.outputs.write_states``), all numbers
 NAV_COLUMNS = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
 #: evaluation.json ``map`` fields the report shows (``tofmap.evaluation.map_accuracy``)
 MAP_FIELDS = ("accuracy_mean_m", "accuracy_median_m", "accuracy_p90_m", "completeness_2cm", "completeness_5cm",
@@ -123,14 +126,22 @@ class Evaluation:
 
 
 def _read_json(path: Path) -> dict:
+    """The JSON document at ``path``; TofmapError naming the line where it is not JSON
+    (cut short, garbage) or that it is not text."""
     try:
-        return json.loads(path.read_text())
-    except ValueError as exc:
-        raise TofmapError(f"not valid JSON: {exc}", path=path) from None
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise TofmapError(f"not a text file (not UTF-8 at byte {exc.start})", path=path) from None
+    except json.JSONDecodeError as exc:
+        raise TofmapError(f"not valid JSON: {exc.msg} (column {exc.colno}; cut short?)", path=path,
+                          line=exc.lineno) from None
 
 
-def _read_csv(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFrame:
-    """The table at ``path``; TofmapError unless it parses, has ``columns`` and ≥ 1 row."""
+def _read_csv(path: Path, columns: tuple[str, ...] = (), filled: tuple[str, ...] = (),
+              numeric: tuple[str, ...] = ()) -> pd.DataFrame:
+    """The table at ``path``; TofmapError unless it parses, has ``columns`` and ≥ 1 row,
+    every row fills the ``filled`` columns and the ``numeric`` ones hold numbers where
+    filled (naming the first line and column that does not: a line cut short, garbage)."""
     try:
         table = pd.read_csv(path)
     except (ValueError, pd.errors.ParserError) as exc:  # EmptyDataError is a ValueError
@@ -141,6 +152,17 @@ def _read_csv(path: Path, columns: tuple[str, ...] = ()) -> pd.DataFrame:
                           path=path)
     if table.empty:
         raise TofmapError("the table has a header but no rows", path=path)
+    for c in columns:
+        empty = table[c].isna().to_numpy()
+        if c in filled and empty.any():
+            row = int(np.argmax(empty))
+            raise TofmapError("empty, where every row has a value (a line cut short?)", path=path, line=row + 2,
+                              field=c)
+        if c in numeric:
+            bad = pd.to_numeric(table[c], errors="coerce").isna().to_numpy() & ~empty
+            if bad.any():
+                row = int(np.argmax(bad))
+                raise TofmapError(f"not a number: {table[c].iloc[row]!r}", path=path, line=row + 2, field=c)
     return table
 
 
@@ -373,8 +395,9 @@ def load_run(out: str | Path) -> Run:
         raise TofmapError(f"not a tofmap run folder: {', '.join(missing)} missing (a run from `tofmap register` "
                           f"holds {', '.join(REQUIRED)})", path=out)
     summary = Summary.from_dict(_read_json(out / "summary.json"), out / "summary.json")
-    frames = _read_csv(out / "frames.csv", FRAME_COLUMNS)
-    nav = _read_csv(out / "nav_states.csv", NAV_COLUMNS) if (out / "nav_states.csv").exists() else None
+    frames = _read_csv(out / "frames.csv", FRAME_COLUMNS, FRAME_FILLED, FRAME_NUMERIC)
+    nav = _read_csv(out / "nav_states.csv", NAV_COLUMNS, NAV_COLUMNS, NAV_COLUMNS) \
+        if (out / "nav_states.csv").exists() else None
     ev_path = out / "evaluation.json"
     evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
     stale = []

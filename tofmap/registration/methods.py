@@ -1,7 +1,8 @@
 """The four registration methods, frame by frame, against a local map.
 
 Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
-- Method 1, navigation only: T_k = N_k (the navigation's camera pose).
+- Method 1, navigation only: T_k = N_k (the navigation's camera pose); the navigation
+  must cover every frame.
 - Method 2, weighted: the relative motion is the SE(3) blend of the navigation's
   N_k−1⁻¹·N_k and the ICP's T_k−1⁻¹·T_k^ICP with weight W_n — rotation by slerp,
   translation linearly (not the study's element-wise sum of matrices); the ICP runs
@@ -161,6 +162,8 @@ class Registrar:
         self.uses_nav = cfg.method in (1, 2, 4)
         if self.uses_nav and nav_T_WC is None:
             raise ValueError(f"method {cfg.method} needs navigation poses")
+        if cfg.method == 1 and covered is not None and not np.all(covered):
+            raise ValueError("method 1 (navigation only) needs the navigation to cover every frame")
         self.nav, self.covered, self.on_final = nav_T_WC, covered, on_final
         self.nav_noise = nav_noise or NavNoise()
         self.gate_noise = self.nav_noise.with_bursts()   # the innovation gate's (``gates_icp``)
@@ -248,7 +251,7 @@ class Registrar:
         nav_rel = np.linalg.inv(nav[k - 1]) @ nav[k] if nav_ok else None
         res = None
         if cfg.method == 1:
-            T, source = (nav[k].copy(), "nav") if cov else (cv, "constant velocity (no navigation)")
+            T, source = nav[k].copy(), "nav"
         elif cfg.method == 3 or not nav_ok:
             res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = res.T

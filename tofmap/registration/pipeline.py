@@ -29,7 +29,7 @@ from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
-from tofmap.sync import nav_poses_at
+from tofmap.sync import Coverage, format_runs, index_runs, nav_poses_at
 from tofmap.trajectory import Trajectory, write_tum
 
 if TYPE_CHECKING:
@@ -252,18 +252,19 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
             notes.append(f"navigation failed ({exc.message}): method 3 starts at the origin")
     if has_nav:
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
+    coverage = None if nav_T_WC is None else \
+        Coverage.of(nav.states["t"], rec.frames.timestamps, offset, cfg.max_sync_gap_s)  # the same mask as covered
     nav_files = []
     if nav is not None:  # the poses at the frame times are taken: the per-sample inputs go
         if nav_out is not None and "position" in nav.known:
             nav_files = write_navigation_files(Path(nav_out), nav)
         nav = nav.compact(states=not nav_files)
         rec.release_navdata()
-    if nav_T_WC is not None:
-        if not covered.any():
-            raise TofmapError(f"no frame lies within the navigation's time span (time offset {offset:+.3f} s): "
-                              "check the clocks or --time-offset", path=rec.path)
-        if not covered.all():
-            notes.append(f"{int((~covered).sum())} frames outside the navigation's coverage: registered by ICP")
+    if coverage is not None:
+        check_coverage(coverage, cfg.method, rec.path)
+        if not coverage.complete:
+            notes.append(coverage.describe() + ("; method 3 takes only the first frame's pose from it"
+                                                if cfg.method == 3 else ""))
     timings["navigation"] = time.perf_counter() - t0
 
     vmap, mesher, map_frames = map_model(rec, cfg, map_cfg, notes)
@@ -295,6 +296,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     timings[registration_timing(build_map)] = time.perf_counter() - t1
     frames = pd.DataFrame(reg.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
+    notes.append(pose_sources_note(frames))
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
     if reg.gates_icp:
         notes.append(f"innovation gate (χ² quantile {cfg.nav_gate_quantile:g}): "
@@ -319,19 +321,50 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
     if priors is None and nav_T_WC is not None and covered[0]:  # start in the navigation's world
         origin = nav_T_WC[0]
     odo = KissOdometry(priors, max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, origin=origin)
-    source = "kiss-icp (navigation prior)" if priors is not None else "kiss-icp"
     rows, poses = [], []
     for k, prepared in enumerate(tqdm(prepared_frames, desc="KISS-ICP",
                                       unit="frame", disable=not progress, mininterval=0.5)):
         poses.append(odo.add(prepared))
         integrate([prepared], poses[-1][None])
-        rows.append(frame_row(k, prepared, source, None, covered is not None and bool(covered[k])))
+        rows.append(frame_row(k, prepared, kiss_source(priors, covered, k), None,
+                              covered is not None and bool(covered[k])))
     poses = np.stack(poses)
     timings[registration_timing(build_map)] = time.perf_counter() - t1
+    frames = pd.DataFrame(rows)
+    notes.append(pose_sources_note(frames))
     notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
-    return RegistrationRun(traj, pd.DataFrame(rows), [], nav, vmap, mesher, timings, notes, nav_T_WC, covered,
-                           nav_files)
+    return RegistrationRun(traj, frames, [], nav, vmap, mesher, timings, notes, nav_T_WC, covered, nav_files)
+
+
+def kiss_source(priors: np.ndarray | None, covered: np.ndarray | None, k: int) -> str:
+    """frames.csv source of KISS-ICP's frame k: with the navigation's prior where it had
+    one (the first frame: placed on it; later ones: the relative motion from frame k − 1,
+    both covered), else KISS-ICP's own constant-velocity prediction."""
+    if priors is None:
+        return "kiss-icp"
+    with_prior = bool(covered[k]) and (k == 0 or bool(covered[k - 1]))
+    return "kiss-icp (navigation prior)" if with_prior else "kiss-icp (no navigation)"
+
+
+def check_coverage(coverage: Coverage, method: int, path: Path) -> None:
+    """Raise TofmapError where the navigation covers no frame, or, for method 1
+    (navigation only, which has no other source of a pose), not every frame."""
+    if not coverage.covered.any():
+        raise TofmapError(f"no frame lies within the navigation's time span: {coverage.describe()}; "
+                          "check the clocks or --time-offset", path=path)
+    if method == 1 and not coverage.complete:
+        raise TofmapError(f"method 1 (navigation only) has no pose for frames the navigation does not cover: "
+                          f"{coverage.describe()}; use --method 4 (navigation, then ICP; ICP alone where the "
+                          "navigation is missing) or --method 3 (ICP only)", path=path)
+
+
+def pose_sources_note(frames: pd.DataFrame) -> str:
+    """What each frame's pose came from, as frames.csv's ``source`` column says: each
+    source with its count and frames."""
+    by_source = frames.groupby("source", sort=False)["frame"]
+    return "frame poses (frames.csv source): " + "; ".join(
+        f"{source} {len(idx)} ({format_runs(index_runs(idx.to_numpy()))})" for source, idx in by_source)
 
 
 def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig,
@@ -397,7 +430,6 @@ def format_run_summary(s: dict, out: Path) -> list[str]:
     """Lines for people at the end of ``tofmap register``."""
     lines = [f"registered {s['frames']} frames by method {s['method']} in {s['wall_time_s']:.1f} s "
              f"({s['frames_per_second']:.1f} frames/s end to end, peak memory {s['peak_rss_mb']:.0f} MB)",
-             "  frame sources: " + ", ".join(f"{k} {v}" for k, v in s["sources"].items()),
              f"  ICP rejected: {s['icp_rejected']}; frames with a direction kept from navigation: "
              f"{s['frames_with_degenerate_directions']}",
              f"  {s['segments']} segments; stitches accepted: {sum(st['accepted'] for st in s['stitches'])}"
