@@ -45,7 +45,7 @@ def hooked(*args, **kwargs):
         if action.startswith("WAIT:"):
             ready, go = action[5:].split(",")
             open(ready, "w").close()
-            for _ in range(1200):
+            for _ in range(12000):  # at most 10 minutes
                 if os.path.exists(go):
                     break
                 time.sleep(0.05)

@@ -36,42 +36,41 @@ def _cloud_arrays(cloud: o3d.geometry.PointCloud) -> tuple[np.ndarray, np.ndarra
     return points[order], None if normals is None else normals[order], None if colors is None else colors[order]
 
 
+def _records(columns: dict[str, tuple[str, np.ndarray]]) -> np.ndarray:
+    """One structured row per point from named columns (name → (dtype, values))."""
+    n = len(next(iter(columns.values()))[1])
+    rows = np.empty(n, dtype=[(name, dtype) for name, (dtype, _) in columns.items()])
+    for name, (_, values) in columns.items():
+        rows[name] = values
+    return rows
+
+
 def _ply_cloud(points, normals, colors) -> tuple[bytes, np.ndarray]:
-    fields = [(c, "<f8") for c in "xyz"] + ([(c, "<f8") for c in ("nx", "ny", "nz")] if normals is not None else []) \
-        + ([(c, "u1") for c in ("red", "green", "blue")] if colors is not None else [])
-    rows = np.empty(len(points), dtype=fields)
-    for k, c in enumerate("xyz"):
-        rows[c] = points[:, k]
+    columns = {c: ("<f8", points[:, k]) for k, c in enumerate("xyz")}
     if normals is not None:
-        for k, c in enumerate(("nx", "ny", "nz")):
-            rows[c] = normals[:, k]
+        columns |= {c: ("<f8", normals[:, k]) for k, c in enumerate(("nx", "ny", "nz"))}
     if colors is not None:
-        for k, c in enumerate(("red", "green", "blue")):
-            rows[c] = colors[:, k]
+        columns |= {c: ("u1", colors[:, k]) for k, c in enumerate(("red", "green", "blue"))}
     kinds = {"<f8": "double", "u1": "uchar"}
     header = "ply\nformat binary_little_endian 1.0\ncomment tofmap: world frame, metres\n" \
-             f"element vertex {len(points)}\n" + "".join(f"property {kinds[t]} {n}\n" for n, t in fields) + "end_header\n"
-    return header.encode("ascii"), rows
+             f"element vertex {len(points)}\n" + "".join(f"property {kinds[t]} {n}\n" for n, (t, _) in columns.items()) \
+             + "end_header\n"
+    return header.encode("ascii"), _records(columns)
 
 
 def _pcd_cloud(points, normals, colors) -> tuple[bytes, np.ndarray]:
-    names = ["x", "y", "z"] + (["normal_x", "normal_y", "normal_z"] if normals is not None else [])
-    fields = [(n, "<f4") for n in names] + ([("rgb", "<u4")] if colors is not None else [])
-    rows = np.empty(len(points), dtype=fields)
-    for k, c in enumerate("xyz"):
-        rows[c] = points[:, k]
+    columns = {c: ("<f4", points[:, k]) for k, c in enumerate("xyz")}
     if normals is not None:
-        for k, c in enumerate(("normal_x", "normal_y", "normal_z")):
-            rows[c] = normals[:, k]
+        columns |= {c: ("<f4", normals[:, k]) for k, c in enumerate(("normal_x", "normal_y", "normal_z"))}
     if colors is not None:  # PCL's packed rgb: 0x00RRGGBB stored in a float field
         c = colors.astype(np.uint32)
-        rows["rgb"] = (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]
-    n_fields = len(fields)
+        columns["rgb"] = ("<u4", (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2])
+    n = len(columns)
     header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
-              f"FIELDS {' '.join(n for n, _ in fields)}\nSIZE {' '.join(['4'] * n_fields)}\n"
-              f"TYPE {' '.join(['F'] * n_fields)}\nCOUNT {' '.join(['1'] * n_fields)}\n"
+              f"FIELDS {' '.join(columns)}\nSIZE {' '.join(['4'] * n)}\n"
+              f"TYPE {' '.join(['F'] * n)}\nCOUNT {' '.join(['1'] * n)}\n"
               f"WIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(points)}\nDATA binary\n")
-    return header.encode("ascii"), rows
+    return header.encode("ascii"), _records(columns)
 
 
 def write_point_cloud(path: str | Path, cloud: o3d.geometry.PointCloud) -> None:
