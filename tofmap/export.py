@@ -1,6 +1,6 @@
 """Writing models a user opens: point clouds (binary PLY/PCD) and triangle meshes
 (PLY/OBJ/GLB), atomically, checked and in a canonical order (the same model gives
-the same bytes: points and vertices sorted by coordinates, triangles by vertex)."""
+the same bytes, whatever order its points, vertices and triangles came in)."""
 from __future__ import annotations
 
 import struct
@@ -20,12 +20,32 @@ MESH_FORMATS = (".ply", ".obj", ".glb")
 CLOUD_FORMATS = (".ply", ".pcd")
 
 
-def canonical_order(points: np.ndarray, *more: np.ndarray | None) -> np.ndarray:
-    """The permutation sorting rows by x, then y, then z (then the columns of ``more``,
-    e.g. normals, for equal points)."""
-    keys = [points] + [m for m in more if m is not None and len(m) == len(points)]
-    columns = np.hstack(keys)
-    return np.lexsort(columns.T[::-1]) if len(columns) else np.zeros(0, dtype=int)
+#: odd 64-bit constant (2^64 / golden ratio) mixing a row's words into its sort key
+_MIX = np.uint64(0x9E3779B97F4A7C15)
+
+
+def canonical_order(rows: np.ndarray, *more: np.ndarray | None) -> np.ndarray:
+    """A permutation that puts the rows of ``rows`` (with the columns of ``more``, e.g.
+    normals, beside them) in an order that depends only on the set of rows, not on
+    their order: by a 64-bit key mixed from the rows' bytes, rows with the same key
+    by their values (a full sort costs ~5× as much on 10⁶ rows)."""
+    columns = np.hstack([np.asarray(rows)] + [m for m in more if m is not None and len(m) == len(rows)])
+    n = len(columns)
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    words = np.ascontiguousarray(columns.astype(np.float64) if columns.dtype.kind == "f" else
+                                 columns.astype(np.int64)).view(np.uint64)
+    key = np.zeros(n, dtype=np.uint64)
+    for j in range(words.shape[1]):
+        key = (key ^ words[:, j]) * _MIX
+        key ^= key >> np.uint64(29)
+    order = np.argsort(key, kind="stable")
+    tied = key[order][1:] == key[order][:-1]
+    if tied.any():  # equal keys (equal rows, or a collision): by the values themselves
+        at = np.flatnonzero(np.concatenate([[False], tied]) | np.concatenate([tied, [False]]))
+        sub = order[at]
+        order[at] = sub[np.lexsort(np.vstack([columns[sub].T[::-1], key[sub][None]]))]
+    return order
 
 
 def _cloud_arrays(cloud: o3d.geometry.PointCloud) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -75,7 +95,8 @@ def _pcd_cloud(points, normals, colors) -> tuple[bytes, np.ndarray]:
 
 def write_point_cloud(path: str | Path, cloud: o3d.geometry.PointCloud) -> None:
     """Write a binary PLY (double x y z, nx ny nz, uchar red green blue) or PCD (float
-    fields, PCL's packed rgb) by the extension, atomically, points in canonical order;
+    fields, PCL's packed rgb) by the extension, atomically, points in canonical order
+    (``canonical_order``);
     the size written is checked before the file takes its name."""
     path = Path(path)
     suffix = path.suffix.lower()
@@ -97,59 +118,58 @@ def _check_size(tmp: Path, path: Path, expected: int) -> None:
                           "this name", path=path)
 
 
-def canonical_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
-    """``mesh`` with vertices in canonical order, each triangle starting at its smallest
-    vertex index (winding kept) and triangles sorted."""
-    vertices = np.asarray(mesh.vertices)
-    normals = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None
-    order = canonical_order(vertices, normals)
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    tri = rank[np.asarray(mesh.triangles)]
-    first = tri.argmin(axis=1)
-    tri = np.take_along_axis(tri, (first[:, None] + np.arange(3)) % 3, axis=1)
-    tri = tri[np.lexsort(tri.T[::-1])]
-    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(tri))
-    if normals is not None:
-        out.vertex_normals = o3d.utility.Vector3dVector(normals[order])
-    if mesh.has_vertex_colors():
-        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
-    return out
-
-
-def to_trimesh(mesh: o3d.geometry.TriangleMesh) -> trimesh.Trimesh:
+def to_trimesh(mesh: o3d.geometry.TriangleMesh, canonical: bool = False) -> trimesh.Trimesh:
     """The open3d mesh as a trimesh (vertices in metres, vertex normals and colours
-    kept), unprocessed so vertex order is unchanged."""
+    kept), unprocessed so that the vertex order is the mesh's, or with ``canonical`` in
+    canonical order: vertices by ``canonical_order``, each triangle starting at its
+    smallest vertex index (winding kept), triangles by ``canonical_order``."""
     import trimesh  # on first use: it takes ~0.7 s to import
 
-    colors = None
-    if mesh.has_vertex_colors():
-        colors = (np.asarray(mesh.vertex_colors).clip(0, 1) * 255).round().astype(np.uint8)
-    return trimesh.Trimesh(vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.triangles),
-                           vertex_normals=np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None,
-                           vertex_colors=colors, process=False)
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    normals = np.asarray(mesh.vertex_normals) if mesh.has_vertex_normals() else None
+    colors = (np.asarray(mesh.vertex_colors).clip(0, 1) * 255).round().astype(np.uint8) \
+        if mesh.has_vertex_colors() else None
+    if canonical:
+        order = canonical_order(vertices, normals)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        faces = rank[faces]
+        first = faces.argmin(axis=1)
+        faces = np.take_along_axis(faces, (first[:, None] + np.arange(3)) % 3, axis=1)
+        faces = faces[canonical_order(faces)]
+        vertices, normals, colors = (None if a is None else a[order] for a in (vertices, normals, colors))
+    return trimesh.Trimesh(vertices=vertices, faces=faces, vertex_normals=normals, vertex_colors=colors,
+                           process=False)
 
 
 def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
     """Write a triangle mesh as binary PLY, OBJ or binary glTF (.glb), by the
-    extension, atomically, in canonical order (``canonical_mesh``); the file is read
-    back (vertex and triangle counts; a GLB's stated length) before it takes its name.
-    An empty mesh is an error, not an empty file."""
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix not in MESH_FORMATS:
-        raise TofmapError(f"cannot write a mesh as '{suffix}'; use one of {', '.join(MESH_FORMATS)}", path=path)
+    extension: ``write_meshes`` with one path."""
+    write_meshes([path], mesh)
+
+
+def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> None:
+    """Write one triangle mesh to each of ``paths`` as binary PLY, OBJ or binary glTF
+    (.glb), by the extension, atomically, in canonical order (``to_trimesh``); each
+    file is read back (vertex and triangle counts; a GLB's stated length) before it
+    takes its name. An empty mesh is an error, not an empty file."""
+    paths = [Path(p) for p in paths]
+    for path in paths:
+        if path.suffix.lower() not in MESH_FORMATS:
+            raise TofmapError(f"cannot write a mesh as '{path.suffix.lower()}'; use one of {', '.join(MESH_FORMATS)}",
+                              path=path)
     if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
-        raise TofmapError("the mesh is empty (no triangles): nothing was reconstructed to write", path=path)
-    tm = to_trimesh(canonical_mesh(mesh))
-    with atomic_path(path) as tmp:
-        try:
-            tm.export(str(tmp), file_type=suffix[1:])
-        except OSError:
-            raise
-        except Exception as exc:  # trimesh raises assorted errors; the user needs the file named
-            raise TofmapError(f"could not write the mesh: {exc}", path=path) from exc
-        _check_mesh(tmp, path, len(mesh.vertices), len(mesh.triangles))
+        raise TofmapError("the mesh is empty (no triangles): nothing was reconstructed to write", path=paths[0])
+    tm = to_trimesh(mesh, canonical=True)
+    for path in paths:
+        with atomic_path(path) as tmp:
+            try:
+                tm.export(str(tmp), file_type=path.suffix.lower()[1:])
+            except OSError:
+                raise
+            except Exception as exc:  # trimesh raises assorted errors; the user needs the file named
+                raise TofmapError(f"could not write the mesh: {exc}", path=path) from exc
+            _check_mesh(tmp, path, len(mesh.vertices), len(mesh.triangles))
 
 
 def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_triangles: int) -> None:

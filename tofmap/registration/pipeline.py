@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
-from tofmap.export import write_mesh, write_point_cloud
+from tofmap.export import write_meshes, write_point_cloud
 from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import PreparedFrame, pixel_stride
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
@@ -387,8 +387,7 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
         mesh = poisson_mesh(cloud)
     if mesh is not None:
         if len(mesh.triangles):
-            for ext in ("ply", "obj", "glb"):
-                write_mesh(out / f"mesh.{ext}", mesh)
+            write_meshes([out / f"mesh.{ext}" for ext in ("ply", "obj", "glb")], mesh)
             written += ["mesh.ply", "mesh.obj", "mesh.glb"]
         else:
             run.notes.append(f"the {map_cfg.mesh} mesh is empty")
