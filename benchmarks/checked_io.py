@@ -13,28 +13,18 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
+from parse_navdata import best_of  # benchmarks/ is the script's folder
 from tofmap.export import to_trimesh, write_mesh, write_point_cloud
 from tofmap.read.frames_npz import NpzFrames
 from tofmap.read.png import read_png
 from tofmap.sim import simulate
 
 TUM = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr1_xyz_a"
-
-
-def best(fn, repeat: int) -> float:
-    """The shortest of ``repeat`` runs of ``fn()``, s."""
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def line(what: str, ours: float, plain: float, plain_name: str) -> str:
@@ -53,8 +43,8 @@ def main() -> None:
     cloud.normals = o3d.utility.Vector3dVector(rng.normal(size=(args.points, 3)))
     print(f"map cloud: {args.points} points with normals")
     for ext in ("ply", "pcd"):
-        ours = best(lambda: write_point_cloud(work / f"map.{ext}", cloud), args.repeat)
-        plain = best(lambda: o3d.io.write_point_cloud(str(work / f"o3d.{ext}"), cloud), args.repeat)
+        ours = best_of(lambda: write_point_cloud(work / f"map.{ext}", cloud), args.repeat)
+        plain = best_of(lambda: o3d.io.write_point_cloud(str(work / f"o3d.{ext}"), cloud), args.repeat)
         print(line(f"  write map.{ext}", ours, plain, "open3d"))
 
     mesh = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=300)
@@ -62,21 +52,21 @@ def main() -> None:
     print(f"mesh: {len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles")
     tm = to_trimesh(mesh)
     for ext in ("ply", "obj", "glb"):
-        ours = best(lambda: write_mesh(work / f"mesh.{ext}", mesh), args.repeat)
-        plain = best(lambda: tm.export(str(work / f"trimesh.{ext}"), file_type=ext), args.repeat)
+        ours = best_of(lambda: write_mesh(work / f"mesh.{ext}", mesh), args.repeat)
+        plain = best_of(lambda: tm.export(str(work / f"trimesh.{ext}"), file_type=ext), args.repeat)
         print(line(f"  write mesh.{ext}", ours, plain, "trimesh"))
 
     rec = simulate("workspace", work / "rec", seed=1, frames=40, still_s=1.0)
     frames = NpzFrames(rec / "frames")
     files = sorted((rec / "frames").glob("*.npz"))
-    ours = best(lambda: [frames[k].points() for k in range(len(frames))], args.repeat) / len(frames)
-    plain = best(lambda: [dict(np.load(f)) for f in files], args.repeat) / len(files)
+    ours = best_of(lambda: [frames[k].points() for k in range(len(frames))], args.repeat) / len(frames)
+    plain = best_of(lambda: [dict(np.load(f)) for f in files], args.repeat) / len(files)
     print(line(f"  read an .npz frame ({len(files)})", ours, plain, "np.load"))
 
     if TUM.is_dir():
         pngs = sorted((TUM / "depth").glob("*.png"))[:200]
-        ours = best(lambda: [read_png(p) for p in pngs], args.repeat) / len(pngs)
-        plain = best(lambda: [np.asarray(o3d.io.read_image(str(p))) for p in pngs], args.repeat) / len(pngs)
+        ours = best_of(lambda: [read_png(p) for p in pngs], args.repeat) / len(pngs)
+        plain = best_of(lambda: [np.asarray(o3d.io.read_image(str(p))) for p in pngs], args.repeat) / len(pngs)
         print(line(f"  decode a TUM depth PNG ({len(pngs)})", ours, plain, "open3d"))
     else:
         print(f"  TUM depth PNGs: {TUM} not here, skipped")
