@@ -58,10 +58,10 @@ from tofmap.cli import main
 main(sys.argv[4:])
 """
 
-#: where a register run is stopped: navigation, registration (the 4th frame), export (after map.ply)
+#: where a register run is stopped: navigation, registration (the 4th frame), export (map.ply and .pcd written)
 STAGES = {"navigation": ("tofmap.registration.pipeline:estimate_navigation", 0),
           "registration": ("tofmap.registration.methods:Registrar.add", 3),
-          "export": ("tofmap.registration.pipeline:write_mesh", 0)}
+          "export": ("tofmap.registration.pipeline:write_meshes", 0)}
 
 
 def tofmap_hooked(target: str, action: str, after: int, *args: str) -> subprocess.CompletedProcess:
@@ -374,3 +374,83 @@ def test_identical_runs_give_identical_files(capsys, rec, finished, tmp_path):
              "nav_states.csv", "nav_trajectory.tum"]
     for name in names:
         assert (out / name).read_bytes() == (finished / name).read_bytes(), name
+
+
+# ------------------------------------------------------------------ recordings and other commands' runs
+def test_a_recording_is_never_replaced(capsys, rec, finished, tmp_path):
+    victim = tmp_path / "victim"
+    shutil.copytree(rec, victim)
+    (victim / ".tofmap-run").unlink()          # a recording as its owner has it
+    before = digest(victim)
+    for args in (["register", rec, "-o", victim, "--overwrite"], ["demo", "-o", victim],
+                 ["simulate", "workspace", victim, "--frames", "2", "--overwrite"]):
+        code, _, err = run_cli(capsys, *args)
+        assert code == 2 and ("holds a recording" in err or "output folder exists" in err), (args, err)
+    assert digest(victim) == before
+    run = tmp_path / "run"                      # another command's run: demo does not replace it
+    shutil.copytree(finished, run)
+    code, _, err = run_cli(capsys, "demo", "-o", run)
+    assert code == 2 and "--overwrite" in err and digest(run) == digest(finished)
+
+
+def test_simulate_overwrite_replaces_its_own_recording(capsys, tmp_path):
+    out = tmp_path / "sim"
+    assert exit_code("simulate", "workspace", out, "--frames", "2", "--still", "1") == 0
+    assert exit_code("simulate", "workspace", out, "--frames", "3", "--still", "1", "--overwrite") == 0
+    assert len((out / "frames" / "frames.txt").read_text().split("\n")) >= 3 and leftovers(out) == []
+
+
+def test_a_disk_with_no_space_at_all_names_the_output(rec, tmp_path):
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "1m"):
+        pytest.skip("cannot mount a small tmpfs here (needs root and mount)")
+    try:
+        with pytest.raises(OSError):
+            with open(disk / "fill", "wb") as fh:
+                for _ in range(2000):
+                    fh.write(b"\0" * 1024)
+        for args in (["register", rec, "-o", disk / "run"], ["nav", rec, "-o", disk / "nav"]):
+            r = tofmap(*args)
+            assert r.returncode == 2 and "Traceback" not in r.stderr
+            assert f"{args[3]}: could not write: no space left on the device" in r.stderr
+        assert sorted(p.name for p in disk.iterdir()) == ["fill"], "no lock or temporary left"
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_a_report_of_another_run_is_flagged(capsys, finished, tmp_path):
+    from tofmap import load_run
+
+    run = tmp_path / "run"
+    shutil.copytree(finished, run)
+    assert run_cli(capsys, "report", run)[0] == 0
+    assert load_run(run).stale == []
+    lines = (run / "trajectory.tum").read_text().splitlines()
+    k = next(i for i, ln in enumerate(lines) if not ln.startswith("#"))
+    fields = lines[k].split()
+    fields[1] = "9.9"
+    lines[k] = " ".join(fields)
+    (run / "trajectory.tum").write_text("\n".join(lines) + "\n")
+    assert any(x.startswith("report.html") for x in load_run(run).stale)
+    assert run_cli(capsys, "report", run)[0] == 0   # made again: this run's
+    assert not any(x.startswith("report.html") for x in load_run(run).stale)
+
+
+def test_ctrl_c_while_the_libraries_load(tmp_path):
+    """An interrupt during the CLI's imports (the first ~2 s of every command)."""
+    code = ("import sys\n"
+            "class Interrupt:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'tofmap.sim.record':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Interrupt())\n"
+            "from tofmap.cli import main\n"
+            "main(['info', '.'])\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 130 and r.stderr.strip() == "interrupted"
+
+
+def test_an_incomplete_calibration_file_names_what_is_missing(capsys, rec, tmp_path):
+    (tmp_path / "calib.toml").write_text("")
+    code, _, err = run_cli(capsys, "nav", rec, "-o", tmp_path / "nav", "--calibration", tmp_path / "calib.toml")
+    assert code == 2 and "still_start_s, still_end_s, rate_hz missing" in err and "__init__" not in err

@@ -5,12 +5,16 @@ import json
 import sys
 from pathlib import Path
 
-import click
+try:
+    import click
 
-from tofmap import __version__
-from tofmap.errors import TofmapError
-from tofmap.read.recording import FORMATS
-from tofmap.sim.record import SCENARIOS
+    from tofmap import __version__
+    from tofmap.errors import TofmapError
+    from tofmap.read.recording import FORMATS
+    from tofmap.sim.record import SCENARIOS
+except KeyboardInterrupt:  # Ctrl-C while the libraries load (~2 s)
+    sys.stderr.write("interrupted\n")
+    sys.exit(130)
 
 REC = click.Path(path_type=Path)
 
@@ -420,11 +424,12 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
 @click.option("-o", "--out", type=REC, default=Path("out/demo"), show_default=True, help="Output folder.")
 def demo(rec: Path | None, out: Path):
     """Run the whole pipeline on the bundled recording (or --rec); an earlier demo run in
-    OUT is replaced whole."""
+    OUT is replaced whole (any other folder there is refused)."""
     from tofmap.demo import BUNDLED, run_demo
-    from tofmap.runfolder import run_folder
+    from tofmap.runfolder import marker_command, run_folder
 
-    with run_folder(out, inputs=[rec or BUNDLED], overwrite=True, command=_command_line()) as tmp:
+    earlier_demo = (marker_command(out) or "").startswith("tofmap demo")
+    with run_folder(out, inputs=[rec or BUNDLED], overwrite=earlier_demo, command=_command_line()) as tmp:
         for line in run_demo(rec, tmp, shown_as=out):
             click.echo(line)
 

@@ -24,12 +24,15 @@ import shutil
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from tofmap.atomic import write_error
 from tofmap.errors import TofmapError
 
 #: the marker every run folder holds: the command that wrote it, as JSON
 MARKER = ".tofmap-run"
-#: files that mark a folder written by earlier tofmap versions as a run
-RUN_FILES = ("summary.json", "nav_summary.json", "recording.toml")
+#: files that mark a folder without a marker as a tofmap run
+RUN_FILES = ("summary.json", "nav_summary.json")
+#: files that mark a folder as a recording: replaced only by a simulation over one it wrote
+RECORDING_FILES = ("recording.toml", "navdata.txt", "frames", "depth.txt")
 TEMP_TAG = ".tofmap-tmp-"
 OLD_TAG = ".tofmap-old-"
 
@@ -99,7 +102,10 @@ def folder_lock(out: str | Path) -> Iterator[None]:
     out.parent.mkdir(parents=True, exist_ok=True)
     lock_path = out.parent / f".{out.name}.tofmap.lock"
     while True:
-        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise write_error(shown, exc) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -115,8 +121,13 @@ def folder_lock(out: str | Path) -> Iterator[None]:
         if same:
             break
         os.close(fd)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError as exc:
+        os.unlink(lock_path)
+        os.close(fd)
+        raise write_error(shown, exc) from None
     try:
         yield
     finally:
@@ -125,13 +136,27 @@ def folder_lock(out: str | Path) -> Iterator[None]:
         os.close(fd)
 
 
+def marker_command(path: Path) -> str | None:
+    """The command recorded in the folder's marker (``run_folder``), or None."""
+    try:
+        return str(json.loads((path / MARKER).read_text(encoding="utf-8"))["command"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def is_run_folder(path: Path) -> bool:
     """Whether ``path`` is a folder tofmap wrote (its marker, or the files of a run)."""
-    return path.is_dir() and any((path / name).exists() for name in (MARKER, *RUN_FILES))
+    return path.is_dir() and (marker_command(path) is not None or any((path / n).exists() for n in RUN_FILES))
 
 
-def _check_replaceable(out: Path, overwrite: bool, shown: Path) -> None:
-    """TofmapError (naming ``shown``) unless ``out`` may become the new run folder."""
+def holds_recording(path: Path) -> bool:
+    """Whether the folder ``path`` holds a recording (its files, docs/recording.md)."""
+    return any((path / name).exists() for name in RECORDING_FILES)
+
+
+def _check_replaceable(out: Path, overwrite: bool, shown: Path, command: str) -> None:
+    """TofmapError (naming ``shown``) unless ``out`` may become the new run folder of
+    ``command``."""
     if not out.exists() and not out.is_symlink():
         return
     if not out.is_dir():
@@ -141,6 +166,10 @@ def _check_replaceable(out: Path, overwrite: bool, shown: Path) -> None:
     if not overwrite:
         raise TofmapError("the output folder exists; a run folder is written whole: give --overwrite to replace "
                           "it, or choose another output", path=shown)
+    made_by = marker_command(out) or ""
+    if holds_recording(out) and not (command.startswith("tofmap simulate") and made_by.startswith("tofmap simulate")):
+        raise TofmapError("the output folder holds a recording; tofmap never replaces a recording (only "
+                          "`tofmap simulate --overwrite` one it simulated): choose another output", path=shown)
     if not is_run_folder(out):
         raise TofmapError(f"the output folder is not a tofmap run (no {MARKER} or summary file), so it is not "
                           "replaced even with --overwrite: choose another output", path=shown)
@@ -159,9 +188,12 @@ def run_folder(out: str | Path, *, inputs: Iterable[str | Path | None] = (), ove
     refuse_inputs(given, inputs, replaces_folder=True)
     with folder_lock(out):
         remove_stale_temporaries(out)
-        _check_replaceable(out, overwrite, given)
+        _check_replaceable(out, overwrite, given, command)
         tmp = out.parent / f".{out.name}{TEMP_TAG}{os.getpid()}-{os.urandom(3).hex()}"
-        tmp.mkdir(mode=0o777)
+        try:
+            tmp.mkdir(mode=0o777)
+        except OSError as exc:
+            raise write_error(given, exc) from None
         try:
             yield tmp
             (tmp / MARKER).write_text(json.dumps({"command": command}) + "\n")

@@ -133,8 +133,9 @@ def write_report(out: str | Path, path: str | Path | None = None, title: str | P
              f"</title><meta name=tofmap-run-fingerprint content={run_fingerprint(run.path)}>"
              f"<style>{STYLE}</style></head><body>",
              f"<h1>tofmap run: {html.escape(str(shown.resolve()))}</h1>"]
-    if run.stale:
-        parts.append("<ul>" + "".join(f"<li class=note>not shown: {html.escape(x)}</li>" for x in run.stale)
+    stale = [x for x in run.stale if not x.startswith(REPORT_FILE)]  # this page replaces the old one
+    if stale:
+        parts.append("<ul>" + "".join(f"<li class=note>not shown: {html.escape(x)}</li>" for x in stale)
                      + "</ul>")
     parts += ["<h2>Summary</h2>",
              _table([("recording", s.recording), ("method", s.method), ("frames", s.frames),
@@ -145,7 +146,7 @@ def write_report(out: str | Path, path: str | Path | None = None, title: str | P
     if s.notes:
         parts.append("<ul>" + "".join(f"<li class=note>{html.escape(str(n))}</li>" for n in s.notes) + "</ul>")
     parts.append("<h2>Accuracy against ground truth</h2>")
-    if ev is None and run.stale:
+    if ev is None and stale:
         parts.append("<p>The evaluation.json here is not this run's: run <code>tofmap evaluate OUT</code> again.</p>")
     elif ev is None:
         parts.append("<p>No evaluation.json: run <code>tofmap evaluate OUT --ground-truth GT.tum</code>.</p>")

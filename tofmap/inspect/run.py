@@ -13,6 +13,7 @@ inline in Jupyter).
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -405,6 +406,9 @@ def load_run(out: str | Path) -> Run:
         stale.append("evaluation.json (and its trajectory_top.png) was computed from another trajectory or "
                      "configuration than this run's: run `tofmap evaluate` again")
         evaluation = None
+    if (out / "report.html").is_file() and not report_matches_run(out / "report.html", out):
+        stale.append("report.html was made from another trajectory or configuration than this run's: run "
+                     "`tofmap report` again")
     info = _read_json(out / "info.json") if (out / "info.json").exists() else None
     trajectory = trajectory_table(read_tum(out / "trajectory.tum"))
     loops = _read_loops(out / "loops.json", len(trajectory)) if (out / "loops.json").exists() else None
@@ -421,6 +425,14 @@ def matches_run(derived: dict, out: Path) -> bool:
     if Path(name).name != name or not (out / name).is_file():
         return False
     return made.get("run_fingerprint") == run_fingerprint(out, name)
+
+
+def report_matches_run(page: Path, out: Path) -> bool:
+    """Whether the HTML report ``page`` records the fingerprint of ``out``'s run as it is now."""
+    with open(page, "rb") as fh:
+        head = fh.read(4096).decode("utf-8", errors="replace")
+    found = re.search(r"<meta name=tofmap-run-fingerprint content=([0-9a-f]{64})>", head)
+    return found is not None and found.group(1) == run_fingerprint(out)
 
 
 def _read_loops(path: Path, n_frames: int) -> dict:

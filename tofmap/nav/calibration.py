@@ -8,7 +8,7 @@ biases are their means. Biases and noise are in SI units (m/s², rad/s, m/s, T).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -104,11 +104,16 @@ class Calibration:
         path = Path(path)
         data = read_toml(path)
         check_calibration_toml(data, path, tuple(SENSORS))
-        try:
-            sensors = {k: SensorCalibration(**v) for k, v in data.pop("sensors", {}).items()}
-            return cls(sensors=sensors, **data)
-        except TypeError as exc:  # a required key is missing
-            raise TofmapError(f"not a tofmap calibration file: {exc}", path=path) from None
+        required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+        missing = [k for k in required if k not in data and k != "sensors"]
+        for name, sensor in data.get("sensors", {}).items():
+            missing += [f"sensors.{name}.{f.name}" for f in fields(SensorCalibration)
+                        if f.default is MISSING and f.default_factory is MISSING and f.name not in sensor]
+        if missing:
+            raise TofmapError(f"not a tofmap calibration file: {', '.join(missing)} missing (write it with "
+                              "`tofmap calibrate`)", path=path)
+        sensors = {k: SensorCalibration(**v) for k, v in data.pop("sensors", {}).items()}
+        return cls(sensors=sensors, **data)
 
 
 def _rolling(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
