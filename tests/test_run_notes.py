@@ -85,8 +85,8 @@ def test_kiss_icp_frames_without_the_navigation_prior_say_so():
     covered = np.array([False, True, True, False, True])
     priors = np.zeros((5, 4, 4))
     assert [kiss_source(priors, covered, k) for k in range(5)] == \
-        ["kiss-icp (no navigation)", "kiss-icp (no navigation)", "kiss-icp (navigation prior)",
-         "kiss-icp (no navigation)", "kiss-icp (no navigation)"]
+        ["kiss-icp (no navigation)", "kiss-icp (no navigation motion)", "kiss-icp (navigation prior)",
+         "kiss-icp (no navigation)", "kiss-icp (no navigation motion)"]
     assert kiss_source(None, covered, 2) == "kiss-icp"
 
 

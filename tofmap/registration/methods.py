@@ -256,8 +256,8 @@ class Registrar:
             res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = res.T
             source = "icp" if res.accepted else "constant velocity (icp rejected)"
-            if cfg.method != 3:
-                source += " (no navigation)"
+            if cfg.method != 3:  # uncovered, or covered after an uncovered frame: no relative motion
+                source += " (no navigation)" if not cov else " (no navigation motion)"
         elif cfg.method == 2:
             res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)

@@ -340,11 +340,13 @@ def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, meshe
 def kiss_source(priors: np.ndarray | None, covered: np.ndarray | None, k: int) -> str:
     """frames.csv source of KISS-ICP's frame k: with the navigation's prior where it had
     one (the first frame: placed on it; later ones: the relative motion from frame k − 1,
-    both covered), else KISS-ICP's own constant-velocity prediction."""
+    both covered), else KISS-ICP's own constant-velocity prediction: "no navigation" for
+    an uncovered frame, "no navigation motion" for a covered one after an uncovered one."""
     if priors is None:
         return "kiss-icp"
-    with_prior = bool(covered[k]) and (k == 0 or bool(covered[k - 1]))
-    return "kiss-icp (navigation prior)" if with_prior else "kiss-icp (no navigation)"
+    if not covered[k]:
+        return "kiss-icp (no navigation)"
+    return "kiss-icp (navigation prior)" if k == 0 or covered[k - 1] else "kiss-icp (no navigation motion)"
 
 
 def check_coverage(coverage: Coverage, method: int, path: Path) -> None:
