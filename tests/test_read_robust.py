@@ -414,3 +414,10 @@ def test_mutated_png_is_refused_or_read_exactly(small_png, data):
         return
     z = depth / 5000.0
     np.testing.assert_allclose(f.xyz[..., 2], np.where(depth == 0, np.nan, z), rtol=1e-6)
+
+
+def test_a_named_file_that_is_a_folder_names_the_key(rec):
+    toml = rec / "recording.toml"
+    toml.write_text(toml.read_text() + '\n[navdata]\nfile = "frames"\n')
+    assert str(error_of(open_recording, rec)) == \
+        f"{toml}: [navdata] file 'frames' is not a regular file (a folder, FIFO or device)"

@@ -109,6 +109,19 @@ Recording.navdata = property(_get_navdata, _set_navdata)
 Recording.ground_truth = property(_get_ground_truth, _set_ground_truth)
 
 
+def _named_file(folder: Path, meta: dict, section: str, toml_path: Path) -> Path | None:
+    """The file ``[section] file`` of recording.toml names (inside the recording), or None;
+    a name of something that is not a regular file is refused naming the key."""
+    name = meta.get(section, {}).get("file")
+    if not name:
+        return None
+    path = inside(folder, name, toml_path)
+    if path.exists() and not path.is_file():
+        raise TofmapError(f"[{section}] file '{name}' is not a regular file (a folder, FIFO or device)",
+                          path=toml_path)
+    return path
+
+
 def _load_meta(folder: Path) -> dict:
     """``recording.toml`` checked against the schema (tofmap.read.schema); {} without one."""
     toml_path = folder / "recording.toml"
@@ -225,8 +238,7 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
         frames = _open_frames(fmt, path, camera)
         if frames is not None:
             frames.declared_shape = tuple(meta.get("camera", {}).get(k) for k in ("height", "width"))
-        nav_name = meta.get("navdata", {}).get("file")
-        nav_file = inside(folder, nav_name, toml_path) if nav_name else folder / "navdata.txt"
+        nav_file = _named_file(folder, meta, "navdata", toml_path) or folder / "navdata.txt"
         if nav_file.exists():
             navdata, navdata_file = read_navdata_text(nav_file, lenient=lenient), nav_file
         elif fmt == "tum" and (folder / "accelerometer.txt").exists():
@@ -236,9 +248,8 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
     if navdata is not None:
         report.merge(navdata.report)
 
-    gt_name = meta.get("ground_truth", {}).get("file")
-    candidates = [inside(folder, gt_name, toml_path)] if gt_name else [folder / "groundtruth.tum",
-                                                                        folder / "groundtruth.txt"]
+    gt_file = _named_file(folder, meta, "ground_truth", toml_path)
+    candidates = [gt_file] if gt_file else [folder / "groundtruth.tum", folder / "groundtruth.txt"]
     ground_truth_file = next((p for p in candidates if p.exists()), None) if ground_truth is None else None
     if frames is not None and len(frames) > 1:
         dt = np.diff(frames.timestamps)
