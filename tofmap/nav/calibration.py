@@ -89,7 +89,17 @@ class Calibration:
         return np.zeros(3) if s is None else np.asarray(s.bias, dtype=float)
 
     def save(self, path: str | Path) -> None:
+        """Write calib.toml; a calibration that ``load`` would refuse (a figure that is
+        not finite: the still data did not determine it) is refused instead, naming it."""
+        from tofmap.read.schema import check_calibration_toml
+
         data = {k: v for k, v in asdict(self).items() if v is not None}
+        try:
+            check_calibration_toml(data, path, tuple(SENSORS))
+        except TofmapError as exc:
+            raise TofmapError(f"not written: the still data left {exc.field} undetermined ({exc.message}); "
+                              "check the still period (--still START:END) and the sensors' columns",
+                              path=path) from None
         header = ("# tofmap calibration: SI units (m/s², rad/s, T, m/s, rad), body axes; "
                   "bias is subtracted before fusion\n")
         atomic_write_text(path, header + tomli_w.dumps(data))
