@@ -126,6 +126,14 @@ def calibration() -> Calibration:
                        suggested_cutoffs_hz={"attitude": 0.5})
 
 
+def test_a_calibration_with_an_undetermined_figure_is_not_written(tmp_path):
+    cal = calibration()
+    cal.sensors["gyro"].bias = [0.1, float("nan"), 0.0]
+    with pytest.raises(TofmapError, match="sensors.gyro.bias undetermined"):
+        cal.save(tmp_path / "calib.toml")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("old, new, message", [
     ("rate_hz = 200.0", "rate_hzz = 200.0", "unknown key 'rate_hzz' (did you mean 'rate_hz'?)"),
     ("rate_hz = 200.0", 'rate_hz = "fast"', "field 'rate_hz': expected a finite number > 0, found 'fast'"),

@@ -455,14 +455,3 @@ def test_an_incomplete_calibration_file_names_what_is_missing(capsys, rec, tmp_p
     code, _, err = run_cli(capsys, "nav", rec, "-o", tmp_path / "nav", "--calibration", tmp_path / "calib.toml")
     assert code == 2 and "still_start_s, still_end_s, rate_hz missing" in err and "__init__" not in err
 
-
-def test_calibrate_refuses_to_write_what_it_could_not_determine(tmp_path):
-    from tofmap.nav.calibration import Calibration, SensorCalibration
-
-    nan3 = [1.0, float("nan"), 0.0]
-    sensor = SensorCalibration(bias=nan3, noise_std=[1.0] * 3, noise_density=[1.0] * 3, bias_instability=[1.0] * 3,
-                               allan_tau_min_s=[1.0] * 3, range_seen=[[0.0, 1.0]] * 3)
-    cal = Calibration(still_start_s=0.0, still_end_s=1.0, rate_hz=200.0, sensors={"accel": sensor})
-    with pytest.raises(TofmapError, match="sensors.accel.bias undetermined"):
-        cal.save(tmp_path / "calib.toml")
-    assert list(tmp_path.iterdir()) == []

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 
 from tofmap.atomic import atomic_write_text
-from tofmap.runfolder import refuse_inputs, resolved, run_fingerprint
+from tofmap.runfolder import refuse_inputs, resolved
 from tofmap.inspect.run import Run, load_run
 
 REPORT_FILE = "report.html"
@@ -130,7 +130,7 @@ def write_report(out: str | Path, path: str | Path | None = None, title: str | P
     made, skipped = figures(run)
     shown = Path(title) if title is not None else run.path
     parts = [f"<!doctype html><html><head><meta charset=utf-8><title>tofmap run {html.escape(shown.name)}"
-             f"</title><meta name=tofmap-run-fingerprint content={run_fingerprint(run.path)}>"
+             f"</title><meta name=tofmap-run-fingerprint content={run.fingerprint}>"
              f"<style>{STYLE}</style></head><body>",
              f"<h1>tofmap run: {html.escape(str(shown.resolve()))}</h1>"]
     stale = [x for x in run.stale if not x.startswith(REPORT_FILE)]  # this page replaces the old one

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from tofmap.errors import TofmapError
 from tofmap.evaluation.run import ALIGNMENT_NAMES, _body_to_camera
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
+from tofmap.read.text import read_text
 from tofmap.runfolder import run_fingerprint
 from tofmap.trajectory import Trajectory, read_tum
 
@@ -128,11 +129,10 @@ class Evaluation:
 
 def _read_json(path: Path) -> dict:
     """The JSON document at ``path``; TofmapError naming the line where it is not JSON
-    (cut short, garbage) or that it is not text."""
+    (cut short, garbage) or that it is not text (``tofmap.read.text.read_text``)."""
+    text = read_text(path)
     try:
-        return json.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise TofmapError(f"not a text file (not UTF-8 at byte {exc.start})", path=path) from None
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise TofmapError(f"not valid JSON: {exc.msg} (column {exc.colno}; cut short?)", path=path,
                           line=exc.lineno) from None
@@ -188,6 +188,7 @@ class Run:
     info: dict | None
     loops: dict | None = None           # loops.json: keyframes, loops (one dict per candidate), notes …
     stale: list[str] = field(default_factory=list)  # files in the folder computed from another run, and why
+    fingerprint: str = ""               # the run's (tofmap.runfolder.run_fingerprint), as loaded
 
     @property
     def name(self) -> str:
@@ -401,38 +402,41 @@ def load_run(out: str | Path) -> Run:
         if (out / "nav_states.csv").exists() else None
     ev_path = out / "evaluation.json"
     evaluation = Evaluation.from_dict(_read_json(ev_path), ev_path) if ev_path.exists() else None
+    fingerprint = run_fingerprint(out)
     stale = []
-    if evaluation is not None and not matches_run(evaluation.raw, out):
+    if evaluation is not None and not matches_run(evaluation.raw, out, fingerprint):
         stale.append("evaluation.json (and its trajectory_top.png) was computed from another trajectory or "
                      "configuration than this run's: run `tofmap evaluate` again")
         evaluation = None
-    if (out / "report.html").is_file() and not report_matches_run(out / "report.html", out):
+    if (out / "report.html").is_file() and not report_matches_run(out / "report.html", fingerprint):
         stale.append("report.html was made from another trajectory or configuration than this run's: run "
                      "`tofmap report` again")
     info = _read_json(out / "info.json") if (out / "info.json").exists() else None
     trajectory = trajectory_table(read_tum(out / "trajectory.tum"))
     loops = _read_loops(out / "loops.json", len(trajectory)) if (out / "loops.json").exists() else None
-    return Run(out, summary, frames, trajectory, nav, evaluation, info, loops, stale)
+    return Run(out, summary, frames, trajectory, nav, evaluation, info, loops, stale, fingerprint)
 
 
-def matches_run(derived: dict, out: Path) -> bool:
+def matches_run(derived: dict, out: Path, fingerprint: str) -> bool:
     """Whether a file derived from the run folder ``out`` (its JSON ``derived``) records
-    the run it was computed from (``computed_from``) and that is ``out``'s run as it is now."""
+    the run it was computed from (``computed_from``) and that is ``out``'s run as it is now
+    (``fingerprint``: ``run_fingerprint(out)``, of its trajectory.tum)."""
     made = derived.get("computed_from") if isinstance(derived, dict) else None
     if not isinstance(made, dict) or not isinstance(made.get("trajectory"), str):
         return False
     name = made["trajectory"]
     if Path(name).name != name or not (out / name).is_file():
         return False
-    return made.get("run_fingerprint") == run_fingerprint(out, name)
+    now = fingerprint if name == "trajectory.tum" else run_fingerprint(out, name)
+    return made.get("run_fingerprint") == now
 
 
-def report_matches_run(page: Path, out: Path) -> bool:
-    """Whether the HTML report ``page`` records the fingerprint of ``out``'s run as it is now."""
+def report_matches_run(page: Path, fingerprint: str) -> bool:
+    """Whether the HTML report ``page`` records the run ``fingerprint``."""
     with open(page, "rb") as fh:
         head = fh.read(4096).decode("utf-8", errors="replace")
     found = re.search(r"<meta name=tofmap-run-fingerprint content=([0-9a-f]{64})>", head)
-    return found is not None and found.group(1) == run_fingerprint(out)
+    return found is not None and found.group(1) == fingerprint
 
 
 def _read_loops(path: Path, n_frames: int) -> dict:
