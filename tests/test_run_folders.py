@@ -455,3 +455,16 @@ def test_an_incomplete_calibration_file_names_what_is_missing(capsys, rec, tmp_p
     code, _, err = run_cli(capsys, "nav", rec, "-o", tmp_path / "nav", "--calibration", tmp_path / "calib.toml")
     assert code == 2 and "still_start_s, still_end_s, rate_hz missing" in err and "__init__" not in err
 
+
+
+def test_the_folder_of_a_recording_given_as_a_file_is_not_written(capsys, tmp_path):
+    """An ardrone_autonomy .mat is read with its folder (recording.toml, ground truth):
+    outputs inside that folder are refused."""
+    flight = tmp_path / "flights" / "flight.mat"
+    flight.parent.mkdir()
+    flight.write_bytes(b"")    # refused before it is read
+    for args in (["nav", flight, "-o", flight.parent / "out"], ["register", flight, "-o", flight.parent / "out"],
+                 ["calibrate", flight, "-o", flight.parent / "calib.toml"]):
+        code, _, err = run_cli(capsys, *args)
+        assert code == 2 and "inside the input" in err, (args, err)
+    assert sorted(p.name for p in flight.parent.iterdir()) == ["flight.mat"]

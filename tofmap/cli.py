@@ -76,13 +76,13 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     from tofmap.nav.config import NavConfig
     from tofmap.nav.estimate import estimate_navigation
     from tofmap.nav.outputs import format_navigation_summary, write_navigation
-    from tofmap.read.recording import open_recording
+    from tofmap.read.recording import open_recording, recording_folder
     from tofmap.runfolder import refuse_inputs, run_folder
 
     if Path(states_name).name != states_name or Path(states_name).suffix not in (".csv", ".parquet"):
         raise click.BadParameter(f"'{states_name}': a file name ending in .csv or .parquet (it is written in OUT)",
                                  param_hint="--states")
-    inputs = [rec, calibration_path]
+    inputs = [rec, recording_folder(rec), calibration_path]
     refuse_inputs(out, inputs, replaces_folder=True)
     recording = open_recording(rec, format=fmt, lenient=lenient)
     if recording.navdata is None:
@@ -169,7 +169,7 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     from tofmap.graph.walls import WallConfig
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
-    from tofmap.read.recording import open_recording
+    from tofmap.read.recording import open_recording, recording_folder
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, format_run_summary
     from tofmap.runfolder import refuse_inputs, run_folder
@@ -179,7 +179,7 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     if no_walls and not global_graph:
         raise click.UsageError("--no-walls needs --global")
     started = time.perf_counter()
-    inputs = [rec, calibration_path]
+    inputs = [rec, recording_folder(rec), calibration_path]
     refuse_inputs(out, inputs, replaces_folder=True)
     recording = open_recording(rec, format=fmt, lenient=lenient)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
@@ -287,12 +287,12 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], f
     """Compute sensor biases, noise and Allan statistics from still recording REC."""
     from tofmap.nav.calibration import calibrate_still, format_calibration
     from tofmap.nav.fit import Hold, fit_to_holds
-    from tofmap.read.recording import open_recording
+    from tofmap.read.recording import open_recording, recording_folder
     from tofmap.runfolder import refuse_existing_file, refuse_inputs
 
     if Path(out).suffix.lower() != ".toml":
         raise click.BadParameter(f"'{out}': a calibration file name ending in .toml", param_hint="-o/--out")
-    refuse_inputs(out, [rec])
+    refuse_inputs(out, [rec, recording_folder(rec)])
     refuse_existing_file(out, overwrite, "calibration file")
 
     recording = open_recording(rec, format=fmt, lenient=lenient)

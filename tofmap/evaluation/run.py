@@ -23,7 +23,7 @@ from tofmap.evaluation.map_accuracy import evaluate_map, first_pose_alignment
 from tofmap.evaluation.plots import plot_trajectory_top
 from tofmap.evaluation.trajectory import (align_trajectory, associate, ate, ate_alignment, drift_percent,
                                           end_point_error, end_yaw_error_deg, rpe)
-from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, Recording, open_recording
+from tofmap.read.recording import DEFAULT_T_BODY_CAMERA, Recording, open_recording, recording_folder
 from tofmap.trajectory import Trajectory, read_tum
 
 EVALUATION_FILE = "evaluation.json"
@@ -132,7 +132,7 @@ def ground_truth_file(rec: Recording) -> Path | None:
     """The recording's ground-truth file: ``recording.toml``'s ``[ground_truth] file``, else
     ``groundtruth.tum`` or ``groundtruth.txt`` beside it (as ``open_recording`` reads it); None
     without one."""
-    folder = Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent
+    folder = recording_folder(rec.path)
     name = rec.meta.get("ground_truth", {}).get("file")
     return next((folder / n for n in ([name] if name else ["groundtruth.tum", "groundtruth.txt"])
                  if (folder / n).is_file()), None)
@@ -203,9 +203,9 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
         used = summary["time_offset_s"] if summary is not None else None
         time_offset = used if used is not None else (rec.camera_offset_s if rec is not None else 0.0)
     if isinstance(scene, str) and scene == "auto":
-        folder = None if rec is None else (Path(rec.path) if Path(rec.path).is_dir() else Path(rec.path).parent)
+        folder = None if rec is None else recording_folder(rec.path)
         scene = folder / "scene.ply" if folder is not None and (folder / "scene.ply").exists() else None
-    inputs = [None if rec is None else rec.path, ground_truth, scene]
+    inputs = [None, ground_truth, scene] if rec is None else [recording_folder(rec.path), ground_truth, scene]
     for name in (EVALUATION_FILE, PLOT_FILE):
         refuse_inputs(out / name, inputs)
     view = {} if rec is None else {"T_body_camera": rec.camera.T_body_camera, "fov_deg": tuple(rec.camera.fov_deg),

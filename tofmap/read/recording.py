@@ -210,6 +210,14 @@ def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | Non
     return None
 
 
+def recording_folder(path: str | Path) -> Path:
+    """The folder a recording is read from: ``path`` itself, or the folder of a recording
+    given as a file (an ardrone_autonomy .mat), whose recording.toml and ground truth
+    are read from there too."""
+    path = Path(path)
+    return path if path.is_dir() else path.parent
+
+
 def open_recording(path: str | Path, format: str | None = None, lenient: bool = False) -> Recording:
     """Open a recording of any supported layout (``format`` forces one of FORMATS).
     Navdata is read now; frames and a ground-truth file when used."""
@@ -219,7 +227,7 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
     if format is not None and format not in FORMATS:
         raise TofmapError(f"unknown format '{format}'; known: {', '.join(FORMATS)}")
     fmt = format or detect_format(path)
-    folder = path if path.is_dir() else path.parent
+    folder = recording_folder(path)
     meta = _load_meta(folder)
     toml_path = folder / "recording.toml"
     camera = CameraModel.from_toml(meta.get("camera", {}))
