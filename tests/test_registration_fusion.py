@@ -126,13 +126,13 @@ def test_fused_method_4_does_not_accumulate_icps_translation_drift(turn):
     NavNoise states: 0.27 mm and 0.003° a frame) bounds the fused trajectory's drift;
     taking ICP's translation (the navigation's translation uninformative, its rotation
     kept: method 4 before the fusion) drifts with ICP's frame-to-map bias."""
-    from tofmap.evaluation.run import _body_to_camera
+    from tofmap.evaluation.run import body_to_camera
     from tofmap.nav.noise import NavNoise
     from tofmap.registration.methods import Registrar, RegistrationConfig
     from tofmap.trajectory import read_tum
 
     rec, frames = turn
-    G = _body_to_camera(read_tum(rec.path / "groundtruth.tum"), rec.camera.T_body_camera) \
+    G = body_to_camera(read_tum(rec.path / "groundtruth.tum"), rec.camera.T_body_camera) \
         .interpolate(rec.frames.timestamps).matrices()
     dt = float(np.median(np.diff(rec.frames.timestamps)))
     noise = NavNoise(gyro_density=1e-4, gyro_bias=0.0, gyro_scale=0.0, velocity_density=6e-4, velocity_bias=0.0,

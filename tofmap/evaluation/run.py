@@ -31,7 +31,8 @@ PLOT_FILE = "trajectory_top.png"
 ALIGNMENT_NAMES = {"se3": "SE(3)", "translation": "translation-only", "first": "first-pose"}
 
 
-def _body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
+def body_to_camera(gt: Trajectory, T_body_camera) -> Trajectory:
+    """``gt`` (world ← body) as world ← camera, through the mounting T_body_camera (camera → body)."""
     T = np.asarray(T_body_camera, float)
     if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
             or not np.allclose(T[3], [0, 0, 0, 1]) or np.linalg.det(T[:3, :3]) < 0:
@@ -71,7 +72,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
         raise TofmapError(f"gt_frame must be 'camera' or 'body', got {gt_frame!r}")
     if gt_frame == "body":
         T_body_camera = DEFAULT_T_BODY_CAMERA if T_body_camera is None else T_body_camera
-        gt = _body_to_camera(gt, T_body_camera)
+        gt = body_to_camera(gt, T_body_camera)
 
     est_m, gt_m = associate(est, gt, max_dt=max_dt, offset=-time_offset, mode=mode)
     span = (f"estimate {est.t[0]:.3f}–{est.t[-1]:.3f} s minus time offset {time_offset:g} s, "

@@ -23,7 +23,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
-from tofmap.evaluation.run import ALIGNMENT_NAMES, _body_to_camera
+from tofmap.evaluation.run import ALIGNMENT_NAMES, body_to_camera
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
 from tofmap.read.text import read_text
 from tofmap.runfolder import run_fingerprint
@@ -265,7 +265,7 @@ class Run:
         gt = rec.ground_truth
         gt_file = ground_truth_file(rec)
         if gt_file is not None and ground_truth_frame(gt_file) == "body":
-            gt = _body_to_camera(gt, self.T_body_camera)
+            gt = body_to_camera(gt, self.T_body_camera)
         est_m, gt_m = associate(self.camera_trajectory(), gt, offset=-self.time_offset_s)
         return (est_m, gt_m) if len(est_m) >= 2 else None
 

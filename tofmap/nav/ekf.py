@@ -18,7 +18,7 @@ midpoint). Measurements, each averaged over the interval:
   differentiated odometry (``NavConfig.velocity_aided_tilt``); noise σ² = white/m +
   ``accel_model_std``² / trust², trust = ``accel_trust`` (skipped at trust 0);
 - heading: tilt-compensated magnetometer heading (levelled by the current R̂; hard
-  iron from ``_hard_iron_from_turns``, offset to the world yaw fixed at the start) and
+  iron from ``hard_iron_from_turns``, offset to the world yaw fixed at the start) and
   the firmware yaw (the complementary pipeline's jump-free ``firmware_attitude``;
   generous noise), each where present;
 - odometry: (R̂ᵀ v)_xy = body vx, vy; altitude: p_z = altitude − first altitude;
@@ -42,8 +42,8 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.nav import attitude as att
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, _hard_iron_from_turns,
-                                 _odometry_accel_world, complementary_estimate)
+from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
+                                 odometry_accel_world, complementary_estimate)
 from tofmap.rigid import skew
 from tofmap.units import STANDARD_GRAVITY
 
@@ -194,7 +194,7 @@ class _Filter:
         self.mag_offset: float | None = None   # world yaw − magnetic heading (rad), whole recording
         self.hard_iron = np.zeros(3)
         if inp.mag is not None and (inp.calibration is None or inp.calibration.mag_hard_iron is None):
-            fit = _hard_iron_from_turns(inp)
+            fit = hard_iron_from_turns(inp)
             if fit is not None:
                 self.hard_iron = fit
 
@@ -226,7 +226,7 @@ class _Filter:
             yaw_var = min(yaw_var, (ek.firmware_yaw_std_deg * DEG) ** 2)
         r0 = Rotation.from_euler("ZYX", [self.yaw, pitch0, roll0])
         r_gyro = att.integrate_gyro(ts, w_all - self.bg, r0)
-        a_odo = (_odometry_accel_world(inp, r_gyro, seg) if inp.odometry is not None and self.cfg.velocity_aided_tilt
+        a_odo = (odometry_accel_world(inp, r_gyro, seg) if inp.odometry is not None and self.cfg.velocity_aided_tilt
                  else np.zeros((n, 3)))
         odo = inp.odometry[seg] if inp.odometry is not None else None
         alt = inp.altitude[seg] - self.alt_base if self.alt_base is not None else None

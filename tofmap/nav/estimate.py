@@ -196,7 +196,7 @@ def firmware_attitude(firmware: np.ndarray, state: np.ndarray | None, reference:
     return Rotation.from_quat(quats)
 
 
-def _odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarray:
+def odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarray:
     """Horizontal world acceleration (N, 3) from the differentiated, low-passed odometry."""
     ts = inp.t[seg]
     vb = np.column_stack([inp.odometry[seg], np.zeros(len(ts))])
@@ -209,7 +209,7 @@ def _odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarr
     return aw
 
 
-def _hard_iron_from_turns(inp: NavInputs) -> np.ndarray | None:
+def hard_iron_from_turns(inp: NavInputs) -> np.ndarray | None:
     """Hard-iron offset (T) fitted over every gap-free stretch against its gyro
     attitude (good over such times, up to a yaw offset per stretch); noted either way."""
     mags, atts = [], []
@@ -235,7 +235,7 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
     x = cfg.complementary_x
     hard_iron = None
     if inp.mag is not None and not (inp.calibration is not None and inp.calibration.mag_hard_iron is not None):
-        hard_iron = _hard_iron_from_turns(inp)
+        hard_iron = hard_iron_from_turns(inp)
     yaw0 = None
     if inp.firmware is not None and np.isfinite(inp.firmware[:, 2]).any():
         yaw0 = float(inp.firmware[np.isfinite(inp.firmware[:, 2])][0, 2])
@@ -265,7 +265,7 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
             initial = Rotation.from_euler("ZYX", [start_yaw, pitch0, roll0])
         r_gyro = att.integrate_gyro(ts, w, initial)
         if inp.odometry is not None and cfg.velocity_aided_tilt:
-            f = f - r_gyro.inv().apply(_odometry_accel_world(inp, r_gyro, seg))
+            f = f - r_gyro.inv().apply(odometry_accel_world(inp, r_gyro, seg))
         yaw_fallback = fw[:, 2] if fw is not None else r_gyro.as_euler("ZYX")[:, 0]
         if m is not None and yaw_offset is None:
             eul = att.attitude_from_accel_mag(f[head], None).as_euler("ZYX")
