@@ -262,6 +262,8 @@ def test_mesh_export_round_trips(tmp_path, plane_mesh, suffix):
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
     n_faces = len(plane_mesh.triangles)
     lo, hi = plane_mesh.get_min_bound(), plane_mesh.get_max_bound()
+    if suffix == ".glb":  # glTF's +Y up: (x, z, −y) of the world (tests/test_export_formats.py)
+        lo, hi = np.array([lo[0], lo[2], -hi[1]]), np.array([hi[0], hi[2], -lo[1]])
     tm = trimesh.load(path, force="mesh")
     assert len(tm.faces) == n_faces
     np.testing.assert_allclose(tm.bounds, [lo, hi], atol=1e-5)

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from tofmap.errors import TofmapError
 from tofmap.read.ardrone_mat import read_ardrone_mat
+from tofmap.read.recording import open_recording
 from shared_data import SHARED
 
 FLIGHT = SHARED / "ardrone2" / "getExpData7_24_8.mat"
@@ -143,3 +144,17 @@ def test_real_flight():
     assert np.degrees(Slerp(traj.t, traj.rotations)(t).magnitude()).max() < 181  # sanity: valid rotations
     tilt = np.degrees(np.arccos(traj.rotations.apply([0, 0, 1])[:, 2]))
     assert tilt.max() < 25  # upright throughout
+
+
+def test_folder_reads_its_one_export_beside_other_mats(tmp_path):
+    """The shared ardrone2 folder's layout: noise tests and a post-processed copy sorted before
+    the export; the folder reads the .mat holding topicsOut, and two exports ask for the file."""
+    scipy.io.savemat(tmp_path / "ardroneImuNoiseTest.mat", {"time": np.arange(3.0), "x": np.zeros(3)})
+    scipy.io.savemat(tmp_path / "expData.mat", {"expData": {"a": 1}})
+    save(tmp_path / "getExpData.mat", topics())
+    rec = open_recording(tmp_path)
+    assert rec.format == "ardrone-mat" and len(rec.navdata.table) == N
+    save(tmp_path / "second.mat", topics())
+    with pytest.raises(TofmapError, match=r"2 ardrone_autonomy exports \(getExpData.mat, second.mat\)"):
+        open_recording(tmp_path)
+    assert open_recording(tmp_path / "second.mat").format == "ardrone-mat"

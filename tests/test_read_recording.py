@@ -218,9 +218,9 @@ def test_ground_truth_is_read_when_used_and_navdata_can_be_released(tmp_path, mo
     import tofmap.read.recording as recording
 
     reads = []
-    real_tum, real_nav = recording.read_tum, recording.read_navdata_text
+    real_tum, real_nav = recording.read_tum, recording.read_navdata
     monkeypatch.setattr(recording, "read_tum", lambda p: (reads.append(Path(p).name), real_tum(p))[1])
-    monkeypatch.setattr(recording, "read_navdata_text", lambda p, **k: (reads.append(Path(p).name),
+    monkeypatch.setattr(recording, "read_navdata", lambda p, **k: (reads.append(Path(p).name),
                                                                        real_nav(p, **k))[1])
     rec = open_recording(make_recording(tmp_path / "rec"))
     assert reads == ["navdata.txt"]

@@ -1,6 +1,7 @@
 """The ``tofmap`` command line: a thin layer over the library."""
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
@@ -19,19 +20,76 @@ except KeyboardInterrupt:  # Ctrl-C while the libraries load (~2 s)
 REC = click.Path(path_type=Path)
 
 
-def _format_option(f):
-    return click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,
-                        help="Recording layout (default: detected from the files).")(f)
-
-
 def _overwrite_option(f):
     return click.option("--overwrite", is_flag=True,
                         help="Replace an existing output (a run folder is replaced whole).")(f)
 
 
-def _lenient_option(f):
-    return click.option("--lenient", is_flag=True,
-                        help="Skip and count malformed navdata lines instead of stopping at the first.")(f)
+def _parse_topics(_ctx, _param, value):
+    from tofmap.read.rosbag import parse_topics
+
+    try:
+        return parse_topics(value)
+    except TofmapError as exc:
+        raise click.BadParameter(exc.message) from None
+
+
+def _recording_options(select: bool):
+    """The options that say how to read REC: --format, --topics, --lenient,
+    --navdata-profile and, with ``select``, --start, --max-frames, --stride and --rate.
+    The command gets them as one dict ``reading``, for ``_open``."""
+    def decorate(f):
+        @functools.wraps(f)
+        def command(*args, fmt, topics, lenient, navdata_profile, start=0, max_frames=None, stride=1,
+                    rate_hz=None, **kwargs):
+            from tofmap.read.selection import FrameSelection
+
+            reading = {"format": fmt, "topics": topics or None, "lenient": lenient,
+                       "navdata_profile": navdata_profile, "rate_hz": rate_hz,
+                       "selection": FrameSelection(start, max_frames, stride) if select else None}
+            return f(*args, reading=reading, **kwargs)
+
+        options = [
+            click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,
+                         help="Recording layout (default: detected from the files)."),
+            click.option("--topics", default=None, callback=_parse_topics, metavar="ROLE=TOPIC,…",
+                         help="ROS bag topics by role: frames, camera_info, navdata, imu, ground_truth (default: "
+                              "found by message type; docs/recording.md)."),
+            click.option("--lenient", is_flag=True,
+                         help="Skip and count malformed navdata lines instead of stopping at the first."),
+            click.option("--navdata-profile", "navdata_profile", default=None, metavar="NAME|FILE",
+                         help="Column profile of the navdata log: psdrone, ardrone-rostopic, tofmap, or a TOML "
+                              "profile file (default: detected from its header; docs/recording.md)."),
+        ]
+        if select:
+            options += [
+                click.option("--start", type=int, default=0, show_default=True,
+                             help="First frame to use (0-based); the navdata and ground truth are cut to the "
+                                  "frames used."),
+                click.option("--max-frames", type=int, default=None, help="Use at most N frames."),
+                click.option("--stride", type=int, default=1, show_default=True,
+                             help="Use every K-th frame from --start."),
+                click.option("--rate", "rate_hz", type=float, default=None, metavar="HZ",
+                             help="Frame rate of a folder of .ply/.pcd files named by index (000123.ply), Hz."),
+            ]
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
+
+
+def _open(rec: Path, reading: dict, min_frames: int = 0):
+    """The recording REC read as ``reading`` (from ``_recording_options``) says, cut to
+    its frame selection."""
+    from tofmap.read.recording import open_recording
+    from tofmap.read.selection import select_recording
+
+    opened = open_recording(rec, format=reading["format"], lenient=reading["lenient"], rate_hz=reading["rate_hz"],
+                            navdata_profile=reading["navdata_profile"], topics=reading["topics"])
+    if reading["selection"] is None:
+        return opened
+    return select_recording(opened, reading["selection"], min_frames=min_frames)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -42,15 +100,13 @@ def cli():
 
 @cli.command()
 @click.argument("rec", type=REC)
-@_format_option
-@_lenient_option
+@_recording_options(select=True)
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def info(rec: Path, fmt: str | None, lenient: bool, as_json: bool):
+def info(rec: Path, reading: dict, as_json: bool):
     """Print what recording REC holds: streams, units, rates, frames, problems found."""
     from tofmap.read.info import format_summary, summarise
-    from tofmap.read.recording import open_recording
 
-    summary = summarise(open_recording(rec, format=fmt, lenient=lenient))
+    summary = summarise(_open(rec, reading))
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
@@ -66,17 +122,17 @@ def _calibration_option(f):
 @_calibration_option
 @click.option("--states", "states_name", default="nav_states.csv", show_default=True,
               help="File name of the states table in OUT (.csv, or .parquet with pyarrow installed).")
-@_format_option
-@_lenient_option
+@_recording_options(select=True)
 @_overwrite_option
-def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, fmt: str | None,
-        lenient: bool, overwrite: bool):
+def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, reading: dict,
+        overwrite: bool):
     """Fuse REC's navdata into attitude, velocity and position; write them to OUT."""
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
     from tofmap.nav.estimate import estimate_navigation
     from tofmap.nav.outputs import format_navigation_summary, write_navigation
-    from tofmap.read.recording import open_recording, recording_folder
+    from tofmap.read.recording import recording_folder
+    from tofmap.read.selection import SELECTION_FILE, write_selection
     from tofmap.runfolder import refuse_inputs, run_folder
 
     if Path(states_name).name != states_name or Path(states_name).suffix not in (".csv", ".parquet"):
@@ -84,7 +140,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
                                  param_hint="--states")
     inputs = [rec, recording_folder(rec), calibration_path]
     refuse_inputs(out, inputs, replaces_folder=True)
-    recording = open_recording(rec, format=fmt, lenient=lenient)
+    recording = _open(rec, reading)
     if recording.navdata is None:
         raise TofmapError("the recording has no navdata", path=rec)
     calibration = Calibration.load(calibration_path) if calibration_path else None
@@ -94,9 +150,13 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
         result = estimate_navigation(recording.navdata, cfg, calibration)
         summary = write_navigation(tmp, result, recording, cfg, states_name)
+        if recording.selection is not None:
+            write_selection(tmp / SELECTION_FILE, recording)
     for line in format_navigation_summary(summary):
         click.echo(line)
-    click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"]]))
+    selected = [SELECTION_FILE] if recording.selection is not None else []
+    click.echo(f"wrote {out}/: " + ", ".join([states_name, "nav_trajectory.tum", "nav_summary.json", *summary["plots"],
+                                              *selected]))
 
 
 def _knn_options(f):
@@ -150,17 +210,19 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
                    "exactly, or use it for ICP's initial guess only.")
 @click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
               help="tsdf: fused from the organised frames; poisson: from the map's points.")
+@click.option("--las", "las_format", type=click.Choice(["laz", "las", "none"]), default="laz", show_default=True,
+              help="The map also for surveying tools, the ToF amplitude as intensity: map.laz (compressed), "
+                   "map.las, or neither.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
               show_default=True, help="Navigation fusion for methods 1, 2 and 4.")
 @_calibration_option
-@_format_option
-@_lenient_option
+@_recording_options(select=True)
 @_overwrite_option
 def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
              time_offset: float | None, estimate_time_offset: bool, global_graph: bool, no_walls: bool, knn_k: int,
              knn_radius: float,
-             map_kind: str, voxel: float, tilt_prior: str, mesh: str, nav_method: str, calibration_path: Path | None,
-             fmt: str | None, lenient: bool, overwrite: bool):
+             map_kind: str, voxel: float, tilt_prior: str, mesh: str, las_format: str, nav_method: str,
+             calibration_path: Path | None, reading: dict, overwrite: bool):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
@@ -169,7 +231,7 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     from tofmap.graph.walls import WallConfig
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
-    from tofmap.read.recording import open_recording, recording_folder
+    from tofmap.read.recording import recording_folder
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, format_run_summary
     from tofmap.runfolder import refuse_inputs, run_folder
@@ -181,11 +243,11 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     started = time.perf_counter()
     inputs = [rec, recording_folder(rec), calibration_path]
     refuse_inputs(out, inputs, replaces_folder=True)
-    recording = open_recording(rec, format=fmt, lenient=lenient)
+    recording = _open(rec, reading, min_frames=2)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
                              time_offset_s=time_offset, tilt_prior=tilt_prior)
     cfg = _frames_config(cfg, knn_k, knn_radius)
-    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh)
+    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh, las=las_format)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
         done = register_to_folder(recording, tmp, cfg, map_cfg, NavConfig(method=nav_method), calibration,
@@ -208,18 +270,16 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
               help="Rotations are compared over windows this long, s.")
 @_knn_options
 @_calibration_option
-@_format_option
-@_lenient_option
+@_recording_options(select=True)
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 def sync(rec: Path, max_lag: float, window: float, knn_k: int, knn_radius: float, calibration_path: Path | None,
-         fmt: str | None, lenient: bool, as_json: bool):
+         reading: dict, as_json: bool):
     """Estimate REC's camera − navdata clock offset (gyro against ICP odometry); report only."""
     from tofmap.nav.calibration import Calibration
-    from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.sync_offset import TimeOffsetConfig, estimate_time_offset, format_time_offset
 
-    recording = open_recording(rec, format=fmt, lenient=lenient)
+    recording = _open(rec, reading, min_frames=2)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     est = estimate_time_offset(recording, config=TimeOffsetConfig(window_s=window, max_lag_s=max_lag),
                                registration=_frames_config(RegistrationConfig(), knn_k, knn_radius),
@@ -279,15 +339,13 @@ def report(out: Path, html_path: Path | None, overwrite: bool):
 @click.option("--hold", "holds", multiple=True, metavar="START:END:YAW | START:END:ROLL:PITCH:YAW",
               help="A stretch of known attitude (s, degrees; yaw may be relative); repeat for each. "
                    "With holds, the weights x, w_tilt, w_yaw and the hard-iron offset are fitted.")
-@_format_option
-@_lenient_option
+@_recording_options(select=False)
 @_overwrite_option
-def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], fmt: str | None, lenient: bool,
-              overwrite: bool):
+def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], reading: dict, overwrite: bool):
     """Compute sensor biases, noise and Allan statistics from still recording REC."""
-    from tofmap.nav.calibration import calibrate_still, format_calibration
+    from tofmap.nav.calibration import calibrate_still, fit_gyro_scale, format_calibration
     from tofmap.nav.fit import Hold, fit_to_holds
-    from tofmap.read.recording import open_recording, recording_folder
+    from tofmap.read.recording import recording_folder
     from tofmap.runfolder import refuse_existing_file, refuse_inputs
 
     if Path(out).suffix.lower() != ".toml":
@@ -295,7 +353,7 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], f
     refuse_inputs(out, [rec, recording_folder(rec)])
     refuse_existing_file(out, overwrite, "calibration file")
 
-    recording = open_recording(rec, format=fmt, lenient=lenient)
+    recording = _open(rec, reading)
     nav_data = recording.navdata
     if nav_data is None:
         raise TofmapError("the recording has no navdata", path=rec)
@@ -307,6 +365,7 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], f
             raise TofmapError(f"--still '{still}': expected START:END in seconds") from None
         span = (nav_data.t[0] + a, nav_data.t[0] + b)
     cal = calibrate_still(nav_data.table, nav_data.rate_hz(), span)
+    cal.gyro_scale = fit_gyro_scale(nav_data, cal) or None
     if holds:
         cal = fit_to_holds(nav_data, [Hold.parse(h) for h in holds], cal)
     cal.save(out)
@@ -324,9 +383,12 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], f
 @click.option("--still", "still_s", type=click.FloatRange(min=0), default=30.0, show_default=True,
               help="Length of the still period at the start, seconds.")
 @click.option("--no-amplitude", is_flag=True, help="Leave the amplitude images out (smaller recordings).")
+@click.option("--navdata-layout", type=click.Choice(["tofmap", "psdrone"]), default="tofmap", show_default=True,
+              help="navdata.txt as tofmap's name[unit] layout, or as the study's ps_drone logger writes it "
+                   "(raw counts and its quirks, 197 Hz).")
 @_overwrite_option
 def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float, no_amplitude: bool,
-             overwrite: bool):
+             navdata_layout: str, overwrite: bool):
     """Write a synthetic recording of SCENARIO to OUT, with exact ground truth."""
     from dataclasses import replace
 
@@ -336,7 +398,7 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
     if no_amplitude:
         config = replace(config, camera=replace(config.camera, write_amplitude=False))
     path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config,
-               overwrite=overwrite)
+               overwrite=overwrite, navdata_layout=navdata_layout)
     click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
 
 

@@ -1,8 +1,13 @@
-"""Writing models a user opens: point clouds (binary PLY/PCD) and triangle meshes
-(PLY/OBJ/GLB), atomically, checked and in a canonical order (the same model gives
-the same bytes, whatever order its points, vertices and triangles came in)."""
+"""Writing models a user opens: point clouds (binary PLY/PCD, LAS/LAZ) and triangle
+meshes (PLY/OBJ/GLB), atomically, checked and in a canonical order (the same model gives
+the same bytes, whatever order its points, vertices and triangles came in).
+
+PLY, PCD, OBJ and LAS/LAZ are in tofmap's world frame W (z up, metres); a GLB is in
+glTF 2.0's own frame, +Y up: glTF (x, y, z) = W (x, z, −y) (``GLTF_FROM_WORLD``)."""
 from __future__ import annotations
 
+import datetime
+import json
 import struct
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,6 +23,16 @@ if TYPE_CHECKING:
 
 MESH_FORMATS = (".ply", ".obj", ".glb")
 CLOUD_FORMATS = (".ply", ".pcd")
+LAS_FORMATS = (".las", ".laz")
+
+#: glTF's frame from the world frame W: glTF is +Y up, so its +Y is W's +z and its +Z is
+#: W's −y (x stays x): a rotation of −90° about x (determinant +1, not a mirroring swap)
+GLTF_FROM_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+#: LAS coordinates are integers times this scale (m): 0.1 mm steps, rounding ≤ 0.05 mm
+LAS_SCALE_M = 1e-4
+#: LAS header's system identifier: the frame the coordinates are in (no CRS is written)
+LAS_SYSTEM = "tofmap world frame W, z up, m"
 
 
 #: odd 64-bit constant (2^64 / golden ratio) mixing a row's words into its sort key
@@ -149,9 +164,10 @@ def write_mesh(path: str | Path, mesh: o3d.geometry.TriangleMesh) -> None:
 
 
 def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> None:
-    """Write one triangle mesh to each of ``paths`` as binary PLY, OBJ or binary glTF
-    (.glb), by the extension, atomically, in canonical order (``to_trimesh``); each
-    file is read back (vertex and triangle counts; a GLB's stated length) before it
+    """Write one triangle mesh (world frame W) to each of ``paths`` as binary PLY, OBJ
+    (both in W) or binary glTF (.glb, in glTF's +Y-up frame: ``GLTF_FROM_WORLD``), by the
+    extension, atomically, in canonical order (``to_trimesh``); each file is read back
+    (vertex and triangle counts; a GLB's stated length and accessor counts) before it
     takes its name. An empty mesh is an error, not an empty file."""
     paths = [Path(p) for p in paths]
     for path in paths:
@@ -160,8 +176,15 @@ def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> No
                               path=path)
     if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
         raise TofmapError("the mesh is empty (no triangles): nothing was reconstructed to write", path=paths[0])
-    tm = to_trimesh(mesh, canonical=True)
+    world = to_trimesh(mesh, canonical=True)
+    gltf = None
     for path in paths:
+        tm = world
+        if path.suffix.lower() == ".glb":
+            if gltf is None:  # rotated, not mirrored: faces and their winding stay
+                gltf = world.copy().apply_transform(np.block([[GLTF_FROM_WORLD, np.zeros((3, 1))],
+                                                              [np.zeros((1, 3)), np.ones((1, 1))]]))
+            tm = gltf
         with atomic_path(path) as tmp:
             try:
                 tm.export(str(tmp), file_type=path.suffix.lower()[1:])
@@ -172,14 +195,92 @@ def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> No
             _check_mesh(tmp, path, len(mesh.vertices), len(mesh.triangles))
 
 
+def glb_counts(path: str | Path) -> tuple[int, int]:
+    """(vertices, triangles) of a binary glTF's first mesh primitive, from its JSON
+    chunk's accessors (POSITION's count, the indices' count / 3)."""
+    with open(path, "rb") as fh:
+        head = fh.read(20)
+        size = struct.unpack("<I", head[12:16])[0]
+        doc = json.loads(fh.read(size))
+    primitive = doc["meshes"][0]["primitives"][0]
+    accessors = doc["accessors"]
+    return accessors[primitive["attributes"]["POSITION"]]["count"], accessors[primitive["indices"]]["count"] // 3
+
+
 def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_triangles: int) -> None:
     if tmp.suffix.lower() == ".glb":
         with open(tmp, "rb") as fh:
             head = fh.read(12)
         length = struct.unpack("<I", head[8:12])[0] if len(head) == 12 and head[:4] == b"glTF" else -1
         _check_size(tmp, path, length)
+        counts = glb_counts(tmp)
+        if counts != (n_vertices, n_triangles):
+            raise TofmapError(f"could not write: read back {counts[0]} vertices and {counts[1]} triangles of "
+                              f"{n_vertices} and {n_triangles}; nothing was left under this name", path=path)
         return
     back = o3d.io.read_triangle_mesh(str(tmp))
     if len(back.triangles) != n_triangles or len(back.vertices) < n_vertices:
         raise TofmapError(f"could not write: read back {len(back.vertices)} vertices and {len(back.triangles)} "
                           f"triangles of {n_vertices} and {n_triangles}; nothing was left under this name", path=path)
+
+
+def las_intensity(amplitude: np.ndarray | None, n: int) -> np.ndarray:
+    """LAS intensities (uint16) of ``n`` points from their mean amplitude: the gray value
+    in the sensor's own units, rounded and clipped to 0–65535 (not rescaled: the
+    sensor's dynamic range is not in the recording); 0 where a point has none (NaN) and
+    for every point without ``amplitude``."""
+    if amplitude is None:
+        return np.zeros(n, np.uint16)
+    a = np.asarray(amplitude, dtype=np.float64)
+    return np.clip(np.nan_to_num(np.rint(a), nan=0.0), 0, 65535).astype(np.uint16)
+
+
+def write_las(path: str | Path, points: np.ndarray, intensity: np.ndarray | None = None,
+              day: datetime.date | None = None) -> None:
+    """Write (N, 3) points (world frame W, m) with their uint16 ``intensity`` (0
+    without) as LAS 1.4, point format 6 (.las) or its LAZ compression (.laz, lazrs), by
+    the extension, atomically, points in canonical order. Coordinates are integers
+    times ``LAS_SCALE_M`` from an offset at the whole metres below the points; no
+    coordinate reference system (a local frame: ``LAS_SYSTEM``); ``day`` the header's
+    creation date (default 1970-01-01, so that the same points give the same bytes).
+    The file is read back (count, integer coordinates, intensities) before it takes
+    its name."""
+    import laspy
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in LAS_FORMATS:
+        raise TofmapError(f"cannot write LAS points as '{suffix}'; use one of {', '.join(LAS_FORMATS)}", path=path)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    intensity = np.zeros(len(points), np.uint16) if intensity is None else np.asarray(intensity, np.uint16)
+    order = canonical_order(points, intensity[:, None].astype(np.float64))
+    points, intensity = points[order], intensity[order]
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.offsets = np.floor(points.min(axis=0)) if len(points) else np.zeros(3)
+    header.scales = np.full(3, LAS_SCALE_M)
+    header.system_identifier = LAS_SYSTEM
+    header.generating_software = "tofmap"
+    header.creation_date = day or datetime.date(1970, 1, 1)
+    header.global_encoding.wkt = True  # LAS 1.4 asks for it with point formats 6–10; no CRS record follows
+    las = laspy.LasData(header)
+    ints = np.rint((points - header.offsets) / LAS_SCALE_M).astype(np.int64)
+    if len(ints) and (ints.max() > np.iinfo(np.int32).max):
+        raise TofmapError(f"the map spans more than {np.iinfo(np.int32).max * LAS_SCALE_M / 1000:.0f} km: "
+                          "LAS cannot hold it at 0.1 mm steps", path=path)
+    las.X, las.Y, las.Z = (ints[:, k].astype(np.int32) for k in range(3))
+    las.intensity = intensity
+    las.return_number = np.ones(len(points), np.uint8)
+    las.number_of_returns = np.ones(len(points), np.uint8)
+    with atomic_path(path) as tmp:
+        try:
+            las.write(str(tmp), do_compress=suffix == ".laz")
+        except OSError:
+            raise
+        except Exception as exc:  # laspy/lazrs raise their own errors; the user needs the file named
+            raise TofmapError(f"could not write the points: {exc}", path=path) from exc
+        back = laspy.read(str(tmp))
+        if back.header.point_count != len(points) or not (
+                np.array_equal(back.X, ints[:, 0]) and np.array_equal(back.Y, ints[:, 1])
+                and np.array_equal(back.Z, ints[:, 2]) and np.array_equal(back.intensity, intensity)):
+            raise TofmapError(f"could not write: read back {back.header.point_count} points of {len(points)} "
+                              "or other values; nothing was left under this name", path=path)

@@ -1,4 +1,5 @@
-"""A timed sequence of poses T_WX (X → world) and its TUM file form."""
+"""A timed sequence of poses T_WX (X → world) and its file forms: TUM (with times) and
+KITTI odometry poses (without)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -89,3 +90,12 @@ def write_tum(path: str | Path, traj: Trajectory, comment: str = "") -> None:
     for t, p, qq in zip(traj.t, traj.positions, q):
         lines.append(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {qq[0]:.8f} {qq[1]:.8f} {qq[2]:.8f} {qq[3]:.8f}")
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_kitti(path: str | Path, traj: Trajectory) -> None:
+    """Write the poses as a KITTI odometry pose file, atomically: one pose a line, the 12
+    numbers of the row-major 3 × 4 [R | t] of T_WX, as they are (in the world frame W,
+    not re-expressed relative to the first pose); no times — line k is pose k of the
+    trajectory (the TUM file written beside it has the same poses, with times)."""
+    m = traj.matrices()[:, :3, :].reshape(len(traj), 12) + 0.0  # + 0.0: no "-0" in the file
+    atomic_write_text(path, "".join(" ".join(f"{v:.9e}" for v in row) + "\n" for row in m))

@@ -44,7 +44,7 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
                  gt_frame: str = "camera", T_body_camera=None, time_offset: float = 0.0, plot: bool = True,
                  mode: str = "interpolate", max_dt: float = 0.02, scene: str | Path | None = None,
                  fov_deg: tuple[float, float] = (62.0, 45.0), range_m: tuple[float, float] = (0.1, 4.0),
-                 notes: list[str] | None = None) -> dict:
+                 notes: list[str] | None = None, ground_truth_label: str | None = None) -> dict:
     """ATE (SE(3)-aligned), RPE (1 frame) and drift (first-pose aligned) of
     ``out/est_name`` against ``ground_truth``; writes ``out/evaluation.json`` (and
     ``out/trajectory_top.png`` if ``plot``) and returns the same dict.
@@ -60,12 +60,13 @@ def evaluate_run(out: str | Path, ground_truth: str | Path | Trajectory, est_nam
     the true surface (simulated recordings' scene.ply): adds ``map``, the accuracy and
     completeness of ``out/map.ply`` (``tofmap.evaluation.map_accuracy``; the camera's
     field of view ``fov_deg`` and range ``range_m`` decide what it could see). ``notes``:
-    lines stored with the result (``notes``) and printed by ``format_evaluation``."""
+    lines stored with the result (``notes``) and printed by ``format_evaluation``.
+    ``ground_truth_label``: what a ground truth given as a Trajectory is, for the result."""
     out = Path(out)
     est_path = out / est_name
     est = read_tum(est_path)
     if isinstance(ground_truth, Trajectory):
-        gt, gt_source = ground_truth, "(trajectory given in memory)"
+        gt, gt_source = ground_truth, ground_truth_label or "(trajectory given in memory)"
     else:
         gt, gt_source = read_tum(ground_truth), str(ground_truth)
     if gt_frame not in ("camera", "body"):
@@ -150,13 +151,28 @@ def ground_truth_frame(gt_path: str | Path) -> str:
     return "body" if "world <- body" in head else "camera"
 
 
+def declared_ground_truth_frame(rec: Recording) -> str | None:
+    """What ``recording.toml`` ``[ground_truth] frame`` says the ground truth tracks: "body"
+    or "camera" (the word after ``world <-``, as ``"world <- body"``); None where it says
+    nothing. Other text is refused, naming the file."""
+    text = str(rec.meta.get("ground_truth", {}).get("frame", "")).strip()
+    if not text:
+        return None
+    word = text.split("<-")[-1].strip().lower()
+    if word not in ("body", "camera"):
+        raise TofmapError(f"[ground_truth] frame {text!r}: expected \"world <- body\" or \"world <- camera\"",
+                          path=recording_folder(rec.path) / "recording.toml")
+    return word
+
+
 def _run_summary(out: Path) -> dict | None:
     path = out / "summary.json"
     if not path.exists():
         return None
     try:
         s = json.loads(path.read_text())
-        return {"recording": Path(s["recording"]), "time_offset_s": (s.get("config") or {}).get("time_offset_s")}
+        return {"recording": Path(s["recording"]), "read_options": s.get("read_options") or {},
+                "time_offset_s": (s.get("config") or {}).get("time_offset_s")}
     except (ValueError, KeyError, TypeError) as exc:
         raise TofmapError(f"not a tofmap register summary ({exc})", path=path) from None
 
@@ -168,7 +184,10 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
     """``evaluate_run`` of the run folder ``out`` against its recording ``rec`` (default: the
     one ``out/summary.json`` names), everything taken from the recording unless given:
 
-    - ``ground_truth``: ``ground_truth_file(rec)``; ``gt_frame`` "auto": ``ground_truth_frame``;
+    - ``ground_truth``: ``ground_truth_file(rec)``, else the poses read with the recording (a
+      bag's pose topic, an ardrone_autonomy export's OptiTrack); ``gt_frame`` "auto":
+      ``declared_ground_truth_frame(rec)``, else ``ground_truth_frame`` of a file, "body" for
+      poses read with the recording;
     - the mounting T_body_camera and the camera's field of view and range: ``rec.camera``;
     - ``time_offset`` (camera − ground-truth clock, s): the offset the registration used
       (``summary.json`` ``config.time_offset_s``), else the recording's known offset;
@@ -184,7 +203,7 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
     notes = []
     if rec is None and summary is not None:
         if summary["recording"].exists():
-            rec = open_recording(summary["recording"])
+            rec = open_recording(summary["recording"], **summary["read_options"])
         else:
             notes.append(f"the recording {summary['recording']} is not there: default camera mounting, "
                          "clock offset 0 s")
@@ -194,25 +213,31 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
         if rec is None:
             raise TofmapError("cannot tell the run's recording (no summary.json, or its recording is gone): give "
                               "the ground truth", path=out)
-        ground_truth = ground_truth_file(rec)
+        ground_truth = ground_truth_file(rec) or rec.ground_truth
         if ground_truth is None:
             raise TofmapError("the run's recording has no ground truth (recording.toml [ground_truth] file, "
-                              "groundtruth.tum or groundtruth.txt): give it", path=rec.path)
+                              "groundtruth.tum or groundtruth.txt, a bag's pose topic, an export's OptiTrack): "
+                              "give it", path=rec.path)
     if gt_frame == "auto":
-        gt_frame = ground_truth_frame(ground_truth)
+        # recording.toml's word first; ground truth read from inside a recording (a bag's poses,
+        # OptiTrack) tracks the body; a file says so in its header
+        gt_frame = (rec is not None and declared_ground_truth_frame(rec)) or (
+            "body" if isinstance(ground_truth, Trajectory) else ground_truth_frame(ground_truth))
     if time_offset is None:
         used = summary["time_offset_s"] if summary is not None else None
         time_offset = used if used is not None else (rec.camera_offset_s if rec is not None else 0.0)
     if isinstance(scene, str) and scene == "auto":
         folder = None if rec is None else recording_folder(rec.path)
         scene = folder / "scene.ply" if folder is not None and (folder / "scene.ply").exists() else None
-    inputs = [None, ground_truth, scene] if rec is None else [recording_folder(rec.path), ground_truth, scene]
+    gt_input = None if isinstance(ground_truth, Trajectory) else ground_truth
+    inputs = [None, gt_input, scene] if rec is None else [recording_folder(rec.path), gt_input, scene]
     for name in (EVALUATION_FILE, PLOT_FILE):
         refuse_inputs(out / name, inputs)
     view = {} if rec is None else {"T_body_camera": rec.camera.T_body_camera, "fov_deg": tuple(rec.camera.fov_deg),
                                    "range_m": tuple(rec.camera.range_m)}
+    label = f"the poses in the recording {rec.path} ({rec.format})" if isinstance(ground_truth, Trajectory) else None
     return evaluate_run(out, ground_truth, gt_frame=gt_frame, time_offset=time_offset, plot=plot, scene=scene,
-                        notes=notes, **view)
+                        notes=notes, ground_truth_label=label, **view)
 
 
 def format_evaluation(d: dict) -> list[str]:

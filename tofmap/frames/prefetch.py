@@ -77,7 +77,8 @@ def _job_for_worker(frames, frame_cfg: FramePrepConfig, max_bytes: int) -> bytes
     """The pickled (frame source, configuration) for a worker process; None where the
     source cannot be pickled or is larger than ``max_bytes`` (its arrays are counted
     before pickling, which would read a memory map whole)."""
-    held = sum(v.nbytes for v in getattr(frames, "__dict__", {}).values() if isinstance(v, np.ndarray))
+    held = frames.held_bytes() if hasattr(frames, "held_bytes") else \
+        sum(v.nbytes for v in getattr(frames, "__dict__", {}).values() if isinstance(v, np.ndarray))
     if held > max_bytes:
         return None
     try:

@@ -67,7 +67,9 @@ class PreparedFrame:
     """A frame ready for registration and mapping (camera frame, metres): ``xyz`` the
     kept points — organised (H, W, 3) with NaN where removed, or (N, 1, 3) —,
     ``cloud`` the voxel-downsampled open3d cloud with normals (for local maps) and
-    ``source`` the subsample ICP registers; counts of removed points per reason."""
+    ``source`` the subsample ICP registers; counts of removed points per reason;
+    ``amplitude`` the frame's gray values (sensor units) beside ``xyz`` — (H, W) or
+    (N, 1) — or None."""
 
     index: int
     t: float
@@ -76,12 +78,20 @@ class PreparedFrame:
     source: o3d.geometry.PointCloud
     removed: dict[str, int]
     organised: bool = True
+    amplitude: np.ndarray | None = None
 
     @property
     def points(self) -> np.ndarray:
         """(M, 3) kept points."""
         flat = self.xyz.reshape(-1, 3)
         return flat[np.isfinite(flat[:, 2])]
+
+    @property
+    def point_amplitude(self) -> np.ndarray | None:
+        """(M,) amplitude of each of ``points`` (sensor units), or None."""
+        if self.amplitude is None:
+            return None
+        return self.amplitude.reshape(-1)[np.isfinite(self.xyz.reshape(-1, 3)[:, 2])]
 
     def __getstate__(self) -> dict:
         """Picklable (to come from a worker process): open3d's clouds as arrays."""
@@ -237,9 +247,10 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         kept = knn_denoise_organised(frame.xyz, keep, cfg.knn_k, cfg.knn_radius_m, cfg.knn_window_px)
         removed["knn"] = int((keep & ~kept).sum())
         xyz = np.where(kept[..., None], frame.xyz, np.nan).astype(np.float32)
+        amplitude = None if frame.amplitude is None else np.asarray(frame.amplitude, dtype=np.float32)
         if not cfg.clouds:
             return PreparedFrame(frame.index, frame.t, xyz, o3d.geometry.PointCloud(), o3d.geometry.PointCloud(),
-                                 removed, True)
+                                 removed, True, amplitude)
         normals = organised_normals(frame.xyz)
         good_n = kept & np.isfinite(normals).all(axis=-1)
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.xyz[good_n].astype(np.float64)))
@@ -248,6 +259,8 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         cloud.normalize_normals()
     else:
         pts = frame.points()
+        amplitude = None if frame.amplitude is None else \
+            np.asarray(frame.amplitude, dtype=np.float32).reshape(frame.shape)[frame.valid]
         rng = np.linalg.norm(pts, axis=1)
         in_range = (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m)
         removed = {"range": int((~in_range).sum())}
@@ -255,6 +268,8 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         ok = knn_denoise_points(pts, cfg.knn_k, cfg.knn_radius_m)
         removed["knn"] = int((~ok).sum())
         pts = pts[ok]
+        if amplitude is not None:
+            amplitude = amplitude[in_range][ok][:, None]
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.voxel_m)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
         cloud.orient_normals_towards_camera_location(np.zeros(3))
@@ -266,4 +281,4 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
                                                                            replace=False)
         kept_pts = kept_pts[np.sort(pick)]
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kept_pts))
-    return PreparedFrame(frame.index, frame.t, xyz, cloud, source, removed, frame.organised)
+    return PreparedFrame(frame.index, frame.t, xyz, cloud, source, removed, frame.organised, amplitude)

@@ -29,6 +29,7 @@ from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
+from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, navigation_kind,
                                           register_recording, write_run)
@@ -237,8 +238,8 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
     offset estimated first (``tofmap.sync_offset``, the registration's frame preparation)
     and registered with where it is observable (else ``cfg``'s offset; the run's notes say
     which); ``register_recording``; with ``global_graph``, the pose graph at that offset
-    (``globally_consistent``); then ``write_run`` into ``out`` with time_offset.json and
-    loops.json where made, listed in summary.json. ``started``: ``time.perf_counter()``
+    (``globally_consistent``); then ``write_run`` into ``out`` with time_offset.json,
+    loops.json and (for part of a recording) selection.json where made, listed in summary.json. ``started``: ``time.perf_counter()``
     at the start (default: now), for the run's wall time and frames/s."""
     started = time.perf_counter() if started is None else started
     navigation_kind(rec, cfg)  # a request the recording cannot serve fails before any work
@@ -251,6 +252,9 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
     run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out),
                              keyframes=collected, build_map=not global_graph)  # the graph maps once, after
     extra = {}
+    if rec.selection is not None:
+        run.notes.append("selection: " + describe_selection(rec.selection))
+        extra[SELECTION_FILE] = lambda path: write_selection(path, rec)
     if est is not None:
         run.notes.append(offset_note(est))
         extra[TIME_OFFSET_FILE] = lambda path: write_time_offset(path, est)

@@ -230,7 +230,8 @@ class Run:
         from tofmap.read.recording import open_recording
 
         rec = self.summary.recording
-        return open_recording(rec) if rec is not None and rec.exists() else None
+        options = self.summary.raw.get("read_options") or {}
+        return open_recording(rec, **options) if rec is not None and rec.exists() else None
 
     @property
     def time_offset_s(self) -> float:

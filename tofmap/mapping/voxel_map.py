@@ -1,5 +1,6 @@
 """An incremental voxel map of world points (W frame, metres): per voxel the count and
-the mean position (and mean colour), in memory bounded by the mapped volume."""
+the mean position (and mean colour, mean amplitude), in memory bounded by the mapped
+volume."""
 from __future__ import annotations
 
 import numpy as np
@@ -33,11 +34,16 @@ class VoxelMap:
         self._count = np.zeros(0, np.int64)
         self._sum = np.zeros((0, 3), np.float64)     # Σ position (m)
         self._color_sum: np.ndarray | None = None    # Σ colour (0–1), once colours are given
+        self._amp_sum: np.ndarray | None = None      # Σ amplitude and the points that had one,
+        self._amp_count: np.ndarray | None = None    # once an amplitude is given
 
     # ---------------------------------------------------------------- integration
-    def integrate(self, points_world: np.ndarray, colors: np.ndarray | None = None) -> None:
+    def integrate(self, points_world: np.ndarray, colors: np.ndarray | None = None,
+                  amplitude: np.ndarray | None = None) -> None:
         """Add (N, 3) points in the world frame (m); non-finite rows are skipped.
-        ``colors`` (N, 3) in 0–1 must be given on every call or on none."""
+        ``colors`` (N, 3) in 0–1 must be given on every call or on none. ``amplitude``
+        (N,) in sensor units (gray value) may be given on some calls only: each voxel's
+        mean amplitude is over the points that had a finite one."""
         p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         if (colors is None) != (self._color_sum is None) and self._n:
             raise ValueError("give colours on every integrate call or on none")
@@ -46,14 +52,22 @@ class VoxelMap:
             c = np.asarray(colors, dtype=np.float64).reshape(-1, 3)
             if len(c) != len(p):
                 raise ValueError("colors must have one row per point")
+        a = None
+        if amplitude is not None:
+            a = np.asarray(amplitude, dtype=np.float64).reshape(-1)
+            if len(a) != len(p):
+                raise ValueError("amplitude must have one value per point")
         if not np.isfinite(p).all():
             finite = np.isfinite(p @ np.ones(3))  # row-wise, much faster than isfinite().all(axis=1)
             p = p[finite]
             c = None if c is None else c[finite]
+            a = None if a is None else a[finite]
         if not len(p):
             return
         if c is not None and self._color_sum is None:
             self._color_sum = np.zeros((len(self._keys), 3))
+        if a is not None and self._amp_sum is None:
+            self._amp_sum, self._amp_count = np.zeros(len(self._keys)), np.zeros(len(self._keys), np.int64)
         keys = self._pack(p)
         # reduce this batch per voxel first: sort once, then sum runs of equal keys
         order = np.argsort(keys)
@@ -70,6 +84,10 @@ class VoxelMap:
         self._sum[slots] += np.stack([np.bincount(voxel, p[:, j], minlength=m) for j in range(3)], axis=1)
         if c is not None:
             self._color_sum[slots] += np.stack([np.bincount(voxel, c[:, j], minlength=m) for j in range(3)], axis=1)
+        if a is not None:
+            has = np.isfinite(a)
+            self._amp_sum[slots] += np.bincount(voxel, np.where(has, a, 0.0), minlength=m)
+            self._amp_count[slots] += np.bincount(voxel[has], minlength=m)
 
     def _pack(self, p: np.ndarray) -> np.ndarray:
         g = np.floor(p * (1.0 / self.voxel_size)).astype(np.int64)
@@ -136,6 +154,8 @@ class VoxelMap:
         self._sum = _resized(self._sum, cap)
         if self._color_sum is not None:
             self._color_sum = _resized(self._color_sum, cap)
+        if self._amp_sum is not None:
+            self._amp_sum, self._amp_count = _resized(self._amp_sum, cap), _resized(self._amp_count, cap)
 
     # ---------------------------------------------------------------- read-out
     def __len__(self) -> int:
@@ -147,6 +167,8 @@ class VoxelMap:
         arrays = [self._table_keys, self._table_slots, self._keys, self._count, self._sum]
         if self._color_sum is not None:
             arrays.append(self._color_sum)
+        if self._amp_sum is not None:
+            arrays += [self._amp_sum, self._amp_count]
         return sum(a.nbytes for a in arrays)
 
     def counts(self) -> np.ndarray:
@@ -162,6 +184,15 @@ class VoxelMap:
         if self._color_sum is None:
             return None
         return self._color_sum[:self._n] / self._count[:self._n, None]
+
+    def amplitudes(self) -> np.ndarray | None:
+        """(M,) mean amplitude (sensor units) of each voxel, NaN where none of its points
+        had one; None when no amplitude was ever given."""
+        if self._amp_sum is None:
+            return None
+        n = self._amp_count[:self._n]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n > 0, self._amp_sum[:self._n] / n, np.nan)
 
     def to_open3d(self) -> o3d.geometry.PointCloud:
         """The voxel means (and colours) as an open3d point cloud (world frame, m)."""
@@ -192,6 +223,8 @@ class VoxelMap:
         out._sum = self._sum[slots]
         if self._color_sum is not None:
             out._color_sum = self._color_sum[slots]
+        if self._amp_sum is not None:
+            out._amp_sum, out._amp_count = self._amp_sum[slots], self._amp_count[slots]
         out._rehash(out._n)
         return out
 

@@ -67,6 +67,10 @@ class Calibration:
     w_tilt: float | None = None
     w_yaw: float | None = None
     fit_rmse_deg: float | None = None
+    #: per gyro axis ("x", "y", "z") where the firmware attitude turns about it: the gyro
+    #: rate over the firmware's (``fit_gyro_scale``), its sign, and for raw counts the
+    #: fitted counts per °/s
+    gyro_scale: dict[str, dict] | None = None
 
     def with_biases_from(self, other: "Calibration") -> "Calibration":
         """This calibration with the still period and per-sensor statistics of ``other``
@@ -251,6 +255,62 @@ def fit_hard_iron(mag: np.ndarray | list[np.ndarray], attitude: Rotation | list[
     return np.array([sol[-2], sol[-1], 0.0])
 
 
+#: gyro scale fit: firmware rotation over windows this long, rates above this about an axis
+GYRO_FIT_WINDOW_S = 0.25
+GYRO_FIT_MIN_RATE_DEG_S = 3.0
+#: an axis is observable with at least this many windows (GYRO_FIT_WINDOW_S each) of turning
+GYRO_FIT_MIN_WINDOWS = 20
+
+
+def fit_gyro_scale(nav, cal: Calibration) -> dict[str, dict]:
+    """The gyro's scale per body axis against the firmware attitude, where it turns.
+
+    Over consecutive windows of GYRO_FIT_WINDOW_S (none across a gap) the firmware's body
+    rate is the rotation vector of R_start⁻¹·R_end over the window's length (R from roll,
+    pitch, yaw as docs/conventions.md); the gyro's is its mean, minus the still bias. On
+    the windows turning faster than GYRO_FIT_MIN_RATE_DEG_S about an axis, the ratio
+    gyro / firmware is the least-squares slope through 0: 1 when the file's scale is
+    right, negative when the axis's sign is flipped. For a raw-count column (a profile
+    conversion) ``counts_per_deg_s`` = the profile's counts per °/s × the ratio. Axes with
+    fewer than GYRO_FIT_MIN_WINDOWS such windows are left out (not observable)."""
+    table, _ = replace_outliers(nav.table)
+    need = ("gx", "gy", "gz", "roll", "pitch", "yaw")
+    if not all(c in table for c in need):
+        return {}
+    t = table["t"].to_numpy(dtype=float)
+    n = max(int(round(GYRO_FIT_WINDOW_S * cal.rate_hz)), 2)
+    starts = np.arange(0, len(t) - n, n)
+    period = float(np.median(np.diff(t)))
+    ok_step = np.diff(t) < 3 * period
+    clean = np.concatenate([[True], ok_step])
+    whole = np.array([clean[s + 1: s + n + 1].all() for s in starts], dtype=bool)
+    starts = starts[whole]
+    if not len(starts):
+        return {}
+    rot = Rotation.from_euler("ZYX", table[["yaw", "pitch", "roll"]].to_numpy(dtype=float))
+    span = t[starts + n] - t[starts]
+    firmware_rate = (rot[starts].inv() * rot[starts + n]).as_rotvec() / span[:, None]
+    gyro = table[["gx", "gy", "gz"]].to_numpy(dtype=float) - cal.bias("gyro")
+    cums = np.vstack([np.zeros(3), np.nancumsum(gyro, axis=0)])
+    gyro_rate = (cums[starts + n] - cums[starts]) / n
+    out: dict[str, dict] = {}
+    for k, axis in enumerate("xyz"):
+        turning = np.abs(firmware_rate[:, k]) > math.radians(GYRO_FIT_MIN_RATE_DEG_S)
+        if turning.sum() < GYRO_FIT_MIN_WINDOWS:
+            continue
+        w, g = firmware_rate[turning, k], gyro_rate[turning, k]
+        ratio = float(np.dot(w, g) / np.dot(w, w))
+        fit = {"ratio": ratio, "sign": 1 if ratio > 0 else -1, "windows": int(turning.sum()),
+               "max_rate_deg_s": float(np.degrees(np.abs(w).max())),
+               "rms_residual_deg_s": float(np.degrees(np.sqrt(np.mean((g - ratio * w) ** 2))))}
+        conv = nav.conversions.get(f"g{axis}") if getattr(nav, "conversions", None) else None
+        if conv is not None:
+            nominal = math.radians(1.0) / abs(conv.si_per_count())     # the profile's counts per °/s
+            fit["counts_per_deg_s"] = nominal * ratio * (1 if conv.sign > 0 else -1)
+        out[axis] = fit
+    return out
+
+
 def format_calibration(cal: Calibration, t0: float) -> list[str]:
     """The calibration as lines for people (biases and noise in readable units)."""
     units = {"accel": ("mg", 1e3 / STANDARD_GRAVITY), "gyro": ("°/s", 180 / math.pi), "mag": ("µT", 1e6),
@@ -266,6 +326,11 @@ def format_calibration(cal: Calibration, t0: float) -> list[str]:
                      "data cannot show)")
     if cal.mag_hard_iron is not None:
         lines.append(f"  magnetometer hard-iron offset ({', '.join(f'{v * 1e6:.2f}' for v in cal.mag_hard_iron)}) µT")
+    for axis, fit in (cal.gyro_scale or {}).items():
+        counts = f", {fit['counts_per_deg_s']:.3f} counts per °/s" if "counts_per_deg_s" in fit else ""
+        flipped = "  (sign opposite to the firmware attitude)" if fit["sign"] < 0 else ""
+        lines.append(f"  gyro {axis} scale against the firmware attitude {fit['ratio']:.4f}{counts} over "
+                     f"{fit['windows']} turning windows (up to {fit['max_rate_deg_s']:.0f} °/s){flipped}")
     if cal.complementary_x is not None:
         lines.append(f"  fitted to the holds: x = {cal.complementary_x:g}, w_tilt = {cal.w_tilt:g}, "
                      f"w_yaw = {cal.w_yaw:g}; hold RMS error {cal.fit_rmse_deg:.3f}°")

@@ -28,7 +28,8 @@ def summarise_navigation(result: NavResult, rec: Recording, cfg: NavConfig) -> d
     t = st["t"].to_numpy()
     xyz = st[["x", "y", "z"]].to_numpy()
     summary = {
-        "recording": str(rec.path), "method": result.method, "samples": int(len(st)),
+        "recording": str(rec.path), "read_options": rec.read_options, "method": result.method,
+        "samples": int(len(st)),
         "rate_hz": round(inp.rate_hz, 3), "duration_s": round(float(t[-1] - t[0]), 3),
         "still_period_s": None if inp.still is None else [round(v - t[0], 3) for v in inp.still],
         "outliers_replaced": {k: v for k, v in inp.outliers.items() if any(v.values())},

@@ -107,9 +107,9 @@ def _stamps(s: _Struct) -> np.ndarray:
     return t
 
 
-def _increasing(t: np.ndarray, stream: str, report: ReadReport) -> np.ndarray:
+def increasing_samples(t: np.ndarray, stream: str, report: ReadReport) -> np.ndarray:
     """Indices of a strictly increasing subsequence (later samples that go backwards or
-    repeat are dropped and reported)."""
+    repeat are dropped and reported as "sample k" of ``stream``)."""
     keep = np.flatnonzero(t > np.maximum.accumulate(np.concatenate([[-np.inf], t[:-1]])))
     dropped = np.setdiff1d(np.arange(len(t)), keep)
     for k in dropped:
@@ -121,10 +121,17 @@ def _match_gyro(t_nav: np.ndarray, imu: _Struct, report: ReadReport) -> np.ndarr
     """(3, N) rad/s gyro at the navdata times; NaN where no gyro sample is close."""
     t = _stamps(imu)
     gyro = imu.array("vAng", 3, len(t))
-    keep = _increasing(t, "ardroneImu", report)
+    keep = increasing_samples(t, "ardroneImu", report)
     t, gyro = t[keep], gyro[:, keep]
     if len(t) < 2:
         raise TofmapError("fewer than 2 usable gyro samples", path=imu.path, field=f"{imu.name}.stampTime")
+    return gyro_at(t_nav, t, gyro, report)
+
+
+def gyro_at(t_nav: np.ndarray, t: np.ndarray, gyro: np.ndarray, report: ReadReport) -> np.ndarray:
+    """(3, N) gyro (its unit) at the navdata times ``t_nav`` from a gyro stream at
+    increasing times ``t`` (3, M): interpolated linearly, held at the end values, NaN
+    (counted in ``report``) where no gyro sample lies within ``GYRO_TOLERANCE_PERIODS``."""
     tol = GYRO_TOLERANCE_PERIODS * float(np.median(np.diff(t)))
     k = np.clip(np.searchsorted(t, t_nav), 1, len(t) - 1)
     nearest = np.minimum(np.abs(t_nav - t[k - 1]), np.abs(t[k] - t_nav))
@@ -151,7 +158,7 @@ def _trajectory(ot: _Struct, report: ReadReport) -> Trajectory:
         report.add("optitrack", "poses repeating the previous one exactly (marker dropout held), dropped",
                    f"sample {k}")
     idx = np.flatnonzero(good & ~held)
-    idx = idx[_increasing(t[idx], "optitrack", report)]
+    idx = idx[increasing_samples(t[idx], "optitrack", report)]
     if len(idx) == 0:
         raise TofmapError("no valid OptiTrack poses", path=ot.path, field=f"{ot.name}.orient")
     rot = Rotation.from_quat(quat[idx])

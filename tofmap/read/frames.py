@@ -1,13 +1,14 @@
 """The ToF frame type and the lazy frame source every frame reader implements."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
 from tofmap.errors import TofmapError
+from tofmap.read.report import ReadReport
 
 
 @dataclass
@@ -61,6 +62,14 @@ def normalise_confidence(conf: np.ndarray | None) -> np.ndarray | None:
     return conf.astype(np.float32).clip(0, 1)
 
 
+def frame_index(i: int, n: int) -> int:
+    """Frame ``i`` of ``n`` (negative from the end); IndexError outside 0..n-1."""
+    j = i + n if i < 0 else i
+    if not 0 <= j < n:
+        raise IndexError(f"frame {i} out of range 0..{n - 1}")
+    return j
+
+
 class FrameSource:
     """A lazy, indexable sequence of frames: only timestamps are held, a frame is read
     when asked for. Subclasses set ``path``, ``timestamps`` and implement ``_read``."""
@@ -71,16 +80,16 @@ class FrameSource:
     expected_shape: tuple[int, int] | None = None
     #: (height, width) in pixels stated by recording.toml [camera] (None where not stated)
     declared_shape: tuple[int | None, int | None] = (None, None)
+    #: what the reader found on opening (merged into the recording's report), or None
+    report: ReadReport | None = None
+    #: where the frames' times come from, where the layout has a choice (None: its index file)
+    times_from: str | None = None
 
     def __len__(self) -> int:
         return len(self.timestamps)
 
     def __getitem__(self, i: int) -> Frame:
-        n = len(self)
-        if i < 0:
-            i += n
-        if not 0 <= i < n:
-            raise IndexError(f"frame {i} out of range 0..{n - 1}")
+        i = frame_index(i, len(self))
         try:
             frame = self._read(i)
         except TofmapError:
@@ -122,3 +131,54 @@ class FrameSource:
         if self.expected_shape is None and len(self):
             self.expected_shape = self[0].shape
         return self.expected_shape
+
+    def held_bytes(self) -> int:
+        """Bytes of the arrays the source holds (timestamps, memory maps), which pickling it copies."""
+        return sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray))
+
+
+class SelectedFrames(FrameSource):
+    """Part of a frame source, KISS-ICP's ``-j``/``-n`` style: frames ``start``,
+    ``start + stride``, … of ``source``, at most ``max_frames`` of them, renumbered
+    0 … n−1 (frame i here is frame ``source_indices[i]`` of ``source``; messages about
+    a file name the source's frame). Other public attributes (e.g. a depth layout's
+    ``intrinsics``) are the source's."""
+
+    def __init__(self, source: FrameSource, start: int = 0, max_frames: int | None = None, stride: int = 1):
+        n = len(source)
+        if start < 0:
+            raise TofmapError(f"start frame {start} (--start): frames are counted from 0", path=source.path)
+        if start >= n:
+            raise TofmapError(f"start frame {start} (--start) is past the last frame, {n - 1} ({n} frames)"
+                              if n else f"start frame {start} (--start): the recording has no frames",
+                              path=source.path)
+        if stride < 1:
+            raise TofmapError(f"stride {stride} (--stride): it must be 1 or more (1: every frame)", path=source.path)
+        if max_frames is not None and max_frames < 1:
+            raise TofmapError(f"at most {max_frames} frames (--max-frames): it must be 1 or more", path=source.path)
+        self.source = source
+        self.source_indices = np.arange(start, n, stride)[:max_frames]
+        self.path = source.path
+        self.format_name = source.format_name
+        self.declared_shape = source.declared_shape
+        self.times_from = source.times_from
+        self.timestamps = np.asarray(source.timestamps)[self.source_indices]
+
+    def __getitem__(self, i: int) -> Frame:
+        i = frame_index(i, len(self))
+        return replace(self.source[int(self.source_indices[i])], index=i)
+
+    def describe(self, i: int) -> str:
+        return self.source.describe(int(self.source_indices[i]))
+
+    def first_shape(self) -> tuple[int, int] | None:
+        return self.source.first_shape()
+
+    def held_bytes(self) -> int:
+        return super().held_bytes() + self.source.held_bytes()
+
+    def __getattr__(self, name: str):
+        source = self.__dict__.get("source")  # not set while unpickling
+        if name.startswith("_") or source is None:
+            raise AttributeError(name)
+        return getattr(source, name)

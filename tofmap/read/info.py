@@ -10,6 +10,7 @@ import numpy as np
 from tofmap.nav.outliers import outlier_mask
 from tofmap.read.recording import Recording
 from tofmap.read.report import Finding
+from tofmap.read.selection import describe_selection
 from tofmap.sync import Coverage, describe_coverage
 
 #: missing frame files named in the summary (the rest are counted)
@@ -44,6 +45,7 @@ def summarise(rec: Recording) -> dict:
         t = nav.t
         out["navdata"] = {
             "file": str(nav.path) if nav.path else None,
+            "profile": nav.profile,
             "samples": int(len(nav.table)),
             "rate_hz": round(nav.rate_hz(), 3),
             "start_s": float(t[0]),
@@ -67,6 +69,7 @@ def summarise(rec: Recording) -> dict:
             "rate_hz": round(float(1 / np.median(np.diff(ts))), 3) if len(ts) > 1 else None,
             "start_s": float(ts[0]),
             "duration_s": round(float(ts[-1] - ts[0]), 3),
+            "times_from": frames.times_from,
             "missing_files": {k: v for k, v in missing.items() if k != "indices"},
         }
         if not missing["indices"] or missing["indices"][0] != 0:  # the first frame (the reader checks against it)
@@ -88,6 +91,7 @@ def summarise(rec: Recording) -> dict:
     out["ground_truth"] = None if gt is None else {
         "poses": len(gt), "duration_s": round(float(gt.t[-1] - gt.t[0]), 3),
         "path_length_m": round(gt.path_length(), 3)}
+    out["selection"] = rec.selection
     out["findings"] = rec.report.to_dict()
     return out
 
@@ -95,10 +99,13 @@ def summarise(rec: Recording) -> dict:
 def format_summary(s: dict) -> str:
     """The summary as a few lines of text."""
     lines = [f"recording  {s['path']}  (layout: {s['format']})"]
+    if s.get("selection"):
+        lines.append(f"selection  {describe_selection(s['selection'])}")
     nav = s["navdata"]
     if nav:
         lines.append(f"navdata    {nav['samples']} samples at {nav['rate_hz']:.1f} Hz over {nav['duration_s']:.1f} s"
-                     f"  ({nav['file']})")
+                     f"  ({nav['file']}"
+                     + (f", profile {nav['profile']})" if nav.get("profile", "tofmap") != "tofmap" else ")"))
         cols = ", ".join(f"{c}[{u['unit_in_file']}]" if u["unit_in_file"] else c for c, u in nav["columns"].items())
         lines.append(f"  columns  {cols}")
         if nav["outliers"] is None:
@@ -118,6 +125,8 @@ def format_summary(s: dict) -> str:
             line += (f", {res}, first frame {fr['points_first_frame']} valid points "
                      f"({100 * fr['valid_fraction_first_frame']:.1f} %)")
         lines.append(line)
+        if fr.get("times_from"):
+            lines.append(f"  times    from the {fr['times_from']}")
         gone = fr["missing_files"]
         if gone["files"]:
             lines.append(f"  missing  {gone['files']} frame files listed in the frame index are not on disk "

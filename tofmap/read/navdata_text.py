@@ -52,6 +52,9 @@ class NavData:
     report: ReadReport = field(default_factory=ReadReport)
     lines: np.ndarray | None = None  # (N,) file line number of each row, 1-based
     axes: str = "body"               # frame of the vector columns: "body", or "camera" (TUM accelerometer)
+    profile: str = "tofmap"          # the column profile the file was read with (tofmap.read.navdata_profile)
+    #: column -> how it was converted from a raw field (a navdata_profile.FieldMap: offset, scale, sign)
+    conversions: dict = field(default_factory=dict)
 
     @property
     def t(self) -> np.ndarray:
@@ -122,54 +125,10 @@ def read_navdata_text(path: str | Path, lenient: bool = False) -> NavData:
     """
     path = Path(path)
     lines = text_bytes(read_bytes(path), path).split(b"\n")
-    header_idx = next((i for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith(b"#")), None)
-    if header_idx is None:
-        raise TofmapError("empty navdata file: no header line", path=path)
+    header_idx = header_line(lines, path)
     columns = parse_header(lines[header_idx].decode("utf-8"), path)
-    ncol = len(columns)
     report = ReadReport()
-
-    # Pre-scan: which lines are data and have the right number of fields (cheap, exact).
-    data_lines: list[int] = []
-    bad_lines: list[int] = []
-    for i in range(header_idx + 1, len(lines)):
-        ln = lines[i]
-        s = ln.strip()
-        if not s or s.startswith(b"#"):
-            continue
-        if ln.count(b":") != ncol - 1:
-            bad_lines.append(i)
-        else:
-            data_lines.append(i)
-
-    def problem(i: int) -> tuple[str | None, str]:
-        return _line_problem(lines[i].rstrip(b"\r").split(b":"), columns)
-
-    def fail_at_first_problem() -> None:
-        """Strict mode: raise for the first malformed line in file order."""
-        for i in sorted(data_lines + bad_lines):
-            fieldname, msg = problem(i)
-            if msg:
-                raise TofmapError(msg, path=path, line=i + 1, field=fieldname or None)
-        raise TofmapError("navdata could not be parsed; please report this file", path=path)
-
-    if bad_lines and not lenient:
-        fail_at_first_problem()
-    table = _parse_rows(lines, data_lines, columns)
-    if table is None:  # some field did not parse: find the lines exactly
-        if not lenient:
-            fail_at_first_problem()
-        bad_fields = [i for i in data_lines if problem(i)[1]]
-        bad_lines = sorted(bad_lines + bad_fields)
-        bad_set = set(bad_fields)
-        data_lines = [i for i in data_lines if i not in bad_set]
-        table = _parse_rows(lines, data_lines, columns)
-        if table is None:  # pragma: no cover - the two parsers disagree
-            raise TofmapError("navdata could not be parsed; please report this file", path=path)
-    for i in bad_lines:
-        report.add(STREAM, "malformed lines skipped", i + 1)
-    line_numbers = np.asarray(data_lines, dtype=np.int64) + 1
-
+    table, line_numbers = parse_body(lines, header_idx, columns, path, lenient, report)
     for col in columns:
         if col.si_unit != TEXT_UNIT and col.scale != 1.0:
             table[col.name] = table[col.name] * col.scale
@@ -183,7 +142,66 @@ def read_navdata_text(path: str | Path, lenient: bool = False) -> NavData:
                    path=path, report=report, lines=line_numbers)
 
 
-def _parse_rows(lines: list[bytes], idx: list[int], columns: list[Column]) -> pd.DataFrame | None:
+def header_line(lines: list[bytes], path: Path) -> int:
+    """Index of the header: the first line that is neither blank nor a ``#`` comment."""
+    idx = next((i for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith(b"#")), None)
+    if idx is None:
+        raise TofmapError("empty navdata file: no header line", path=path)
+    return idx
+
+
+def parse_body(lines: list[bytes], header_idx: int, columns: list[Column], path: Path, lenient: bool,
+               report: ReadReport, delimiter: str = ":") -> tuple[pd.DataFrame, np.ndarray]:
+    """The data lines after the header as a table of ``columns`` (file units; text
+    columns as strings) and their 1-based line numbers. ``#`` and blank lines are
+    ignored; a line with the wrong number of fields or a field that is not a number
+    raises TofmapError naming line and field, or with ``lenient`` is skipped and counted."""
+    sep = delimiter.encode()
+    ncol = len(columns)
+    # Pre-scan: which lines are data and have the right number of fields (cheap, exact).
+    data_lines: list[int] = []
+    bad_lines: list[int] = []
+    for i in range(header_idx + 1, len(lines)):
+        ln = lines[i]
+        s = ln.strip()
+        if not s or s.startswith(b"#"):
+            continue
+        if ln.count(sep) != ncol - 1:
+            bad_lines.append(i)
+        else:
+            data_lines.append(i)
+
+    def problem(i: int) -> tuple[str | None, str]:
+        return _line_problem(lines[i].rstrip(b"\r").split(sep), columns)
+
+    def fail_at_first_problem() -> None:
+        """Strict mode: raise for the first malformed line in file order."""
+        for i in sorted(data_lines + bad_lines):
+            fieldname, msg = problem(i)
+            if msg:
+                raise TofmapError(msg, path=path, line=i + 1, field=fieldname or None)
+        raise TofmapError("navdata could not be parsed; please report this file", path=path)
+
+    if bad_lines and not lenient:
+        fail_at_first_problem()
+    table = _parse_rows(lines, data_lines, columns, delimiter)
+    if table is None:  # some field did not parse: find the lines exactly
+        if not lenient:
+            fail_at_first_problem()
+        bad_fields = [i for i in data_lines if problem(i)[1]]
+        bad_lines = sorted(bad_lines + bad_fields)
+        bad_set = set(bad_fields)
+        data_lines = [i for i in data_lines if i not in bad_set]
+        table = _parse_rows(lines, data_lines, columns, delimiter)
+        if table is None:  # pragma: no cover - the two parsers disagree
+            raise TofmapError("navdata could not be parsed; please report this file", path=path)
+    for i in bad_lines:
+        report.add(STREAM, "malformed lines skipped", i + 1)
+    return table, np.asarray(data_lines, dtype=np.int64) + 1
+
+
+def _parse_rows(lines: list[bytes], idx: list[int], columns: list[Column],
+                delimiter: str = ":") -> pd.DataFrame | None:
     """Parse the given lines with pandas' C parser; None when a field is not a number."""
     names = [c.name for c in columns]
     if not idx:
@@ -194,7 +212,7 @@ def _parse_rows(lines: list[bytes], idx: list[int], columns: list[Column]) -> pd
         body = b"\n".join(lines[i] for i in idx)
     dtypes = {c.name: (str if c.si_unit == TEXT_UNIT else np.float64) for c in columns}
     try:
-        return pd.read_csv(io.BytesIO(body), sep=":", header=None, names=names, dtype=dtypes,
+        return pd.read_csv(io.BytesIO(body), sep=delimiter, header=None, names=names, dtype=dtypes,
                            keep_default_na=False, na_values={c.name: _NA_VALUES for c in columns
                                                              if c.si_unit != TEXT_UNIT},
                            skip_blank_lines=False, comment=None, engine="c")

@@ -9,14 +9,15 @@ import numpy as np
 
 from tofmap.errors import TofmapError
 from tofmap.read.frames import FrameSource
-from tofmap.read.navdata_text import NavData, read_navdata_text
+from tofmap.read.navdata_profile import Profile, is_navdata_log, navdata_logs, read_navdata, resolve_profile
+from tofmap.read.navdata_text import NavData
 from tofmap.read.paths import inside
 from tofmap.read.report import ReadReport
 from tofmap.read.schema import check_recording_toml
 from tofmap.read.text import read_text, read_toml
 from tofmap.trajectory import Trajectory, read_tum
 
-FORMATS = ("tofmap", "ardrone-mat", "npz", "npy-stack", "mat", "cloud", "tum")
+FORMATS = ("tofmap", "ardrone-mat", "npz", "npy-stack", "mat", "cloud", "tum", "navdata", "rosbag")
 
 #: camera → body for a camera looking along body +x (docs/conventions.md)
 DEFAULT_T_BODY_CAMERA = [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
@@ -70,6 +71,12 @@ class Recording:
     ground_truth_file: Path | None = None
     navdata_file: Path | None = None
     navdata_lenient: bool = False
+    navdata_profile: object = None   # the profile it was read with (tofmap.read.navdata_profile), None: detected
+    #: the part of the recording kept (tofmap.read.selection.select_recording), None: all of it
+    selection: dict | None = None
+    #: how it was read: the options of ``open_recording`` that differ from their defaults
+    #: (JSON-ready; runs store them so that it is read again the same way)
+    read_options: dict = field(default_factory=dict)
 
     def release_navdata(self) -> None:
         """Drop the navdata when it is ``navdata_file``'s as read (it is read again if
@@ -85,7 +92,7 @@ class Recording:
 
 def _get_navdata(rec: Recording) -> NavData | None:
     if getattr(rec, "_navdata_released", False):
-        rec._navdata = read_navdata_text(rec.navdata_file, lenient=rec.navdata_lenient)
+        rec._navdata = read_navdata(rec.navdata_file, lenient=rec.navdata_lenient, profile=rec.navdata_profile)
         rec._navdata_released = False
     return rec._navdata
 
@@ -155,12 +162,37 @@ def _is_ardrone_mat(path: Path) -> bool:
         return False
 
 
-def detect_format(path: Path) -> str:
-    """The layout of a recording path, from the files it holds."""
+def _ardrone_mat(folder: Path) -> Path | None:
+    """The one ardrone_autonomy export (a .mat holding ``topicsOut``) in ``folder``, beside
+    any other .mat files (noise tests, post-processed copies); None without one; several
+    are an error asking for the file."""
+    flights = [m for m in sorted(folder.glob("*.mat")) if _is_ardrone_mat(m)]
+    if len(flights) > 1:
+        raise TofmapError(f"{len(flights)} ardrone_autonomy exports ({', '.join(m.name for m in flights)}): "
+                          "give the one to read as the recording", path=folder)
+    return flights[0] if flights else None
+
+
+def detect_format(path: Path, navdata_profile: Profile | None = None) -> str:
+    """The layout of a recording path, from the files it holds (a text file is a navdata
+    log when a known profile, or ``navdata_profile``, reads its header)."""
+    from tofmap.read.rosbag import is_bag
+
+    if is_bag(path):
+        return "rosbag"
     if path.is_file():
         if path.suffix.lower() == ".mat" and _is_ardrone_mat(path):
             return "ardrone-mat"
-        raise TofmapError("a recording is a folder (or an ardrone_autonomy .mat export)", path=path)
+        if path.suffix.lower() == ".mat":
+            return "mat"  # frames: the study's DepthData cells or X/Y/Z (the reader names what is missing)
+        if path.suffix.lower() == ".rrf":
+            from tofmap.read.royale_depthdata import RRF_ADVICE
+
+            raise TofmapError(RRF_ADVICE, path=path)
+        if is_navdata_log(path, navdata_profile):
+            return "navdata"
+        raise TofmapError("a recording is a folder (or an ardrone_autonomy .mat export, or a navdata log whose "
+                          "header a navdata profile reads: see docs/recording.md)", path=path)
     if (path / "recording.toml").exists() and (path / "frames" / "frames.txt").exists() \
             and _index_suffix(path / "frames" / "frames.txt") == ".npz":
         return "tofmap"
@@ -176,14 +208,24 @@ def detect_format(path: Path) -> str:
             return by_suffix[suffix]
     mats = sorted(fdir.glob("*.mat"))
     if mats:
-        return "ardrone-mat" if _is_ardrone_mat(mats[0]) else "mat"
-    if (path / "navdata.txt").exists():
+        return "ardrone-mat" if _ardrone_mat(fdir) is not None else "mat"
+    from tofmap.read.frames_cloud import has_named_clouds
+
+    if has_named_clouds(fdir):
+        return "cloud"
+    rrf = sorted(fdir.glob("*.rrf"))
+    if rrf:
+        from tofmap.read.royale_depthdata import RRF_ADVICE
+
+        raise TofmapError(RRF_ADVICE, path=rrf[0])
+    if (path / "navdata.txt").exists() or navdata_logs(path):
         return "tofmap"
     raise TofmapError("cannot tell the recording's layout: expected recording.toml + frames/, depth.txt, "
-                      "frames.npy, frames.txt, .mat files or navdata.txt (see docs/recording.md)", path=path)
+                      "frames.npy, frames.txt, .mat files, .ply/.pcd files named by time or index, or navdata.txt "
+                      "(see docs/recording.md)", path=path)
 
 
-def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | None:
+def _open_frames(fmt: str, path: Path, camera: CameraModel, rate_hz: float | None = None) -> FrameSource | None:
     fdir = _frames_folder(path)
     if fmt in ("tofmap", "npz"):
         from tofmap.read.frames_npz import INDEX_NAME, NpzFrames
@@ -194,13 +236,13 @@ def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | Non
 
         return NpyStackFrames(fdir)
     if fmt == "mat":
-        from tofmap.read.frames_mat import MatFrames
+        from tofmap.read.frames_mat import open_mat_frames
 
-        return MatFrames(fdir)
+        return open_mat_frames(path if path.is_file() else fdir)
     if fmt == "cloud":
         from tofmap.read.frames_cloud import CloudFrames
 
-        return CloudFrames(fdir)
+        return CloudFrames(fdir, rate_hz)
     if fmt == "tum":
         from tofmap.read.tum_rgbd import TumDepthFrames
 
@@ -208,6 +250,18 @@ def _open_frames(fmt: str, path: Path, camera: CameraModel) -> FrameSource | Non
                       if getattr(camera, k) is not None}
         return TumDepthFrames(path, intrinsics=intrinsics or None)
     return None
+
+
+def _navdata_log(folder: Path, toml_path: Path, profile: Profile | None) -> Path | None:
+    """``navdata.txt``, else the one text log in ``folder`` whose header a navdata profile
+    (``profile`` too) reads (several are an error: recording.toml's [navdata] file names one)."""
+    if (folder / "navdata.txt").exists():
+        return folder / "navdata.txt"
+    logs = navdata_logs(folder, profile)
+    if len(logs) > 1:
+        raise TofmapError(f"{len(logs)} navdata logs ({', '.join(p.name for p in logs)}); name the one to read "
+                          f"in [navdata] file of {toml_path.name}", path=folder)
+    return logs[0] if logs else None
 
 
 def recording_folder(path: str | Path) -> Path:
@@ -218,15 +272,28 @@ def recording_folder(path: str | Path) -> Path:
     return path if path.is_dir() else path.parent
 
 
-def open_recording(path: str | Path, format: str | None = None, lenient: bool = False) -> Recording:
+def open_recording(path: str | Path, format: str | None = None, lenient: bool = False,
+                   rate_hz: float | None = None, navdata_profile=None,
+                   topics: dict[str, str] | None = None) -> Recording:
     """Open a recording of any supported layout (``format`` forces one of FORMATS).
-    Navdata is read now; frames and a ground-truth file when used."""
+    Navdata is read now; frames and a ground-truth file when used. ``rate_hz``: the
+    frame rate (Hz) of a folder of cloud files named by index, which hold no times.
+    ``navdata_profile``: the navdata's column profile (a name or a TOML file; default:
+    detected from its header, tofmap.read.navdata_profile). ``topics``: a ROS bag's
+    topics by role (tofmap.read.rosbag.ROLES; default: found by message type)."""
     path = Path(path)
     if not path.exists():
         raise TofmapError("no such recording", path=path)
     if format is not None and format not in FORMATS:
         raise TofmapError(f"unknown format '{format}'; known: {', '.join(FORMATS)}")
-    fmt = format or detect_format(path)
+    profile = resolve_profile(navdata_profile)
+    user_profile = profile if isinstance(profile, Profile) else None
+    fmt = format or detect_format(path, user_profile)
+    if topics and fmt != "rosbag":
+        raise TofmapError(f"topics (--topics) are for ROS bags; this recording's layout is '{fmt}'", path=path)
+    if rate_hz is not None and fmt != "cloud":
+        raise TofmapError(f"a frame rate (--rate) is for folders of .ply/.pcd files named by index; this "
+                          f"recording's layout is '{fmt}'", path=path)
     folder = recording_folder(path)
     meta = _load_meta(folder)
     toml_path = folder / "recording.toml"
@@ -239,16 +306,30 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
     if fmt == "ardrone-mat":
         from tofmap.read.ardrone_mat import read_ardrone_mat
 
-        mat = path if path.is_file() else sorted(_frames_folder(path).glob("*.mat"))[0]
+        mat = path if path.is_file() else _ardrone_mat(_frames_folder(path))
         navdata, ground_truth = read_ardrone_mat(mat)
         frames = None
+    elif fmt == "rosbag":
+        from tofmap.read.rosbag import open_rosbag
+
+        bag = open_rosbag(path, topics, {k: getattr(camera, k) for k in ("fx", "fy", "cx", "cy")
+                                         if getattr(camera, k) is not None})
+        frames, navdata, ground_truth = bag.frames, bag.navdata, bag.ground_truth
+        report.merge(bag.report)
+        if bag.intrinsics is not None:  # the bag's CameraInfo is the camera
+            for k in ("fx", "fy", "cx", "cy", "distortion"):
+                setattr(camera, k, bag.intrinsics[k])
     else:
-        frames = _open_frames(fmt, path, camera)
+        frames = _open_frames(fmt, path, camera, rate_hz)
         if frames is not None:
             frames.declared_shape = tuple(meta.get("camera", {}).get(k) for k in ("height", "width"))
-        nav_file = _named_file(folder, meta, "navdata", toml_path) or folder / "navdata.txt"
-        if nav_file.exists():
-            navdata, navdata_file = read_navdata_text(nav_file, lenient=lenient), nav_file
+            if frames.report is not None:
+                report.merge(frames.report)
+        nav_file = path if fmt == "navdata" and path.is_file() else _named_file(folder, meta, "navdata", toml_path)
+        nav_file = nav_file or _navdata_log(folder, toml_path, user_profile)
+        if nav_file is not None and nav_file.exists():
+            navdata = read_navdata(nav_file, lenient=lenient, profile=profile)
+            navdata_file = nav_file
         elif fmt == "tum" and (folder / "accelerometer.txt").exists():
             from tofmap.read.tum_rgbd import read_tum_accelerometer
 
@@ -270,7 +351,21 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
                 f.add(f"frame {k + 1}")
     rec = Recording(path=path, format=fmt, navdata=navdata, frames=frames, camera=camera,
                     ground_truth=ground_truth, meta=meta, report=report, ground_truth_file=ground_truth_file,
-                    navdata_file=navdata_file, navdata_lenient=lenient)
+                    navdata_file=navdata_file, navdata_lenient=lenient, navdata_profile=profile)
     rec._navdata_from_file = navdata_file is not None
     rec._ground_truth_pending = ground_truth_file is not None
+    rec.read_options = read_options(format, lenient, rate_hz, navdata_profile, topics)
     return rec
+
+
+def read_options(format: str | None, lenient: bool, rate_hz: float | None, navdata_profile, topics) -> dict:
+    """``open_recording``'s options that differ from the defaults, JSON-ready (a profile
+    file as its absolute path), to read a recording again as it was read."""
+    profile = navdata_profile
+    if isinstance(profile, (str, Path)) and Path(profile).is_file():
+        profile = str(Path(profile).resolve())
+    elif profile is not None and not isinstance(profile, str):
+        profile = getattr(profile, "name", str(profile))  # a profile given as an object: its name
+    options = {"format": format, "lenient": lenient or None, "rate_hz": rate_hz, "navdata_profile": profile,
+               "topics": dict(topics) if topics else None}
+    return {k: v for k, v in options.items() if v is not None}

@@ -84,6 +84,9 @@ CALIBRATION_SCHEMA: dict[str, Rule] = {
     "still_start_s": FINITE, "still_end_s": FINITE, "rate_hz": POSITIVE, "sensors": TABLE,
     "suggested_cutoffs_hz": TABLE, "mag_hard_iron": VECTOR3, "complementary_x": FINITE, "w_tilt": FINITE,
     "w_yaw": FINITE, "fit_rmse_deg": NON_NEGATIVE,
+    "gyro_scale": Rule("a table of axes x, y, z, each a table of finite numbers",
+                       lambda v: isinstance(v, dict) and set(v) <= {"x", "y", "z"}
+                       and all(isinstance(a, dict) and all(_is_finite(x) for x in a.values()) for a in v.values())),
 }
 SENSOR_SCHEMA: dict[str, Rule] = {
     "bias": VECTOR3, "noise_std": VECTOR3, "noise_density": VECTOR3, "bias_instability": VECTOR3,

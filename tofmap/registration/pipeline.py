@@ -3,6 +3,7 @@ stitched segments → voxel map and mesh → files. Memory stays bounded by two 
 of frames and the mapped volume, whatever the recording's length."""
 from __future__ import annotations
 
+import datetime
 import json
 import resource
 import time
@@ -17,7 +18,7 @@ from tqdm import tqdm
 
 from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
-from tofmap.export import write_meshes, write_point_cloud
+from tofmap.export import las_intensity, write_las, write_meshes, write_point_cloud
 from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
 from tofmap.frames.prepare import PreparedFrame, pixel_stride
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
@@ -30,7 +31,7 @@ from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
 from tofmap.sync import Coverage, format_runs, index_runs, nav_poses_at
-from tofmap.trajectory import Trajectory, write_tum
+from tofmap.trajectory import Trajectory, write_kitti, write_tum
 
 if TYPE_CHECKING:
     from tofmap.graph.keyframes import KeyframeCollector
@@ -48,7 +49,11 @@ class MapConfig:
     in 2 cm voxel means). 3 cm voxels: a Pico Flexx pixel spans 1.5–2 cm at 3–4 m and its
     range noise reaches σ ≈ 2 cm there, so finer voxels add cost (2 cm: 3–6× the
     integration time) and little detail; the 9 cm truncation (3 voxels) exceeds the
-    noise's ±2σ, so one surface's samples fall into one zero crossing."""
+    noise's ±2σ, so one surface's samples fall into one zero crossing.
+
+    ``las``: the point map also for surveying tools, with the frames' mean amplitude as
+    intensity: "laz" (map.laz, ~6 bytes a point), "las" (map.las, 30 bytes a point) or
+    "none"."""
 
     map: str = "tsdf"
     voxel_m: float = 0.02
@@ -56,6 +61,7 @@ class MapConfig:
     mesh: str = "tsdf"
     tsdf_voxel_m: float = 0.03
     tsdf_trunc_m: float = 0.09
+    las: str = "laz"
 
 
 @dataclass
@@ -79,10 +85,15 @@ class RegistrationRun:
     def map_cloud(self, min_voxel_count: int = 1) -> o3d.geometry.PointCloud:
         """The point map (world frame, m): the TSDF's surface points, or the voxel means
         (without the voxels seen fewer than ``min_voxel_count`` times, when above 1)."""
+        return self.map_points(min_voxel_count)[0]
+
+    def map_points(self, min_voxel_count: int = 1) -> tuple[o3d.geometry.PointCloud, np.ndarray | None]:
+        """``map_cloud`` and each of its points' mean amplitude (sensor units, NaN where
+        none was seen), or None where the frames had no amplitude."""
         if self.voxel_map is None:
-            return self.mesher.point_cloud()
+            return self.mesher.surface()
         vmap = self.voxel_map.denoise(min_count=min_voxel_count) if min_voxel_count > 1 else self.voxel_map
-        return vmap.to_open3d()
+        return vmap.to_open3d(), vmap.amplitudes()
 
 
 def peak_rss_mb() -> float:
@@ -133,13 +144,14 @@ def tilt_prior_poses(rec: Recording, time_offset_s: float, max_gap_s: float):
 
 def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> TsdfMesher | None:
     """The TSDF that takes ``rec``'s prepared frames (thinned as ``cfg.frames`` thins
-    them), with the layout's own intrinsics or the recording's camera; None for
+    them), with the layout's own intrinsics or the recording's camera, fusing the
+    amplitude where it is the point map and the first frame has one; None for
     unorganised frames."""
     first = rec.frames[0]
     if not first.organised:
         return None
     kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m,
-              stride=pixel_stride(first.shape, cfg.frames.max_pixels))
+              stride=pixel_stride(first.shape, cfg.frames.max_pixels), amplitude=map_cfg.map == "tsdf" and first.amplitude is not None)
     if hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
         intr = rec.frames.intrinsics()
         h, w = first.shape
@@ -150,9 +162,11 @@ def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> Tsd
 def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes: list[str]):
     """An empty point map (voxel map, or None when the map is the TSDF's surface) and
     TSDF mesher (or None) for ``rec``, and ``integrate(frames, poses)`` that adds prepared
-    frames at their poses T_WC to both."""
+    frames at their poses T_WC (with their amplitude) to both."""
     if map_cfg.map not in ("tsdf", "voxel"):
         raise TofmapError(f"unknown map '{map_cfg.map}'; known: tsdf, voxel")
+    if map_cfg.las not in ("laz", "las", "none"):
+        raise TofmapError(f"unknown LAS output '{map_cfg.las}'; known: laz, las, none")
     mesher = None
     if map_cfg.mesh == "tsdf" or map_cfg.map == "tsdf":
         mesher = tsdf_for(rec, cfg, map_cfg)
@@ -163,9 +177,9 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
     def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
         for f, T in zip(frames, poses):
             if vmap is not None:
-                vmap.integrate(f.points @ T[:3, :3].T + T[:3, 3])
+                vmap.integrate(f.points @ T[:3, :3].T + T[:3, 3], amplitude=f.point_amplitude)
             if mesher is not None:
-                mesher.integrate(f.xyz, T)
+                mesher.integrate(f.xyz, T, f.amplitude)
     return vmap, mesher, integrate
 
 
@@ -378,10 +392,19 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     if run.mesher is not None and run.mesher.frames_without_depth:
         run.notes.append(f"{run.mesher.frames_without_depth} frames without depth within "
                          f"{run.mesher.depth_max:g} m added nothing to the TSDF")
-    cloud = run.map_cloud(map_cfg.min_voxel_count)
+    cloud, amplitude = run.map_points(map_cfg.min_voxel_count)
     write_point_cloud(out / "map.ply", cloud)
     write_point_cloud(out / "map.pcd", cloud)
     written = ["map.ply", "map.pcd"]
+    if map_cfg.las != "none":
+        write_las(out / f"map.{map_cfg.las}", np.asarray(cloud.points), las_intensity(amplitude, len(cloud.points)),
+                  day=recording_day(run.trajectory))
+        written.append(f"map.{map_cfg.las}")
+        if amplitude is None:
+            run.notes.append(f"map.{map_cfg.las}: intensity 0 (the frames have no amplitude)")
+        elif run.voxel_map is None and run.mesher.frames_without_amplitude:
+            run.notes.append(f"map.{map_cfg.las}: {run.mesher.frames_without_amplitude} frames had no amplitude "
+                             "(their surfaces' intensity is the other frames' mean)")
     mesh = None
     if run.mesher is not None and map_cfg.mesh == "tsdf":
         mesh = run.mesher.mesh()
@@ -395,9 +418,10 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
             run.notes.append(f"the {map_cfg.mesh} mesh is empty")
     write_tum(out / "trajectory.tum", run.trajectory,
               comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
+    write_kitti(out / "trajectory.kitti", run.trajectory)
     with atomic_path(out / "frames.csv") as tmp:
         run.frames.assign(t=run.frames["t"].map("{:.6f}".format)).to_csv(tmp, index=False, float_format="%.6g")
-    written += ["trajectory.tum", "frames.csv"]
+    written += ["trajectory.tum", "trajectory.kitti", "frames.csv"]
     if run.nav_files:  # written into ``out`` during the run
         written += run.nav_files
     elif run.nav is not None and "position" in run.nav.known:
@@ -409,7 +433,8 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     total = time.perf_counter() - started
     fr = run.frames
     summary = {
-        "recording": str(Path(rec.path).resolve()), "method": cfg.method, "frames": int(len(fr)),
+        "recording": str(Path(rec.path).resolve()), "read_options": rec.read_options,
+        "method": cfg.method, "frames": int(len(fr)),
         "frames_per_second": round(len(fr) / total, 2) if total > 0 else None,
         "registration_frames_per_second": round(len(fr) / registration_seconds(run.timings_s), 2),
         "peak_rss_mb": round(peak_rss_mb(), 1),
@@ -425,6 +450,15 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
     return summary
+
+
+def recording_day(trajectory: Trajectory) -> datetime.date:
+    """The UTC date of a trajectory's first time (s, Unix epoch): the creation date a
+    run's LAS file carries, so that reruns give the same bytes."""
+    try:
+        return datetime.datetime.fromtimestamp(float(trajectory.t[0]), datetime.timezone.utc).date()
+    except (OverflowError, OSError, ValueError):  # times that are no Unix time
+        return datetime.date(1970, 1, 1)
 
 
 def format_run_summary(s: dict, out: Path) -> list[str]:

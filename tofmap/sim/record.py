@@ -19,8 +19,10 @@ from tofmap.sim import scenes, sensors
 from tofmap.sim.camera import ToFCamera
 from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import Motion, build_motion
+from tofmap.sim.psdrone import PSDRONE_RATE_HZ, write_psdrone_log
 from tofmap.trajectory import write_tum
 
+NAVDATA_LAYOUTS = ("tofmap", "psdrone")
 SCENARIOS = ("workspace", "hallway", "flight", "yaw-holds", "wiggle", "loop", "door-loop")
 _SCENES = {"workspace": scenes.room, "hallway": scenes.hallway, "flight": scenes.room, "yaw-holds": scenes.room,
            "wiggle": scenes.room, "loop": scenes.hallway,
@@ -45,16 +47,22 @@ def frame_times(duration_s: float, fps: float) -> np.ndarray:
 
 
 def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None = None, still_s: float = 30.0,
-             progress: bool = False, config: SimConfig | None = None, overwrite: bool = False) -> Path:
+             progress: bool = False, config: SimConfig | None = None, overwrite: bool = False,
+             navdata_layout: str = "tofmap") -> Path:
     """Simulate ``scenario`` and write the recording folder ``out`` whole or not at all
     (``tofmap.runfolder.run_folder``; ``overwrite`` replaces a recording tofmap wrote there).
 
     ``frames`` truncates the recording to that many camera frames (duration frames/fps,
     the still period first); ``still_s`` is the still period at the start (s).
-    Returns ``out``. Raises TofmapError for an unknown scenario, a non-empty ``out``
+    ``navdata_layout`` "psdrone" writes navdata.txt as the study's ps_drone logger
+    (tofmap.sim.psdrone, at its 197 Hz). Returns ``out``. Raises TofmapError for an unknown scenario, a non-empty ``out``
     (without ``overwrite``) or more frames than the scenario has.
     """
     cfg = config or SimConfig()
+    if navdata_layout not in NAVDATA_LAYOUTS:
+        raise TofmapError(f"unknown navdata layout '{navdata_layout}'; known: {', '.join(NAVDATA_LAYOUTS)}")
+    if navdata_layout == "psdrone":
+        cfg = dataclasses.replace(cfg, clock=dataclasses.replace(cfg.clock, navdata_rate_hz=PSDRONE_RATE_HZ))
     if scenario not in SCENARIOS:
         raise TofmapError(f"unknown scenario '{scenario}'; known: {', '.join(SCENARIOS)}")
     out = Path(out)
@@ -69,7 +77,10 @@ def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None =
 
     with run_folder(out, overwrite=overwrite, command=f"tofmap simulate {scenario} --seed {seed}") as tmp:
         nav = sensors.synthesize(motion, scene, cfg, np.random.default_rng([seed, 0]), duration)
-        write_navdata_text(tmp / "navdata.txt", nav.table, sensors.FILE_UNITS)
+        if navdata_layout == "psdrone":
+            write_psdrone_log(tmp / "navdata.txt", nav.table, np.random.default_rng([seed, 3]))
+        else:
+            write_navdata_text(tmp / "navdata.txt", nav.table, sensors.FILE_UNITS)
         gt = motion.trajectory(cfg.clock.t0, nav.true_t - cfg.clock.t0)
         write_tum(tmp / "groundtruth.tum", gt, comment=(
             f"ground truth of tofmap simulate '{scenario}' seed {seed}: world <- body\n"
