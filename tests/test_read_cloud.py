@@ -42,7 +42,7 @@ def test_empty_and_unreadable_clouds_name_the_frame(tmp_path):
     write_frame_index(tmp_path, np.array([1.0, 2.0, 3.0, 4.0]), ["a.ply", "empty.ply", "junk.pcd", "gone.ply"])
     src = CloudFrames(tmp_path)
     assert len(src[0].points()) == 3
-    for i, name, match in [(1, "empty.ply", "empty or unreadable"), (2, "junk.pcd", "empty or unreadable"),
+    for i, name, match in [(1, "empty.ply", "empty or unreadable"), (2, "junk.pcd", "not a PCD file"),
                            (3, "gone.ply", "not found")]:
         with pytest.raises(TofmapError, match=match) as e:
             src[i]
@@ -53,3 +53,46 @@ def test_other_suffix_is_refused(tmp_path):
     write_frame_index(tmp_path, np.array([1.0]), ["a.obj"])
     with pytest.raises(TofmapError, match="not a .ply or .pcd file"):
         CloudFrames(tmp_path)
+
+
+def test_big_endian_ply_with_a_face_element(tmp_path):
+    """binary_big_endian, an extra vertex property and a list element after the vertices."""
+    pts = np.random.default_rng(2).uniform(0.5, 3.0, (5, 3))
+    rows = np.zeros(5, dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("intensity", ">u2")])
+    rows["x"], rows["y"], rows["z"] = pts.T
+    face = (bytes([3]) + np.array([0, 1, 2], ">i4").tobytes()) * 2
+    header = (b"ply\nformat binary_big_endian 1.0\ncomment two faces\nelement vertex 5\nproperty double x\n"
+              b"property double y\nproperty double z\nproperty ushort intensity\nelement face 2\n"
+              b"property list uchar int vertex_indices\nend_header\n")
+    (tmp_path / "a.ply").write_bytes(header + rows.tobytes() + face)
+    (tmp_path / "b.ply").write_bytes(header + rows.tobytes() + face[:1])
+    write_frame_index(tmp_path, np.array([1.0, 2.0]), ["a.ply", "b.ply"])
+    src = CloudFrames(tmp_path)
+    np.testing.assert_allclose(src[0].points(), pts, atol=1e-6)
+    with pytest.raises(TofmapError, match="cut short: the file ends within the 2 'face' elements"):
+        src[1]
+
+
+@pytest.mark.parametrize("properties, match", [
+    ("property int x\nproperty int y\nproperty int z\n", "no float x, y and z properties"),
+    ("property float x\nproperty float y\n", "no float x, y and z properties"),
+    ("property float x\nproperty float y\nproperty float z\nproperty list uchar\n", "not a readable PLY header"),
+])
+def test_ply_headers_without_float_xyz_are_refused(tmp_path, properties, match):
+    (tmp_path / "a.ply").write_text(f"ply\nformat ascii 1.0\nelement vertex 1\n{properties}end_header\n1 2 3\n")
+    write_frame_index(tmp_path, np.array([1.0]), ["a.ply"])
+    with pytest.raises(TofmapError, match=match) as e:
+        CloudFrames(tmp_path)[0]
+    assert e.value.frame == 0
+
+
+def test_ascii_ply_with_several_vertices_a_line(tmp_path):
+    header = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+              "end_header\n")
+    (tmp_path / "a.ply").write_text(header + "1 2 3 4 5 6 7 8 9\n")
+    (tmp_path / "b.ply").write_text(header + "1 2 3 4 5 6 7 8\n")
+    write_frame_index(tmp_path, np.array([1.0, 2.0]), ["a.ply", "b.ply"])
+    src = CloudFrames(tmp_path)
+    np.testing.assert_allclose(src[0].points(), np.arange(1, 10).reshape(3, 3))
+    with pytest.raises(TofmapError, match="announces 3 vertices, the file holds 2"):
+        src[1]

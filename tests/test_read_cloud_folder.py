@@ -2,6 +2,7 @@
 with a frame rate, and the names refused with one clear line."""
 from __future__ import annotations
 
+import re
 import shutil
 
 import numpy as np
@@ -140,6 +141,108 @@ def test_cli_gives_one_line(tmp_path, capsys):
     assert e.value.code == 2 and err.count("\n") == 1 and "--rate HZ" in err
     main(["info", str(tmp_path), "--rate", "4"])
     assert "2 frames at 4.00 Hz" in capsys.readouterr().out
+
+
+def index_folder(folder, n: int = 8, ascii: bool = False, suffix: str = ".ply", points: int = 20):
+    """``n`` frames of ``points`` points named 000000.ply …; the paths."""
+    folder.mkdir(exist_ok=True)
+    paths = [folder / f"{k:06d}{suffix}" for k in range(n)]
+    for k, path in enumerate(paths):
+        pts = np.random.default_rng(k).uniform(0.5, 3.0, (points, 3))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        assert o3d.io.write_point_cloud(str(path), cloud, write_ascii=ascii)
+    return paths
+
+
+def cut(path, keep: int) -> None:
+    """Keep the header and the first ``keep`` bytes after it."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + 11 if path.suffix == ".ply" else data.index(b"\n", data.index(b"DATA")) + 1
+    path.write_bytes(data[:end + keep])
+
+
+@pytest.mark.parametrize("keep, holds", [(7 * 24 + 10, 7), (7 * 24, 7), (0, 0)])
+def test_truncated_binary_ply_is_refused(tmp_path, capfd, keep, holds):
+    """open3d's binary PLY: 3 doubles (24 bytes) a vertex; cut mid-vertex, at a vertex boundary, after the header."""
+    paths = index_folder(tmp_path)
+    cut(paths[5], keep)
+    rec = open_recording(tmp_path, rate_hz=5)
+    assert rec.frames[4].xyz.shape == (20, 1, 3)
+    with pytest.raises(TofmapError, match=f"cut short: the header announces 20 vertices, the file holds {holds}$") as e:
+        rec.frames[5]
+    assert e.value.frame == 5 and e.value.path.endswith("000005.ply")
+    assert "RPly" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize("drop, holds", [(12, 19), (1, 20), (6 * 27 + 20, 13)])
+def test_truncated_ascii_ply_is_refused(tmp_path, capfd, drop, holds):
+    """27-byte vertex lines cut inside the last line (a value lost), before its newline only
+    (whole: read), and mid-file."""
+    paths = index_folder(tmp_path)
+    header = "ply\nformat ascii 1.0\nelement vertex 20\nproperty float x\nproperty float y\nproperty float z\n"
+    data = (header + "end_header\n" + "1.000000 2.000000 3.000000\n" * 20).encode()
+    paths[5].write_bytes(data[:-drop])
+    rec = open_recording(tmp_path, rate_hz=5)
+    if holds == 20:
+        assert rec.frames[5].xyz.shape == (20, 1, 3)
+        return
+    with pytest.raises(TofmapError, match=f"announces 20 vertices, the file holds {holds}$") as e:
+        rec.frames[5]
+    assert e.value.frame == 5
+    assert "RPly" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize("ascii", [False, True])
+def test_truncated_pcd_is_refused(tmp_path, ascii):
+    """Binary PCD (3 floats a point) cut mid-point, and ASCII PCD cut mid-file (open3d reads the rest as garbage)."""
+    paths = index_folder(tmp_path, ascii=ascii, suffix=".pcd")
+    if ascii:
+        paths[5].write_bytes(paths[5].read_bytes()[:-300])
+    else:
+        cut(paths[5], 9 * 12 + 5)
+    rec = open_recording(tmp_path, rate_hz=5)
+    with pytest.raises(TofmapError, match=r"cut short: the header announces 20 points, the file holds \d+$") as e:
+        rec.frames[5]
+    assert e.value.frame == 5 and e.value.path.endswith("000005.pcd")
+    if not ascii:
+        assert str(e.value).endswith("holds 9")
+
+
+def test_big_endian_ply_is_read(tmp_path):
+    pts = np.random.default_rng(3).uniform(0.5, 3.0, (6, 3))
+    header = (b"ply\nformat binary_big_endian 1.0\nelement vertex 6\nproperty double x\nproperty double y\n"
+              b"property double z\nend_header\n")
+    (tmp_path / "000000.ply").write_bytes(header + pts.astype(">f8").tobytes())
+    (tmp_path / "000001.ply").write_bytes(header + pts.astype(">f8").tobytes()[:-1])
+    rec = open_recording(tmp_path, rate_hz=5)
+    np.testing.assert_array_equal(rec.frames[0].points(), pts.astype(np.float32))
+    with pytest.raises(TofmapError, match="announces 6 vertices, the file holds 5$"):
+        rec.frames[1]
+
+
+def test_cli_refuses_a_truncated_frame_in_one_line(tmp_path, capfd):
+    paths = index_folder(tmp_path / "rec", n=10, points=2000)
+    cut(paths[5], 35 * 24 + 4)
+    with pytest.raises(SystemExit) as e:
+        main(["info", str(tmp_path / "rec"), "--rate", "5", "--start", "5"])
+    err = capfd.readouterr().err
+    assert e.value.code != 0 and err.count("\n") == 1
+    assert "000005.ply, frame 5: cut short: the header announces 2000 vertices, the file holds 35" in err
+    with pytest.raises(SystemExit) as e:
+        main(["register", str(tmp_path / "rec"), "--rate", "5", "--method", "3", "-o", str(tmp_path / "out")])
+    err = capfd.readouterr().err
+    assert e.value.code != 0 and "frame 5: cut short" in err.splitlines()[-1] and "RPly" not in err
+
+
+def test_frames_the_denoising_empties_register(tmp_path, capfd):
+    """20 scattered points a frame: KNN denoising removes them all (counted), and the run
+    ends with an empty map rather than an error from the normals."""
+    index_folder(tmp_path / "rec", n=4, points=20)
+    main(["register", str(tmp_path / "rec"), "--rate", "5", "--method", "3", "-o", str(tmp_path / "out")])
+    out = capfd.readouterr().out
+    removed = re.search(r"points removed: range (\d+), knn (\d+)", out)
+    assert removed and sum(map(int, removed.groups())) == 4 * 20, out
+    assert "map 0 points" in out and (tmp_path / "out" / "trajectory.tum").exists()
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -118,6 +119,24 @@ def test_unknown_layout(tmp_path):
         open_recording(tmp_path / "empty")
     with pytest.raises(TofmapError, match="unknown format"):
         open_recording(tmp_path / "empty", format="bag")
+
+
+def test_a_file_given_as_the_recording(tmp_path):
+    """A text file is read as a navdata log, whose reader says what is wrong with it; a
+    recording's index file is not a recording; a profile is refused where no log is read."""
+    rec = make_recording(tmp_path / "rec")
+    assert open_recording(rec / "navdata.txt").format == "navdata"
+    (tmp_path / "empty.log").write_text("")
+    with pytest.raises(TofmapError, match="empty navdata file"):
+        open_recording(tmp_path / "empty.log")
+    with pytest.raises(TofmapError, match="frames.txt is part of a recording, not one: give its folder"):
+        open_recording(rec / "frames" / "frames.txt")
+    with pytest.raises(TofmapError, match="a recording is a folder"):
+        open_recording(rec / "frames" / "000000.npz")
+    shutil.copytree(rec / "frames", tmp_path / "frames_only" / "frames")
+    shutil.copy(rec / "recording.toml", tmp_path / "frames_only")
+    with pytest.raises(TofmapError, match=r"\(--navdata-profile\) is for navdata logs, and this recording \('tofmap'"):
+        open_recording(tmp_path / "frames_only", navdata_profile="psdrone")
 
 
 def test_frame_gaps_are_reported(tmp_path):

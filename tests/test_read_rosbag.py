@@ -154,6 +154,10 @@ def test_topics_are_named_or_found_by_type(sim, bags, tmp_path, capsys):
     assert parse_topics("frames=/a, navdata=/b") == {"frames": "/a", "navdata": "/b"}
     with pytest.raises(TofmapError, match="unknown role 'depth'"):
         parse_topics("depth=/x")
+    with pytest.raises(TofmapError, match=r"role 'frames' given twice \(/a, /b\)"):
+        parse_topics("frames=/a,frames=/b")
+    with pytest.raises(TofmapError, match="expected ROLE=/topic"):
+        parse_topics("")
     rec = open_recording(sim)
     two = write_rosbag(rec, tmp_path / "two.bag", topics={"frames": "/cam_a/points"})
     err = one_line_error(capsys, "info", two, "--topics", "frames=/pico_flexx/points")
@@ -164,6 +168,8 @@ def test_topics_are_named_or_found_by_type(sim, bags, tmp_path, capsys):
     assert "8 frames" in capsys.readouterr().out
     err = one_line_error(capsys, "info", sim, "--topics", "frames=/x")
     assert "topics (--topics) are for ROS bags" in err
+    err = one_line_error(capsys, "info", two, "--navdata-profile", "psdrone")
+    assert "--navdata-profile) is for navdata logs, and this recording ('rosbag' layout) reads none" in err
 
 
 def test_bad_bags_get_one_line(sim, bags, tmp_path, capsys):
@@ -177,6 +183,10 @@ def test_bad_bags_get_one_line(sim, bags, tmp_path, capsys):
     mcap = next(bags["mcap"].glob("*.mcap"))
     (tmp_path / "cut.mcap").write_bytes(mcap.read_bytes()[:200_000])
     assert "cut.mcap: not a readable ROS2 bag" in one_line_error(capsys, "info", tmp_path / "cut.mcap")
+    (tmp_path / "no_metadata").mkdir()
+    (tmp_path / "no_metadata" / mcap.name).write_bytes(mcap.read_bytes())
+    err = one_line_error(capsys, "info", tmp_path / "no_metadata")
+    assert f"ROS bag file(s) ({mcap.name}) but no metadata.yaml: give the bag file itself" in err
     rec = open_recording(sim)
     poses = write_rosbag(types.SimpleNamespace(path=sim, frames=None, navdata=None, ground_truth=rec.ground_truth),
                          tmp_path / "poses.bag")

@@ -436,13 +436,17 @@ def test_a_report_of_another_run_is_flagged(capsys, finished, tmp_path):
     assert not any(x.startswith("report.html") for x in load_run(run).stale)
 
 
-def test_ctrl_c_while_the_libraries_load(tmp_path):
+@pytest.mark.parametrize("module, raised", [
+    ("tofmap.sim.record", "KeyboardInterrupt"),
+    ("open3d", "ImportError('initialization failed') from KeyboardInterrupt()"),  # open3d's own form
+])
+def test_ctrl_c_while_the_libraries_load(tmp_path, module, raised):
     """An interrupt during the CLI's imports (the first ~2 s of every command)."""
     code = ("import sys\n"
             "class Interrupt:\n"
             "    def find_spec(self, name, path=None, target=None):\n"
-            "        if name == 'tofmap.sim.record':\n"
-            "            raise KeyboardInterrupt\n"
+            f"        if name == {module!r}:\n"
+            f"            raise {raised}\n"
             "sys.meta_path.insert(0, Interrupt())\n"
             "from tofmap.cli import main\n"
             "main(['info', '.'])\n")
@@ -468,3 +472,16 @@ def test_the_folder_of_a_recording_given_as_a_file_is_not_written(capsys, tmp_pa
         code, _, err = run_cli(capsys, *args)
         assert code == 2 and "inside the input" in err, (args, err)
     assert sorted(p.name for p in flight.parent.iterdir()) == ["flight.mat"]
+
+
+def test_a_navdata_profile_file_is_an_input(capsys, rec, tmp_path):
+    """--navdata-profile FILE is never replaced or written: not by --overwrite of the run
+    folder that holds it, not as calibrate's output."""
+    code, _, err = run_cli(capsys, "nav", rec, "-o", tmp_path / "nav")
+    assert code == 0, err
+    profile = tmp_path / "nav" / "my_logger.toml"
+    profile.write_text("[profile]\nname = 'mine'\n")
+    code, _, err = run_cli(capsys, "nav", rec, "-o", tmp_path / "nav", "--overwrite", "--navdata-profile", profile)
+    assert code == 2 and "holds the input" in err and profile.exists()
+    code, _, err = run_cli(capsys, "calibrate", rec, "-o", profile, "--overwrite", "--navdata-profile", profile)
+    assert code == 2 and profile.read_text() == "[profile]\nname = 'mine'\n", err

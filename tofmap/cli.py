@@ -6,6 +6,18 @@ import json
 import sys
 from pathlib import Path
 
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by a KeyboardInterrupt (its cause or context chain)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 try:
     import click
 
@@ -13,7 +25,9 @@ try:
     from tofmap.errors import TofmapError
     from tofmap.read.recording import FORMATS
     from tofmap.sim.record import SCENARIOS
-except KeyboardInterrupt:  # Ctrl-C while the libraries load (~2 s)
+except (KeyboardInterrupt, ImportError) as exc:  # Ctrl-C while the libraries load (~2 s); open3d
+    if not _interrupted(exc):                      # turns it into an ImportError of its own
+        raise
     sys.stderr.write("interrupted\n")
     sys.exit(130)
 
@@ -79,6 +93,13 @@ def _recording_options(select: bool):
     return decorate
 
 
+def _read_inputs(reading: dict) -> list[Path]:
+    """The files besides REC that reading it takes: a --navdata-profile FILE (an input,
+    never an output)."""
+    profile = reading["navdata_profile"]
+    return [Path(profile)] if profile is not None and Path(profile).is_file() else []
+
+
 def _open(rec: Path, reading: dict, min_frames: int = 0):
     """The recording REC read as ``reading`` (from ``_recording_options``) says, cut to
     its frame selection."""
@@ -138,7 +159,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     if Path(states_name).name != states_name or Path(states_name).suffix not in (".csv", ".parquet"):
         raise click.BadParameter(f"'{states_name}': a file name ending in .csv or .parquet (it is written in OUT)",
                                  param_hint="--states")
-    inputs = [rec, recording_folder(rec), calibration_path]
+    inputs = [rec, recording_folder(rec), calibration_path, *_read_inputs(reading)]
     refuse_inputs(out, inputs, replaces_folder=True)
     recording = _open(rec, reading)
     if recording.navdata is None:
@@ -241,7 +262,7 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
     if no_walls and not global_graph:
         raise click.UsageError("--no-walls needs --global")
     started = time.perf_counter()
-    inputs = [rec, recording_folder(rec), calibration_path]
+    inputs = [rec, recording_folder(rec), calibration_path, *_read_inputs(reading)]
     refuse_inputs(out, inputs, replaces_folder=True)
     recording = _open(rec, reading, min_frames=2)
     cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
@@ -350,7 +371,7 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], r
 
     if Path(out).suffix.lower() != ".toml":
         raise click.BadParameter(f"'{out}': a calibration file name ending in .toml", param_hint="-o/--out")
-    refuse_inputs(out, [rec, recording_folder(rec)])
+    refuse_inputs(out, [rec, recording_folder(rec), *_read_inputs(reading)])
     refuse_existing_file(out, overwrite, "calibration file")
 
     recording = _open(rec, reading)
@@ -520,6 +541,11 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
+        sys.exit(130)
+    except ImportError as exc:
+        if not _interrupted(exc):
+            raise
+        click.echo("interrupted", err=True)  # a Ctrl-C while open3d loads (imported lazily)
         sys.exit(130)
 
 

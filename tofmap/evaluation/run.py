@@ -197,6 +197,8 @@ def evaluate_against_recording(out: str | Path, rec: Recording | str | Path | No
     Where the recording is gone, the default mounting and offset 0 s are used and said in
     the result's ``notes`` (also in evaluation.json)."""
     out = Path(out)
+    if not out.is_dir():
+        raise TofmapError("not a folder (expected a run's output folder from `tofmap register`)", path=out)
     if not (out / "trajectory.tum").exists():
         raise TofmapError("no trajectory.tum here: run `tofmap register` first", path=out)
     summary = _run_summary(out)

@@ -271,8 +271,9 @@ def prepare_frame(frame: Frame, cfg: FramePrepConfig) -> PreparedFrame:
         if amplitude is not None:
             amplitude = amplitude[in_range][ok][:, None]
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.voxel_m)
-        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
-        cloud.orient_normals_towards_camera_location(np.zeros(3))
+        if len(cloud.points):  # none may be left
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius_m, cfg.normal_max_nn))
+            cloud.orient_normals_towards_camera_location(np.zeros(3))
         xyz = pts.astype(np.float32)[:, None, :]
     flat = xyz.reshape(-1, 3)
     kept_pts = flat[np.isfinite(flat[:, 2])].astype(np.float64)

@@ -2,6 +2,9 @@
 the camera frame C. Read with open3d; NaN and infinite points are dropped on reading,
 and only points with z > 0 count as valid (``Frame.valid``).
 
+Before open3d reads a frame, its header is checked against the file's size (binary) or
+its lines (ASCII): open3d fills the points of a file cut short with zeros or garbage.
+
 The frames' times (s, camera clock) come from ``frames.txt`` (``t file`` a line) where
 the folder has one, else from the file names (``parse_cloud_name``, docs/recording.md):
 
@@ -18,6 +21,7 @@ each with an optional prefix ending in a non-digit (``cloud_1700000000.123.pcd``
 """
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,6 +98,174 @@ def _integer_name(prefix: str, number: str, name: str) -> CloudName:
     value = int(number)
     whole, part = divmod(value, round(1 / unit))  # exact integer seconds, then the fraction
     return CloudName(pattern, prefix, t=whole + part * unit)
+
+
+#: PLY property types → numpy scalar type (the byte order comes from the format line)
+PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+             "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+             "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+#: the most header bytes read looking for its end
+MAX_HEADER = 1 << 20
+
+
+@dataclass(frozen=True)
+class CloudElement:
+    """One element of a PLY header (``vertex``, ``face`` …) or a PCD file's points:
+    ``count`` records, each with ``properties`` as (name, type, list count type or None);
+    ``values`` (ASCII) and ``size`` (binary bytes) are each record's, lists counted empty."""
+
+    name: str
+    count: int
+    properties: tuple[tuple[str, str, str | None], ...]
+    values: int
+    size: int
+
+
+@dataclass(frozen=True)
+class CloudHeader:
+    """A cloud file's header: ``format`` ("ascii", "binary…"), its ``length`` in bytes,
+    its elements in file order and which of them holds the points (``points``)."""
+
+    format: str
+    length: int
+    elements: tuple[CloudElement, ...]
+    points: int
+
+
+def check_cloud_file(path: str | Path, frame: int | None = None) -> None:
+    """Refuse a ``.ply``/``.pcd`` whose header is not readable, or that is shorter than
+    its header announces; compressed PCD data is left to open3d."""
+    suffix = Path(path).suffix.lower()
+    try:
+        with open(path, "rb") as f:
+            head = _read_header(f, b"end_header" if suffix == ".ply" else b"DATA")
+            header = _ply_header(head) if suffix == ".ply" else _pcd_header(head)
+            if header.format == "ascii":
+                f.seek(header.length)
+                holds = _ascii_records(f.read(), header)
+            elif header.format in ("binary", "binary_little_endian", "binary_big_endian"):
+                holds = _binary_records(os.fstat(f.fileno()).st_size - header.length, header)
+            else:
+                return  # compressed PCD: the sizes are inside the data, open3d checks them
+    except OSError as exc:
+        raise TofmapError(f"cannot read: {exc.strerror}", path=path, frame=frame) from None
+    except ValueError as exc:
+        raise TofmapError(str(exc), path=path, frame=frame) from None
+    points = header.elements[header.points]
+    what = "vertices" if suffix == ".ply" else "points"
+    if holds[header.points] < points.count:
+        raise TofmapError(f"cut short: the header announces {points.count} {what}, the file holds "
+                          f"{holds[header.points]}", path=path, frame=frame)
+    short = next((e for e, n in zip(header.elements, holds) if n < e.count), None)
+    if short is not None:
+        raise TofmapError(f"cut short: the file ends within the {short.count} '{short.name}' elements the header "
+                          f"announces after the {what}", path=path, frame=frame)
+
+
+def _read_header(f, last: bytes) -> bytes:
+    """The file's bytes up to and including the line starting with ``last``."""
+    data = b""
+    while True:
+        chunk = f.read(1 << 16)
+        data += chunk
+        for m in re.finditer(rb"^[ \t]*" + last + rb"\b[^\n]*(\n|$)", data, re.M):
+            if m[1] or not chunk:
+                return data[:m.end()]
+        if not chunk or len(data) > MAX_HEADER:
+            raise ValueError(f"cut short or not a {'PLY' if last == b'end_header' else 'PCD'} file: no "
+                             f"'{last.decode()}' line ends its header")
+
+
+def _header_lines(head: bytes) -> list[list[str]]:
+    return [line.split() for line in head.decode("latin-1").splitlines() if line.strip()]
+
+
+def _ply_header(head: bytes) -> CloudHeader:
+    """The PLY header ``head`` (up to its ``end_header`` line)."""
+    lines = _header_lines(head)
+    if lines[0] != ["ply"]:
+        raise ValueError("not a PLY file: it does not begin with a 'ply' line")
+    fmt, elements = None, []
+    for words in lines[1:-1]:
+        key = words[0]
+        if key in ("comment", "obj_info"):
+            continue
+        if key == "format" and len(words) == 3 and words[1] in PLY_FORMATS:
+            fmt = words[1]
+        elif key == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append((words[1], int(words[2]), []))
+        elif key == "property" and elements and len(words) == 3 and words[1] in PLY_TYPES:
+            elements[-1][2].append((words[2], words[1], None))
+        elif (key == "property" and elements and len(words) == 5 and words[1] == "list"
+              and words[2] in PLY_TYPES and words[3] in PLY_TYPES):
+            elements[-1][2].append((words[4], words[3], words[2]))
+        else:
+            raise ValueError(f"not a readable PLY header: '{' '.join(words)}'")
+    if fmt is None:
+        raise ValueError(f"not a readable PLY header: no 'format' line ({', '.join(PLY_FORMATS)})")
+    order = "<" if fmt == "binary_little_endian" else ">"
+    parsed = tuple(CloudElement(name, count, tuple(props), len(props),
+                           sum(np.dtype(order + PLY_TYPES[c or t]).itemsize for _, t, c in props))
+                   for name, count, props in elements)
+    points = next((k for k, e in enumerate(parsed) if e.name == "vertex"), None)
+    if points is None:
+        raise ValueError("the PLY header has no 'vertex' element")
+    floats = {name for name, t, c in parsed[points].properties if c is None and PLY_TYPES[t] in ("f4", "f8")}
+    if not floats >= {"x", "y", "z"}:
+        have = ", ".join(f"{t} {n}" if c is None else f"list {n}" for n, t, c in parsed[points].properties)
+        raise ValueError(f"the PLY vertex element has no float x, y and z properties (it has: {have or 'none'})")
+    return CloudHeader(fmt, len(head), parsed, points)
+
+
+def _pcd_header(head: bytes) -> CloudHeader:
+    """The PCD header ``head`` (up to its ``DATA`` line)."""
+    fields = {words[0].upper(): words[1:] for words in _header_lines(head) if not words[0].startswith("#")}
+    try:
+        names, sizes = fields["FIELDS"], [int(v) for v in fields["SIZE"]]
+        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(names))]
+        width, height = int(fields["WIDTH"][0]), int(fields.get("HEIGHT", ["1"])[0])
+        n = int(fields.get("POINTS", [width * height])[0])
+        fmt = fields["DATA"][0].lower()
+    except (KeyError, IndexError, ValueError):
+        raise ValueError("not a readable PCD header (FIELDS, SIZE, WIDTH, DATA …)") from None
+    if not len(names) == len(sizes) == len(counts):
+        raise ValueError("not a readable PCD header: FIELDS, SIZE and COUNT differ in length")
+    props = tuple((name, t, None) for name, t in zip(names, fields.get("TYPE", ["F"] * len(names))))
+    element = CloudElement("points", n, props, sum(counts), sum(s * c for s, c in zip(sizes, counts)))
+    return CloudHeader(fmt, len(head), (element,), 0)
+
+
+def _binary_records(size: int, header: CloudHeader) -> list[int]:
+    """How many whole records of each element ``size`` bytes of binary data hold (lists
+    counted empty, so after an element with lists these are upper bounds)."""
+    holds = []
+    for e in header.elements:
+        n = e.count if e.size == 0 else min(e.count, max(size, 0) // e.size)
+        holds.append(n)
+        size -= e.count * e.size
+    return holds
+
+
+def _ascii_records(body: bytes, header: CloudHeader) -> list[int]:
+    """How many records of each element the ASCII data ``body`` holds, one a line; where
+    the lines fall short and the elements so far have no lists, the values are counted
+    (several records a line)."""
+    lines = body.count(b"\n")
+    if not body.endswith(b"\n"):  # the last line counts if it holds a whole record
+        last = next((e for e in reversed(header.elements) if e.count), header.elements[-1])
+        lines += len(body.rsplit(b"\n", 1)[-1].split()) >= last.values
+    holds = []
+    for e in header.elements:
+        holds.append(min(e.count, max(lines, 0)))
+        lines -= e.count
+    if holds[header.points] < header.elements[header.points].count and all(
+            c is None for e in header.elements[:header.points + 1] for _, _, c in e.properties):
+        values = len(body.split())
+        for k, e in enumerate(header.elements[:header.points + 1]):
+            holds[k] = min(e.count, max(values, 0) // max(e.values, 1))
+            values -= e.count * e.values
+    return holds
 
 
 def cloud_files(folder: Path) -> list[Path]:
@@ -210,6 +382,7 @@ class CloudFrames(FrameSource):
     def _read(self, i: int) -> Frame:
         where = self.describe(i)
         check_regular_file(where, i)
+        check_cloud_file(where, i)
         # open3d does not raise on a bad file: it warns and returns an empty cloud
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
             cloud = o3d.io.read_point_cloud(where, remove_nan_points=True, remove_infinite_points=True)

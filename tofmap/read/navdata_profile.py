@@ -5,16 +5,17 @@ standard column it becomes and its conversion to SI:
 ``si = sign · (value − offset) · scale · unit`` (``unit`` a spelling of tofmap.units,
 e.g. raw accelerometer counts: offset 2048, scale 1/512, unit g). It also names the
 logger's quirks, each repaired and counted in the read report: rows whose raw fields
-are all 0 (before the raw packet arrived), rows repeating the previous one exactly
-with a new timestamp (the logger re-writing its last packet), and the control state
-derived from an altitude that is 0 while not flying.
+are all 0 (before the raw packet arrived), rows repeating the previous one exactly in
+every header field but the time (the logger re-writing its last packet), and the
+control state derived from an altitude that is 0 while not flying. A standard column
+(STANDARD_COLUMNS) takes a unit of its own dimension, stated unless dimensionless.
 
 Built in: ``tofmap`` (the ``name[unit]`` header of docs/recording.md, read by
 tofmap.read.navdata_text) and ``psdrone`` (the study's ps_drone logger). Shipped as
 TOML in ``tofmap/read/profiles/``: ``ardrone-rostopic`` (``rostopic echo -p`` of
 ardrone_autonomy's /ardrone/navdata). A user's TOML profile has the same form
 (docs/recording.md, "Navdata profiles"). Detection: a profile whose every mapped field
-is in the header; else the ``name[unit]`` layout.
+is in the header; else the ``name[unit]`` layout; else an error listing the profiles.
 """
 from __future__ import annotations
 
@@ -26,13 +27,16 @@ import pandas as pd
 
 from tofmap.errors import TofmapError
 from tofmap.read.navdata_text import (STREAM, TEXT_UNIT, Column, NavData, check_time, check_values, header_line,
-                                      parse_body, read_navdata_text)
+                                      parse_body, parse_header, read_navdata_text)
 from tofmap.read.report import ReadReport
+from tofmap.read.schema import FINITE, TEXT, Rule, check_table
 from tofmap.read.text import check_regular_file, read_bytes, read_toml, text_bytes
-from tofmap.units import known_units, si_scale, wrap_angle
+from tofmap.units import UNITS, si_scale, wrap_angle
 
 TOFMAP = "tofmap"
 PROFILE_FOLDER = Path(__file__).with_name("profiles")
+#: the suffixes of navdata logs found in a folder, or read when given as the recording
+LOG_SUFFIXES = (".txt", ".csv", ".log")
 #: the other layouts' text files, never taken for a navdata log
 NOT_LOGS = {"frames.txt", "depth.txt", "rgb.txt", "accelerometer.txt", "groundtruth.txt", "associations.txt"}
 #: a header is looked for in the first this many bytes of a file
@@ -132,75 +136,122 @@ def _psdrone() -> dict:
 
 #: the exact header ps_drone writes
 PSDRONE_HEADER = "time(python):pitch:roll:yaw:demo_alt:Vx:Vy:Vz:Mx:My:Mz:alt_vision:alt_raw:Ax:Ay:Az:Wx:Wy:Wz"
-_KEYS = {"profile": {"name", "description", "delimiter"}, "time": {"field", "unit"},
-         "fields": None, "quirks": {"zero_rows", "repeats", "state_from"}}
-_FIELD_KEYS = {"column", "unit", "offset", "scale", "sign"}
+NAME = Rule("a non-empty string", lambda v: isinstance(v, str) and v.strip() != "")
+#: the TOML form's sections and their keys' rules ([fields] holds one table a header field)
+_SCHEMA: dict[str, dict[str, Rule] | None] = {
+    "profile": {"name": NAME, "description": TEXT,
+                "delimiter": Rule("one character", lambda v: isinstance(v, str) and len(v) == 1)},
+    "time": {"field": NAME, "unit": TEXT},
+    "fields": None,
+    "quirks": {"zero_rows": Rule("a list of field names", lambda v: isinstance(v, list) and all(map(NAME.valid, v))),
+               "repeats": Rule("true or false", lambda v: isinstance(v, bool)), "state_from": NAME},
+}
+_FIELD_RULES = {"column": NAME, "unit": TEXT, "offset": FINITE,
+                "scale": Rule("a finite number other than 0", lambda v: FINITE.valid(v) and v != 0),
+                "sign": Rule("1 or -1", lambda v: FINITE.valid(v) and v in (1, -1))}
+#: tofmap's standard navdata columns (docs/recording.md: navdata.txt's and the psdrone
+#: profile's) -> SI unit; a profile's unit for one must be of that dimension
+STANDARD_COLUMNS: dict[str, str] = {
+    "state": "1", **dict.fromkeys(("roll", "pitch", "yaw"), "rad"), **dict.fromkeys(("ax", "ay", "az"), "m/s2"),
+    **dict.fromkeys(("gx", "gy", "gz"), "rad/s"), **dict.fromkeys(("mx", "my", "mz"), "T"),
+    **dict.fromkeys(("vx", "vy", "vz"), "m/s"), **dict.fromkeys(("altitude", "altitude_demo", "altitude_vision"), "m"),
+    **dict.fromkeys(("mag_x_counts", "mag_y_counts", "mag_z_counts"), "1")}
+#: SI unit -> what it measures, for messages
+DIMENSIONS = {"s": "a time", "m": "a length", "m/s": "a velocity", "m/s2": "an acceleration", "rad": "an angle",
+              "rad/s": "an angular rate", "T": "a magnetic flux density", "1": "dimensionless"}
+#: unit spellings (tofmap.units keys, lower-case) as a user writes them; None: an alias not listed
+_SHOWN = {"": "''", "t": "T", "mt": "mT", "ut": "uT", "nt": "nT", "g_mag": None}
+
+
+def units_text(si: str | None = None) -> str:
+    """The unit spellings of SI unit ``si`` (every one when None) as a user writes them."""
+    shown = (_SHOWN.get(u, u) for u, (s, _) in UNITS.items() if si is None or s == si)
+    return ", ".join(u for u in shown if u is not None)
 
 
 def profile_from_dict(data: dict, source: str) -> Profile:
     """A Profile from the TOML form (docs/recording.md); a wrong key or value is a
     TofmapError naming ``source`` and the key."""
+    path = None if source == "built-in" else source
+
     def fail(msg: str, key: str | None = None) -> TofmapError:
-        return TofmapError(msg, path=None if source == "built-in" else source, field=key)
+        return TofmapError(msg, path=path, field=key)
 
     for section, value in data.items():
-        if section not in _KEYS:
-            raise fail(f"unknown section [{section}]; a profile has [{'], ['.join(_KEYS)}]")
+        if section not in _SCHEMA:
+            raise fail(f"unknown section [{section}]; a profile has [{'], ['.join(_SCHEMA)}]")
         if not isinstance(value, dict):
             raise fail(f"'{section}' must be a table [{section}]")
-        allowed = _KEYS[section]
-        unknown = [] if allowed is None else sorted(set(value) - allowed)
-        if unknown:
-            raise fail(f"[{section}] unknown key '{unknown[0]}'; known: {', '.join(sorted(allowed))}")
-    head, time = data.get("profile", {}), data.get("time", {})
+        if _SCHEMA[section] is not None:
+            check_table(value, _SCHEMA[section], path, section)
+    head, time, quirks = data.get("profile", {}), data.get("time", {}), data.get("quirks", {})
     if "name" not in head or "field" not in time or not data.get("fields"):
         raise fail("a profile needs [profile] name, [time] field and at least one [fields.NAME] table")
-    delimiter = head.get("delimiter", ":")
-    if not isinstance(delimiter, str) or len(delimiter) != 1:
-        raise fail(f"delimiter must be one character, found {delimiter!r}", "profile.delimiter")
-
-    def field_map(name: str, spec: dict, key: str) -> FieldMap:
-        if not isinstance(spec, dict):
-            raise fail("must be a table with 'column' (and 'unit', 'offset', 'scale', 'sign')", key)
-        unknown = sorted(set(spec) - _FIELD_KEYS)
-        if unknown:
-            raise fail(f"unknown key '{unknown[0]}'; known: {', '.join(sorted(_FIELD_KEYS))}", key)
-        unit = spec.get("unit", "")
-        try:
-            si_scale(unit)
-        except (KeyError, AttributeError):
-            raise fail(f"unknown unit {unit!r}; known units: {', '.join(known_units()[:-1])}", key) from None
-        numbers = {k: spec[k] for k in ("offset", "scale", "sign") if k in spec}
-        for k, v in numbers.items():
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v):
-                raise fail(f"'{k}' must be a finite number, found {v!r}", key)
-        if numbers.get("scale", 1.0) == 0 or numbers.get("sign", 1.0) not in (1, -1):
-            raise fail("'scale' must not be 0 and 'sign' must be 1 or -1", key)
-        column = spec.get("column", name)
-        return FieldMap(name, column, unit, **{k: float(v) for k, v in numbers.items()})
-
-    time_map = field_map(time["field"], {"column": "t", "unit": time.get("unit", "s")}, "time")
-    if time_map.si_unit != "s":
-        raise fail(f"the time unit must be a time (s, ms, us, ns), found {time_map.unit!r}", "time.unit")
-    fields = tuple(field_map(n, s, f"fields.{n}") for n, s in data["fields"].items())
-    columns = [f.column for f in fields]
-    twice = sorted({c for c in columns if columns.count(c) > 1} | ({"t"} & set(columns)))
-    if twice:
-        raise fail(f"column '{twice[0]}' is written by more than one field")
-    quirks = data.get("quirks", {})
-    known = set(f.field for f in fields)
-    for name in list(quirks.get("zero_rows", [])) + ([quirks["state_from"]] if "state_from" in quirks else []):
-        if name not in known:
-            raise fail(f"quirk field '{name}' is not one of the profile's [fields]", "quirks")
-    return Profile(name=head["name"], description=head.get("description", ""), delimiter=delimiter,
+    time_map = FieldMap(time["field"], "t", _unit(time.get("unit"), "t", "time.unit", fail))
+    fields = tuple(_field_map(n, s, f"fields.{n}", path, fail) for n, s in data["fields"].items())
+    writers: dict[str, list[str]] = {}
+    for f in fields:
+        writers.setdefault(f.column, []).append(f"fields.{f.field}")
+    if "state_from" in quirks:
+        writers.setdefault("state", []).append("quirks.state_from")
+    for column, keys in writers.items():
+        if len(keys) > 1:
+            why = " (state_from derives column 'state')" if keys[-1] == "quirks.state_from" else ""
+            raise fail(f"column '{column}' is written by more than one field: {' and '.join(keys)}{why}", keys[-1])
+    known = {f.field for f in fields}
+    named = [("zero_rows", n) for n in quirks.get("zero_rows", [])] + [("state_from", quirks.get("state_from"))]
+    for key, name in named:
+        if name is not None and name not in known:
+            raise fail(f"quirk field '{name}' is not one of the profile's [fields]", f"quirks.{key}")
+    return Profile(name=head["name"], description=head.get("description", ""), delimiter=head.get("delimiter", ":"),
                    time=time_map, fields=fields, zero_rows=tuple(quirks.get("zero_rows", ())),
-                   repeats=bool(quirks.get("repeats", False)), state_from=quirks.get("state_from"), source=source)
+                   repeats=quirks.get("repeats", False), state_from=quirks.get("state_from"), source=source)
+
+
+def _field_map(name: str, spec, key: str, path: str | None, fail) -> FieldMap:
+    """Header field ``name`` read as its [fields] table ``spec`` says."""
+    if not isinstance(spec, dict):
+        raise fail("must be a table with 'column' (and 'unit', 'offset', 'scale', 'sign')", key)
+    check_table(spec, _FIELD_RULES, path, key)
+    column = spec.get("column", name)
+    if column == "t":
+        raise fail("column 't' is the timestamp, written by [time] field", f"{key}.column")
+    standard = {c.lower(): c for c in STANDARD_COLUMNS}.get(column.lower(), column)
+    if standard != column:
+        raise fail(f"column '{column}' differs from a standard column only in case (did you mean '{standard}'?)",
+                   f"{key}.column")
+    unit = _unit(spec.get("unit"), column, f"{key}.unit", fail)
+    return FieldMap(name, column, unit, **{k: float(spec[k]) for k in ("offset", "scale", "sign") if k in spec})
+
+
+def _unit(unit: str | None, column: str, key: str, fail) -> str:
+    """``unit`` (None: not given) checked for ``column`` ('t': the timestamp): a known unit,
+    of the column's dimension for a standard column, stated for one that has a dimension."""
+    si = "s" if column == "t" else STANDARD_COLUMNS.get(column)
+    what = "the timestamp" if column == "t" else f"column '{column}'"
+    takes = f"{what} is {DIMENSIONS[si]} ({units_text(si)})" if si else ""
+    if unit is None:
+        if si not in (None, "1"):
+            raise fail(f"{takes}: state its unit", key)
+        return ""
+    try:
+        found = si_scale(unit)[0]
+    except KeyError:
+        raise fail(f"unknown unit {unit!r}; {takes or 'known units: ' + units_text()}", key) from None
+    if si is not None and found != si:
+        raise fail(f"{takes}, found unit {unit!r}", key)
+    return unit
 
 
 def load_profile(path: str | Path) -> Profile:
-    """A profile from a TOML file (docs/recording.md, "Navdata profiles")."""
+    """A profile from a TOML file (docs/recording.md, "Navdata profiles"); one outside
+    PROFILE_FOLDER must not take a built-in profile's name."""
     path = Path(path)
-    return profile_from_dict(read_toml(path), str(path))
+    profile = profile_from_dict(read_toml(path), str(path))
+    if path.resolve().parent != PROFILE_FOLDER.resolve() and profile.name in known_profiles():
+        raise TofmapError(f"name '{profile.name}' is a built-in profile's; choose another", path=path,
+                          field="profile.name")
+    return profile
 
 
 def known_profiles() -> dict[str, Profile | None]:
@@ -264,15 +315,19 @@ def navdata_logs(folder: str | Path, profile: Profile | None = None) -> list[Pat
     if not folder.is_dir():
         return []
     files = sorted(p for p in folder.iterdir()
-                   if p.suffix.lower() in (".txt", ".csv", ".log") and p.name not in NOT_LOGS)
+                   if p.suffix.lower() in LOG_SUFFIXES and p.name not in NOT_LOGS)
     return [p for p in files if is_navdata_log(p, profile)]
 
 
 def detect_profile(path: str | Path) -> Profile | None:
     """The profile whose fields the file's header holds; None for tofmap's name[unit]
     layout (or a header no profile matches)."""
-    _, _, header = _header(Path(path))
-    return next((p for p in known_profiles().values() if p is not None and p.matches(header)), None)
+    return _matching(_header(Path(path))[2])
+
+
+def _matching(header: str, profile: Profile | None = None) -> Profile | None:
+    """The first of ``profile`` and the known profiles whose fields ``header`` holds."""
+    return next((p for p in [profile, *known_profiles().values()] if p is not None and p.matches(header)), None)
 
 
 def is_navdata_log(path: str | Path, profile: Profile | None = None) -> bool:
@@ -281,10 +336,8 @@ def is_navdata_log(path: str | Path, profile: Profile | None = None) -> bool:
     header = _first_line(Path(path))
     if header is None:
         return False
-    if any(p is not None and p.matches(header) for p in [profile, *known_profiles().values()]):
+    if _matching(header, profile) is not None:
         return True
-    from tofmap.read.navdata_text import parse_header
-
     try:
         parse_header(header, Path(path))
     except TofmapError:
@@ -295,19 +348,23 @@ def is_navdata_log(path: str | Path, profile: Profile | None = None) -> bool:
 def read_navdata(path: str | Path, lenient: bool = False, profile: str | Path | Profile | None = None) -> NavData:
     """Read a navdata text file with ``profile`` (a name, a TOML file, a Profile, or
     None: detected from the header) into SI units; tofmap's own layout goes to
-    ``read_navdata_text``. A header that no profile reads is an error listing them."""
+    ``read_navdata_text``. A header that neither a profile nor the name[unit] layout
+    reads is an error listing the profiles."""
     path = Path(path)
     chosen = resolve_profile(profile)
     if chosen is None:
-        chosen = detect_profile(path) or TOFMAP
+        _, idx, header = _header(path)
+        chosen = _matching(header)
+        if chosen is None:
+            try:
+                parse_header(header, path)
+            except TofmapError as exc:
+                why = exc.message if "[" in header else "no field has a [unit]"
+                raise TofmapError(f"no navdata profile reads this header, nor tofmap's name[unit] layout ({why}); "
+                                  f"{profile_hint()}", path=path, line=idx + 1) from None
+            chosen = TOFMAP
     if chosen == TOFMAP:
-        try:
-            return read_navdata_text(path, lenient=lenient)
-        except TofmapError as exc:
-            if profile is None and exc.line == 1 and "is not of the form name[unit]" in exc.message:
-                raise TofmapError(f"{exc.message}, and the header matches no navdata profile ({profile_hint()})",
-                                  path=path, line=1) from None
-            raise
+        return read_navdata_text(path, lenient=lenient)
     return read_with_profile(path, chosen, lenient)
 
 
@@ -355,7 +412,8 @@ def read_with_profile(path: Path, profile: Profile, lenient: bool = False) -> Na
 
 def _repair(raw: pd.DataFrame, line_numbers: np.ndarray, profile: Profile,
             report: ReadReport) -> tuple[pd.DataFrame, np.ndarray]:
-    """Drop (and count) the quirk rows: all raw fields 0, exact repeats of the previous row."""
+    """Drop (and count) the quirk rows: all raw fields 0, exact repeats of the previous row
+    (every header field but the time; with the time too, counted apart)."""
     drop = np.zeros(len(raw), dtype=bool)
     if profile.zero_rows:
         zero = (raw[list(profile.zero_rows)].to_numpy(dtype=float) == 0).all(axis=1)
@@ -364,15 +422,25 @@ def _repair(raw: pd.DataFrame, line_numbers: np.ndarray, profile: Profile,
                        "(before the raw packet arrived), dropped", int(line_numbers[k]))
         drop |= zero
     if profile.repeats and len(raw) > 1:
-        values = raw[[f.field for f in profile.fields]].to_numpy(dtype=float)
-        same = np.zeros(len(raw), dtype=bool)
-        same[1:] = (values[1:] == values[:-1]).all(axis=1)
+        same = _same_as_previous(raw.drop(columns=profile.time.field))
+        t = raw[profile.time.field].to_numpy(dtype=float)
         for k in np.flatnonzero(same & ~drop):
-            report.add(STREAM, "samples repeating the previous one exactly with a new timestamp "
-                       "(the logger re-wrote its last packet), dropped", int(line_numbers[k]))
+            kind = ("lines repeating the previous line exactly, timestamp too, dropped" if t[k] == t[k - 1] else
+                    "samples repeating the previous one exactly with a new timestamp "
+                    "(the logger re-wrote its last packet), dropped")
+            report.add(STREAM, kind, int(line_numbers[k]))
         drop |= same
     keep = ~drop
     return raw[keep].reset_index(drop=True), line_numbers[keep]
+
+
+def _same_as_previous(raw: pd.DataFrame) -> np.ndarray:
+    """Per row, whether every field equals the previous row's (NaN equal to NaN; the first row: False)."""
+    same = np.ones(len(raw) - 1, dtype=bool)
+    for name in raw.columns:
+        v = raw[name].to_numpy()
+        same &= (v[1:] == v[:-1]) | (pd.isna(v[1:]) & pd.isna(v[:-1]))
+    return np.concatenate([[False], same])
 
 
 def _count_idle_velocity(table: pd.DataFrame, idle: np.ndarray, line_numbers: np.ndarray, profile: Profile,

@@ -9,7 +9,8 @@ import numpy as np
 
 from tofmap.errors import TofmapError
 from tofmap.read.frames import FrameSource
-from tofmap.read.navdata_profile import Profile, is_navdata_log, navdata_logs, read_navdata, resolve_profile
+from tofmap.read.navdata_profile import (LOG_SUFFIXES, NOT_LOGS, Profile, is_navdata_log, navdata_logs, read_navdata,
+                                         resolve_profile)
 from tofmap.read.navdata_text import NavData
 from tofmap.read.paths import inside
 from tofmap.read.report import ReadReport
@@ -189,8 +190,10 @@ def detect_format(path: Path, navdata_profile: Profile | None = None) -> str:
             from tofmap.read.royale_depthdata import RRF_ADVICE
 
             raise TofmapError(RRF_ADVICE, path=path)
-        if is_navdata_log(path, navdata_profile):
-            return "navdata"
+        if path.name in NOT_LOGS:
+            raise TofmapError(f"{path.name} is part of a recording, not one: give its folder", path=path)
+        if path.suffix.lower() in LOG_SUFFIXES or is_navdata_log(path, navdata_profile):
+            return "navdata"  # a text log: its reader says what is wrong with a header it cannot read
         raise TofmapError("a recording is a folder (or an ardrone_autonomy .mat export, or a navdata log whose "
                           "header a navdata profile reads: see docs/recording.md)", path=path)
     if (path / "recording.toml").exists() and (path / "frames" / "frames.txt").exists() \
@@ -218,11 +221,16 @@ def detect_format(path: Path, navdata_profile: Profile | None = None) -> str:
         from tofmap.read.royale_depthdata import RRF_ADVICE
 
         raise TofmapError(RRF_ADVICE, path=rrf[0])
-    if (path / "navdata.txt").exists() or navdata_logs(path):
+    if (path / "navdata.txt").exists() or navdata_logs(path, navdata_profile):
         return "tofmap"
+    bags = sorted(p.name for p in path.iterdir() if p.is_file() and is_bag(p))
+    if bags:
+        raise TofmapError(f"a folder holding ROS bag file(s) ({', '.join(bags[:3])}) but no metadata.yaml: give the "
+                          "bag file itself, or restore the ROS2 bag's metadata.yaml", path=path)
     raise TofmapError("cannot tell the recording's layout: expected recording.toml + frames/, depth.txt, "
-                      "frames.npy, frames.txt, .mat files, .ply/.pcd files named by time or index, or navdata.txt "
-                      "(see docs/recording.md)", path=path)
+                      "frames.npy, frames.txt, .mat files, .ply/.pcd files named by time or index, a ROS bag "
+                      "(.bag, or a ROS2 bag folder with metadata.yaml), or navdata.txt (see docs/recording.md)",
+                      path=path)
 
 
 def _open_frames(fmt: str, path: Path, camera: CameraModel, rate_hz: float | None = None) -> FrameSource | None:
@@ -334,6 +342,9 @@ def open_recording(path: str | Path, format: str | None = None, lenient: bool = 
             from tofmap.read.tum_rgbd import read_tum_accelerometer
 
             navdata = read_tum_accelerometer(folder / "accelerometer.txt")
+    if navdata_profile is not None and navdata_file is None:
+        raise TofmapError(f"a navdata profile (--navdata-profile) is for navdata logs, and this recording "
+                          f"('{fmt}' layout) reads none", path=path)
     if navdata is not None:
         report.merge(navdata.report)
 

@@ -113,16 +113,18 @@ def is_bag(path: str | Path) -> bool:
 
 def parse_topics(text: str | None) -> dict[str, str]:
     """``frames=/a,navdata=/b`` → {"frames": "/a", "navdata": "/b"}; roles as ``ROLES``."""
-    if not text:
+    if text is None:
         return {}
     out = {}
     for item in text.split(","):
-        role, sep, topic = item.strip().partition("=")
-        if not sep or not topic.strip():
+        role, sep, topic = (part.strip() for part in item.strip().partition("="))
+        if not sep or not topic:
             raise TofmapError(f"--topics '{item.strip()}': expected ROLE=/topic, e.g. frames=/pico_flexx/points")
-        if role.strip() not in ROLES:
-            raise TofmapError(f"--topics: unknown role '{role.strip()}'; known: {', '.join(ROLES)}")
-        out[role.strip()] = topic.strip()
+        if role not in ROLES:
+            raise TofmapError(f"--topics: unknown role '{role}'; known: {', '.join(ROLES)}")
+        if role in out:
+            raise TofmapError(f"--topics: role '{role}' given twice ({out[role]}, {topic})")
+        out[role] = topic
     return out
 
 
