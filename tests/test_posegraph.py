@@ -324,8 +324,9 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
     24 cm away, at lower fitness at 0.08 m than ICP at 0.08 m alone; the verification's
     ICP keeps the latter."""
     from tofmap.frames.prepare import prepare_frame
-    from tofmap.graph.loops import LoopConfig, icp_stages, refine_icp
+    from tofmap.graph.loops import VERIFICATION_ICP, LoopConfig, refine_icp
     from tofmap.read.tum_rgbd import TumDepthFrames
+    from tofmap.registration.icp import Open3dPointToPlane, Stage
     from tofmap.trajectory import read_tum
 
     frames = TumDepthFrames(TUM_FR1, resize_to=(224, 171))
@@ -340,9 +341,10 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
     def error_m(T):
         return float(np.linalg.norm((np.linalg.inv(T_true) @ T)[:3, 3]))
 
-    T_c2f, _, _ = icp_stages(source, target, init, cfg.icp_distances_m, cfg.icp_iterations)  # without the fine-only run
+    stages = [Stage(d, cfg.icp_iterations) for d in cfg.icp_distances_m]
+    T_c2f = Open3dPointToPlane(VERIFICATION_ICP).fit(source, target, init, stages).T  # without the fine-only run
     assert error_m(T_c2f) > 0.1                          # the look-alike the coarse stage leads to
-    T, fitness, rmse = refine_icp(source, target, init, cfg)
+    T, fitness, rmse = refine_icp(source, target, init, cfg)[:3]
     assert error_m(T) < 0.02 and fitness > 0.7 and rmse < 0.03
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,8 @@ from tofmap.demo import camera_trajectory
 from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_organised, knn_denoise_points, \
     organised_normals, prepare_frame
 from tofmap.read.recording import open_recording
-from tofmap.registration.icp import ROTATION_KEPT, IcpConfig, icp
+from tofmap.registration.aligner import ROTATION_KEPT
+from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
 from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
 from tofmap.sim import SimConfig, simulate
@@ -287,7 +287,7 @@ def test_a_request_the_recording_cannot_serve_fails_before_the_worker_starts(fli
         raise AssertionError("the frame-preparation worker started")
 
     monkeypatch.setattr(pipeline, "PreparedFrames", no_worker)
-    rec = flight if with_nav else replace(flight, navdata=None)
+    rec = flight if with_nav else flight.replace(navdata=None)
     with pytest.raises(TofmapError, match=message):
         register_recording(rec, RegistrationConfig(**change), MapConfig(mesh="none"), progress=False)
 
@@ -295,7 +295,7 @@ def test_a_request_the_recording_cannot_serve_fails_before_the_worker_starts(fli
 def test_method_4_needs_navigation(tmp_path, flight):
     from tofmap.errors import TofmapError
 
-    rec = replace(flight, navdata=None)
+    rec = flight.replace(navdata=None)
     with pytest.raises(TofmapError, match="method 4 needs navigation"):
         register_recording(rec, RegistrationConfig(method=4), MapConfig(mesh="none"), progress=False)
     poses, rows = register_frames([], None, None, RegistrationConfig(method=3))

@@ -11,7 +11,8 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tofmap.registration.icp import EXACT_INFORMATION, IcpConfig, icp
+from tofmap.registration.aligner import EXACT_INFORMATION
+from tofmap.registration.icp import IcpConfig, icp
 from poses import pose
 
 

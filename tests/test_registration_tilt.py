@@ -15,7 +15,8 @@ from tofmap.frames.prepare import FramePrepConfig, prepare_frame
 from tofmap.nav.tilt import estimate_tilt, up_rotation
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
-from tofmap.registration.icp import EXACT_INFORMATION, IcpConfig, icp
+from tofmap.registration.aligner import EXACT_INFORMATION
+from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.pipeline import MapConfig, register_recording
 from tofmap.sim import SimConfig, simulate
@@ -209,22 +210,19 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
     for k in range(1, len(frames)):  # about world x: a tilt, + on even frames, − on odd
         prior[k, :3, :3] = Rotation.from_rotvec([np.radians(4.0) * (-1) ** k, 0, 0]).as_matrix() @ true[k, :3, :3]
     seen = []
-    real_icp = methods.icp
+    cfg = RegistrationConfig(method=4)
 
-    def spy(source, target, guess, *a, **kw):
-        seen.append(guess.copy())
-        return real_icp(source, target, guess, *a, **kw)
+    class Spy(methods.Open3dPointToPlane):
+        def align(self, source, target, init, **kw):
+            seen.append(init.copy())
+            return super().align(source, target, init, **kw)
 
-    methods.icp = spy
-    try:
-        reg = methods.Registrar(RegistrationConfig(method=4), prior, np.ones(len(frames), bool), lambda f, p: None,
-                                methods.tilt_information(np.full(len(frames), np.radians(4.0))))
-        reg.set_frame_period(float(np.median(np.diff(t))))
-        for f in frames:
-            reg.add(f)
-        poses = reg.finish()
-    finally:
-        methods.icp = real_icp
+    reg = methods.Registrar(cfg, prior, np.ones(len(frames), bool), lambda f, p: None,
+                            methods.tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
+    reg.set_frame_period(float(np.median(np.diff(t))))
+    for f in frames:
+        reg.add(f)
+    poses = reg.finish()
     deg = lambda a, b: np.degrees(methods.tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
     assert deg(seen[0], prior[1]) < 1e-6  # frame 1: no history yet, the prior's tilt
     to_prior = [deg(g, prior[k]) for k, g in enumerate(seen, 1)][5:]

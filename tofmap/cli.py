@@ -24,6 +24,7 @@ try:
     from tofmap import __version__
     from tofmap.errors import TofmapError
     from tofmap.read.recording import FORMATS
+    from tofmap.scan2d.read import FORMATS as SCAN_FORMATS
     from tofmap.sim.record import SCENARIOS
 except (KeyboardInterrupt, ImportError) as exc:  # Ctrl-C while the libraries load (~2 s); open3d
     if not _interrupted(exc):                      # turns it into an ImportError of its own
@@ -428,7 +429,7 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
 @click.option("-o", "--out", type=REC, required=True, help="Output folder.")
 @click.option("--matcher", type=click.Choice(["psm", "lines", "icp"]), default="psm", show_default=True,
               help="Polar scan matching, line segments + ICP, or point-to-point ICP.")
-@click.option("--format", "fmt", type=click.Choice(["carmen", "text", "tof"]), default=None,
+@click.option("--format", "fmt", type=click.Choice(SCAN_FORMATS), default=None,
               help="Scan log format (default: a folder is a ToF recording; CARMEN if the first message is one).")
 @click.option("--odom-noise", default=None, metavar="SIGMA_XY_M,SIGMA_YAW_DEG",
               help="Use the logged poses' motion plus Gaussian noise of this σ per scan as the odometry prior.")
@@ -465,7 +466,7 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
     from tofmap.scan2d.output import format_summary, write_run
     from tofmap.scan2d.pipeline import OdometryConfig, run_odometry
     from tofmap.runfolder import refuse_inputs, run_folder
-    from tofmap.scan2d.read import detect_format, read_scans
+    from tofmap.scan2d.read import SCAN_LAYOUTS, read_scans
 
     refuse_inputs(out, [log], replaces_folder=True)
     noise = None
@@ -477,20 +478,17 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
         if not (sxy >= 0 and syaw >= 0):
             raise TofmapError(f"--odom-noise '{odom_noise}': σ must be ≥ 0")
         noise = (sxy, math.radians(syaw))
-    fmt = fmt or (detect_format(log) if log.exists() else None)
-    given = {name for name in ("max_range", "band", "bearing_step")
-             if click.get_current_context().get_parameter_source(name) != click.core.ParameterSource.DEFAULT}
-    kinds = {"carmen": "CARMEN logs", "text": "scan text files", "tof": "ToF recordings"}
-    for name, applies in (("max_range", "carmen"), ("band", "tof"), ("bearing_step", "tof")):
-        if name in given and fmt is not None and fmt != applies:
-            raise TofmapError(f"--{name.replace('_', '-')} applies to {kinds[applies]} only, not to "
-                              f"{kinds.get(fmt, fmt)}", path=log)
-    options = {"lenient": lenient}
-    if fmt == "carmen":
-        options["max_range_m"] = max_range
-    if fmt == "tof":
-        options.update(band_m=band, angle_step_rad=math.radians(bearing_step), progress=True)
-    scans = read_scans(log, fmt, **options)
+    layout = SCAN_LAYOUTS.layout(fmt) if fmt else (SCAN_LAYOUTS.detect(log) if log.exists() else None)
+    values = {"max_range_m": max_range, "band_m": band, "angle_step_rad": math.radians(bearing_step),
+              "progress": True}
+    source = click.get_current_context().get_parameter_source
+    for name, option in (("max_range", "max_range_m"), ("band", "band_m"), ("bearing_step", "angle_step_rad")):
+        if source(name) != click.core.ParameterSource.DEFAULT and layout is not None \
+                and option not in layout.accepts:
+            raise TofmapError(f"--{name.replace('_', '-')} applies to {SCAN_LAYOUTS.accepting(option).description} "
+                              f"only, not to {layout.description}", path=log)
+    options = {"lenient": lenient, **{k: v for k, v in values.items() if layout is not None and k in layout.accepts}}
+    scans = read_scans(log, layout and layout.name, **options)
     cfg = OdometryConfig(matcher=matcher, keyscan=not no_keyscan, key_translation_m=key_translation,
                          key_rotation_rad=math.radians(key_rotation), odom_noise=noise, odom_prior=prior == "odom",
                          coarse=coarse, seed=seed, ekf=ekf)

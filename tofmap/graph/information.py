@@ -8,8 +8,8 @@ X⁻¹·T_t⁻¹·T_s = Exp(δ) — ω (rad) a rotation and v (m) a translation,
   frame), N_s the number of source points and σ (m) the noise of a fully constrained
   direction. A direction every normal points along gets 1/σ² times the overlap
   fraction; one no normal has a component along (a corridor's axis) gets ~0, and
-  weakly constrained ones (eigenvalue per correspondence below ``degenerate_eigen``,
-  as in tofmap.registration.icp) are set to exactly 0: ICP's result there is noise.
+  weakly constrained ones (``tofmap.registration.aligner.degeneracy``, the aligner's
+  own test) are set to exactly 0: ICP's result there is noise.
 - Navigation: drift of the integrated sensors over the edge's Δt (s), from the
   calibration's white-noise densities and bias instabilities and scale-factor
   uncertainties (``tofmap.nav.noise.NavNoise``, shared with method 4's navigation/ICP
@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from tofmap.registration.icp import normal_equations
+from tofmap.registration.aligner import DEGENERATE_EIGEN, degeneracy, normal_equations
 from tofmap.rigid import skew
 
 
@@ -40,14 +40,13 @@ class IcpInformation:
 
 def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                                T_target_source: np.ndarray, max_correspondence_m: float, sigma_m: float,
-                               degenerate_eigen: float = 0.05) -> IcpInformation:
+                               degenerate_eigen: float = DEGENERATE_EIGEN) -> IcpInformation:
     """Λ of the pose of ``source`` relative to ``target`` (which needs normals) at
     ``T_target_source`` (source → target); correspondences are nearest target points
     within ``max_correspondence_m``. Directions whose eigenvalue of the normal equations
-    per correspondence — in the analysis twist (rotation about the centroid, scaled by
-    the cloud's size so that both parts are in metres, as tofmap.registration.icp) —
-    falls below ``degenerate_eigen`` (1 for a direction every normal points along) get
-    no information."""
+    per correspondence — in the aligner's twist (``normal_equations``: rotation about the
+    centroid, scaled by the cloud's size so that both parts are in metres) — falls below
+    ``degenerate_eigen`` (1 for a direction every normal points along) get no information."""
     p = np.asarray(source.points)
     q = np.asarray(target.points)
     none = IcpInformation(np.zeros((6, 6)), 0.0, 0)
@@ -64,8 +63,8 @@ def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geom
     # centroid c, v_c its translation; ξ_a = to_analysis · (ω, v), the twist about the origin
     h_a, c, length = normal_equations(ps, n_src)
     to_analysis = np.block([[np.eye(3) * length, np.zeros((3, 3))], [-skew(c), np.eye(3)]])
-    lam, vec = np.linalg.eigh(h_a / hit.sum())
-    good = lam >= degenerate_eigen
+    lam, _, vec, weak = degeneracy(h_a / hit.sum(), 1, degenerate_eigen)   # per correspondence
+    good = ~weak
     h_kept = (vec[:, good] * lam[good]) @ vec[:, good].T * hit.sum()
     info = to_analysis.T @ h_kept @ to_analysis / (len(p) * sigma_m ** 2)
     return IcpInformation(info, float(hit.mean()), int(good.sum()))

@@ -19,8 +19,11 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.graph.information import point_to_plane_information
+from tofmap.registration.icp import Fit, IcpConfig, Open3dPointToPlane, Stage
 
 reg = o3d.pipelines.registration
+#: the verification's ICP: least squares (no robust kernel), open3d's own stopping rule
+VERIFICATION_ICP = IcpConfig(huber_m=0.0, converged_fitness=1e-6, converged_rmse_m=1e-6)
 
 
 @dataclass
@@ -135,35 +138,24 @@ def segment_cloud(k: int, poses: np.ndarray, clouds: list[o3d.geometry.PointClou
     return merged
 
 
-def icp_stages(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-               distances_m: tuple[float, ...], iterations: int) -> tuple[np.ndarray, float, float]:
-    """Point-to-plane ICP (source → target) from ``init``, one stage per correspondence
-    distance in ``distances_m`` (m), each from the last: (T, fitness, RMSE) of the last."""
-    T, result = init, None
-    for d in distances_m:
-        result = reg.registration_icp(source, target, d, T, reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=iterations))
-        T = np.asarray(result.transformation)
-    return T, float(result.fitness), float(result.inlier_rmse)
-
-
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
-               cfg: LoopConfig) -> tuple[np.ndarray, float, float]:
-    """Point-to-plane ICP from ``init``, coarse to fine over ``cfg.icp_distances_m``;
-    where that moved the source's points by more than the finest distance (RMS), also at
-    the finest distance alone: (T, fitness, RMSE) of whichever fits better there (higher
-    fitness, then lower RMSE). The coarse stages reach an estimate that is far off, but
+               cfg: LoopConfig) -> Fit:
+    """Point-to-plane ICP (``VERIFICATION_ICP``) from ``init`` (4 × 4, source → target),
+    coarse to fine over ``cfg.icp_distances_m``; where that moved the source's points by
+    more than the finest distance (RMS), also at the finest distance alone: the ``Fit``
+    of whichever fits better there (higher fitness, then lower RMSE). The coarse stages reach an estimate that is far off, but
     where the views overlap partly they can also pull one that was close into a
     look-alike (TUM fr1_xyz at 224×171: frames 260 and 380 registered 24 cm off by the
     coarse-to-fine run, 0.4 cm by the fine one, at higher fitness and lower RMSE)."""
-    best = icp_stages(source, target, init, cfg.icp_distances_m, cfg.icp_iterations)
+    aligner = Open3dPointToPlane(VERIFICATION_ICP)
+    best = aligner.fit(source, target, init, [Stage(d, cfg.icp_iterations) for d in cfg.icp_distances_m])
     if len(cfg.icp_distances_m) < 2:
         return best
     pts = np.asarray(source.points)[::10]
-    moved = pts @ (best[0][:3, :3] - init[:3, :3]).T + (best[0][:3, 3] - init[:3, 3])
+    moved = pts @ (best.T[:3, :3] - init[:3, :3]).T + (best.T[:3, 3] - init[:3, 3])
     if len(pts) and float(np.sqrt(np.mean(np.sum(moved ** 2, axis=1)))) > cfg.icp_distances_m[-1]:
-        fine = icp_stages(source, target, init, cfg.icp_distances_m[-1:], cfg.icp_iterations)
-        if (fine[1], -fine[2]) > (best[1], -best[2]):
+        fine = aligner.fit(source, target, init, [Stage(cfg.icp_distances_m[-1], cfg.icp_iterations)])
+        if (fine.fitness, -fine.rmse) > (best.fitness, -best.rmse):
             best = fine
     return best
 
@@ -200,7 +192,7 @@ def verify(c: LoopCandidate, poses: np.ndarray, clouds: list[o3d.geometry.PointC
     if len(source.points) < 50 or len(target.points) < 50:
         return LoopResult(c, c.T_ij_estimate, 0.0, float("nan"), False, "too few points")
     init = global_registration(source, target, cfg) if c.kind == "global" else c.T_ij_estimate
-    T, fitness, rmse = refine_icp(source, target, init, cfg)
+    T, fitness, rmse = refine_icp(source, target, init, cfg)[:3]
     if fitness < cfg.min_fitness:
         return LoopResult(c, T, fitness, rmse, False, f"fitness {fitness:.2f} < {cfg.min_fitness:g}")
     if rmse > cfg.max_rmse_m:

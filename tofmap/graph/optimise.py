@@ -36,6 +36,7 @@ from tofmap.graph.loops import LoopConfig, LoopResult, find_candidates, verify
 from tofmap.graph.walls import WallConfig, wall_edges
 from tofmap.nav.estimate import NavResult
 from tofmap.nav.noise import NavNoise
+from tofmap.registration.aligner import DEGENERATE_EIGEN
 from tofmap.trajectory import Trajectory
 
 reg = o3d.pipelines.registration
@@ -52,8 +53,8 @@ class GraphConfig:
     icp_sigma_m: float = 0.01
     icp_max_correspondence_m: float = 0.1
     #: eigenvalue per correspondence (rotation scaled by the cloud's size) below which a
-    #: direction gets no ICP information — the registration stage's threshold (IcpConfig)
-    degenerate_eigen: float = 0.05
+    #: direction gets no ICP information — the aligner's threshold
+    degenerate_eigen: float = DEGENERATE_EIGEN
     min_information: float = 1e-3           # 1/m², 1/rad² added to every ICP odometry edge (σ ≈ 30 m / 30 rad)
     #: navigation noise where the calibration has none (tofmap.nav.noise.NavNoise's defaults; SI units)
     gyro_density: float = NavNoise.gyro_density          # rad/s/√Hz

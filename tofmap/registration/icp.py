@@ -1,5 +1,5 @@
-"""Point-to-plane ICP (open3d) that knows when the geometry cannot constrain the motion,
-fused with a prior by information.
+"""Point-to-plane ICP (open3d), the first ``Aligner`` (tofmap.registration.aligner): it knows
+when the geometry cannot constrain the motion, and fuses its result with a prior by information.
 
 After ICP converges, the point-to-plane normal equations H = Σ JᵢᵀJᵢ (Jᵢ = [(pᵢ−c)×nᵢ / L, nᵢ],
 a rotation ω about the source centroid c, scaled by the cloud's size L into metres,
@@ -22,15 +22,20 @@ result is ICP's in the constrained directions and the prior's in the degenerate 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from tofmap.registration.aligner import (DEGENERATE_EIGEN, EXACT_INFORMATION, Alignment, degeneracy,
+                                         normal_equations)
 from tofmap.rigid import skew
 
 reg = o3d.pipelines.registration
+#: correspondences a fit needs at least (fewer: the prior, rejected)
+MIN_CORRESPONDENCES = 10
 
 
 @dataclass
@@ -65,12 +70,10 @@ class IcpConfig:
     #: main-process CPU on the hallway 81 -> 62 s, TUM fr1_xyz ATE 2.45 -> 2.48 cm
     converged_fitness: float = 1e-3
     converged_rmse_m: float = 1e-6
-    huber_m: float = 0.03              # robust kernel width
+    huber_m: float = 0.03              # robust kernel width (0: none, least squares)
     min_fitness: float = 0.3           # fraction of source points with a correspondence
     max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected
-    #: λ / N below this: the direction counts as unconstrained (on the simulated workspace, 0.02
-    #: let weakly constrained directions add ~9 mm a frame of ICP noise; 0.05 removed it)
-    degenerate_eigen: float = 0.05
+    degenerate_eigen: float = DEGENERATE_EIGEN  # λ / N below this: the direction is unconstrained
     #: σ of frame-to-local-map ICP's own error per frame beyond σ²·H⁻¹ (rotation about the
     #: source centroid, rad; the centroid's translation, m; isotropic), measured against ground
     #: truth on the simulated hallway and flight (docs/registration.md); used where ICP is fused
@@ -86,34 +89,28 @@ class IcpConfig:
         return np.diag([self.systematic_rotation_rad ** 2] * 3 + [self.systematic_translation_m ** 2] * 3)
 
 
-@dataclass
-class IcpResult:
-    """T (4 × 4, source → target) after ICP and degeneracy handling, with diagnostics.
-    ``eigenvalues`` are λ / N of the scaled normal equations, ascending;
-    ``degenerate`` the number of directions that kept the prior; ``accepted`` False
-    when fitness or RMSE failed (then T is the prior)."""
+@dataclass(frozen=True)
+class Stage:
+    """One ICP stage: correspondences within ``distance_m`` (m), at most ``iterations``,
+    over every ``every``-th source point, from the previous stage's pose; its result
+    replaces the previous stage's only with at least ``min_correspondences``."""
+
+    distance_m: float
+    iterations: int
+    every: int = 1
+    min_correspondences: int = 0
+
+
+class Fit(NamedTuple):
+    """A staged ICP's own result: T (4 × 4, source → target), fitness, inlier RMSE (m),
+    the correspondences (K, 2: source index, target index) and the source points (M, 3,
+    source frame) the source indices refer to."""
 
     T: np.ndarray
     fitness: float
     rmse: float
-    eigenvalues: np.ndarray
-    degenerate: int
-    accepted: bool
-    degenerate_directions: np.ndarray  # (k, 6) unit vectors (ω·L, v) that kept the prior
-    #: ICP's information Λ_ICP (6 × 6; 1/rad², 1/m²) over (ω about the centroid, target
-    #: axes; the centroid's translation), systematic error included; zero where it gave none
-    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
-    centre: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # the centroid c (m, target frame)
-
-
-def normal_equations(src: np.ndarray, tgt_normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """H (6 × 6) of point-to-plane residuals at transformed source points ``src`` (N, 3)
-    with target normals (N, 3); returns (H, centre c, length L)."""
-    c = src.mean(axis=0)
-    rel = src - c
-    length = float(np.sqrt((rel ** 2).sum(axis=1).mean())) or 1.0
-    j = np.hstack([np.cross(rel, tgt_normals) / length, tgt_normals])
-    return j.T @ j, c, length
+    correspondences: np.ndarray
+    points: np.ndarray
 
 
 def _twist(T_delta: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
@@ -131,12 +128,6 @@ def _from_twist(xi: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
     return T
 
 
-#: information standing for "known exactly" (1/rad², 1/m²): a prior component kept as it is
-EXACT_INFORMATION = 1e12
-#: a prior's information keeping its rotation exactly and saying nothing of its translation
-ROTATION_KEPT = np.diag([EXACT_INFORMATION] * 3 + [0.0] * 3)
-
-
 def _shift(d: np.ndarray) -> np.ndarray:
     """M (6 × 6) with ξ_p = M · ξ_c: a small motion as a twist (ω, v_c) about the centroid
     c, and as one (ω, v_p) about the point p = c + ``d`` (m): v_p = v_c + ω × d."""
@@ -145,110 +136,142 @@ def _shift(d: np.ndarray) -> np.ndarray:
     return m
 
 
+class Open3dPointToPlane:
+    """open3d's point-to-plane ICP in stages (robust kernel ``cfg.huber_m``), then the
+    degeneracy handling and the fusion with the prior (module docstring)."""
+
+    def __init__(self, cfg: IcpConfig):
+        self.cfg = cfg
+        kernel = (reg.HuberLoss(cfg.huber_m),) if cfg.huber_m > 0 else ()
+        self.estimation = reg.TransformationEstimationPointToPlane(*kernel)
+
+    def stages(self, n_source: int, keep_prior_where_degenerate: bool) -> list[Stage]:
+        """The wide gate's stage, then (``cfg.refine_correspondence_m``) the narrow one's;
+        the wide one over a subset of the ``n_source`` points where the prior keeps the
+        degenerate directions (``IcpConfig.coarse_source_points``)."""
+        cfg = self.cfg
+        refine = 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m
+        every = 1
+        if refine and keep_prior_where_degenerate and 0 < cfg.coarse_source_points < n_source:
+            every = -(-n_source // cfg.coarse_source_points)  # k = ⌈n / N⌉
+        wide = Stage(cfg.max_correspondence_m, cfg.max_iterations, every)
+        return [wide, Stage(cfg.refine_correspondence_m, cfg.refine_iterations, 1, MIN_CORRESPONDENCES)] if refine \
+            else [wide]
+
+    def fit(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
+            stages: Sequence[Stage]) -> Fit:
+        """ICP of ``source`` to ``target`` (which needs normals) from ``init`` (4 × 4,
+        source → target), one ``stages`` entry after the other."""
+        result = registered = None
+        T = init
+        for stage in stages:
+            cloud = source if stage.every == 1 else source.uniform_down_sample(stage.every)
+            got = reg.registration_icp(cloud, target, stage.distance_m, T, self.estimation,
+                                       self.cfg.criteria(stage.iterations))
+            if result is None or len(got.correspondence_set) >= stage.min_correspondences:
+                result, registered = got, cloud
+            T = result.transformation
+        return Fit(np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse),
+                   np.asarray(result.correspondence_set), np.asarray(registered.points))
+
+    def align(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray, *,
+              prior_information: np.ndarray | None = None, systematic: np.ndarray | None = None,
+              keep_prior_where_degenerate: bool = True) -> Alignment:
+        """Register ``source`` to ``target`` (which needs normals) from the prior ``init``
+        (4 × 4, source → target) and fuse the result with it (module docstring).
+        ``prior_information``: Λ (6 × 6) of the prior over the world twist T =
+        Exp(δ)·prior, δ = (ω, v): ω the rotation (1/rad², target axes) about the source's
+        origin (the camera), v that origin's translation (1/m²); None: no information.
+        ``systematic``: Σ_s (6 × 6; rad², m²) of ICP's own error beyond σ²·H⁻¹, ω about
+        the source centroid and v the centroid's translation; None: none. With
+        ``keep_prior_where_degenerate`` ICP gives no information in its weakly
+        constrained directions (there the prior decides, or is kept where it says nothing
+        either), else ICP's result stands there unless the prior informs them. A result
+        failing fitness or RMSE is the prior."""
+        cfg, prior = self.cfg, init
+        if len(source.points) < MIN_CORRESPONDENCES or len(target.points) < MIN_CORRESPONDENCES \
+                or not target.has_normals():
+            # nothing to register against (e.g. a blank or covered frame): the prior, rejected
+            return Alignment(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
+        fit = self.fit(source, target, prior, self.stages(len(source.points), keep_prior_where_degenerate))
+        corr = fit.correspondences
+        if len(corr) < MIN_CORRESPONDENCES:
+            return Alignment(prior.copy(), fit.fitness, float("inf"), np.zeros(6), 6, False, np.eye(6))
+        T = fit.T
+        src = (fit.points[corr[:, 0]] @ T[:3, :3].T) + T[:3, 3]
+        normals = np.asarray(target.normals)[corr[:, 1]]
+        H, c, length = normal_equations(src, normals)
+        lam, lam_n, vec, weak = degeneracy(H, len(corr), cfg.degenerate_eigen)
+        accepted = fit.fitness >= cfg.min_fitness and fit.rmse <= cfg.max_rmse_m
+        if not accepted:
+            return Alignment(prior.copy(), fit.fitness, fit.rmse, lam_n, int(weak.sum()), False, vec[:, weak].T)
+        to_a = np.r_[np.full(3, 1.0 / length), np.ones(3)]              # (ω, v) -> (ω·L, v): divide rows by this
+        # ICP's information over its constrained eigen-directions, with the systematic error added
+        keep = ~weak if keep_prior_where_degenerate else np.ones(6, bool)
+        v = vec[:, keep]
+        sigma2 = max(fit.rmse, 1e-3) ** 2
+        cov = np.diag(sigma2 / np.maximum(lam[keep], 1e-12 * max(float(lam.max()), 1e-300)))
+        if systematic is not None:
+            sys_a = np.asarray(systematic, float) / to_a[:, None] / to_a[None, :]
+            cov = cov + v.T @ sys_a @ v
+        h_icp = v @ np.linalg.solve(cov, v.T)
+        if keep_prior_where_degenerate:
+            # translations weakly constrained even with the rotation held (the translation block's
+            # eigen-directions): where a prior fixes the rotation, ICP's translation there is noise too
+            translation = degeneracy(H[3:, 3:], len(corr), cfg.degenerate_eigen)
+            weak_t = translation.directions[:, translation.weak]
+            if weak_t.shape[1]:  # marginalise them out (Schur complement): the rest is ICP's, unbiased by them
+                u = np.vstack([np.zeros((3, weak_t.shape[1])), weak_t])
+                hu = h_icp @ u
+                m_lam, m_vec = np.linalg.eigh(u.T @ hu)
+                ok = m_lam > 1e-9 * max(float(np.abs(h_icp).max()), 1e-300)  # not already without information
+                w = hu @ m_vec[:, ok]
+                h_icp = h_icp - (w / m_lam[ok]) @ w.T
+        # the prior's information over its twist about the camera, in (ω·L, v): finite components
+        # weigh, components of at least EXACT_INFORMATION are constraints
+        info_p = np.zeros((6, 6)) if prior_information is None else np.asarray(prior_information, float)
+        lam_p, u_p = np.linalg.eigh(info_p)
+        exact = lam_p >= 0.5 * EXACT_INFORMATION
+        lam_f = to_a[:, None] * ((u_p[:, ~exact] * lam_p[~exact]) @ u_p[:, ~exact].T) * to_a[None, :]
+        c_exact = u_p[:, exact].T * to_a[None, :]                     # rows: exact components of (ω·L, v)
+
+        def prior_jacobian(est: np.ndarray) -> np.ndarray:
+            """The prior's twist (about the camera at ``est``) from the centroid twist (both (ω·L, v))."""
+            return _shift(est[:3, 3] - c) * to_a[None, :] / to_a[:, None]
+
+        # directions neither informs keep the prior
+        j0 = prior_jacobian(prior)
+        scale = max(float(np.abs(h_icp).max()), 1.0)                 # exact rows weigh like ICP's strongest
+        informed = h_icp + j0.T @ (lam_f + scale * c_exact.T @ c_exact) @ j0
+        lam_a, vec_a = np.linalg.eigh(informed / max(float(np.abs(informed).max()), 1e-300))
+        none = lam_a <= 1e-12
+        # weighted least squares on SE(3) under the exact components as constraints (KKT):
+        # Gauss-Newton steps, each linearised at the estimate, the prior's residual taken exactly
+        # about the camera (the first step from the prior is the linear fusion; the second removes
+        # its second-order error, ~½·|ω|²·|camera − c|)
+        est = prior
+        for _ in range(2):
+            inv = np.linalg.inv(est)
+            j = prior_jacobian(est)
+            r_p = _twist(prior @ inv, est[:3, 3], length)
+            con = np.vstack([c_exact @ j, vec_a[:, none].T])
+            d = np.concatenate([c_exact @ r_p, vec_a[:, none].T @ _twist(prior @ inv, c, length)])
+            a = h_icp + j.T @ lam_f @ j
+            rhs = h_icp @ _twist(T @ inv, c, length) + j.T @ lam_f @ r_p
+            n = len(con)
+            kkt = np.block([[a, con.T], [con, np.zeros((n, n))]])
+            x = np.linalg.solve(kkt, np.concatenate([rhs, d]))[:6]
+            est = _from_twist(x, c, length) @ est
+        return Alignment(est, fit.fitness, fit.rmse, lam_n, int(weak.sum()), True, vec[:, weak].T,
+                         _unscale(h_icp, to_a), c)
+
+
 def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior: np.ndarray,
         cfg: IcpConfig, keep_prior_where_degenerate: bool = True, prior_information: np.ndarray | None = None,
-        systematic: np.ndarray | None = None) -> IcpResult:
-    """Register ``source`` to ``target`` (which needs normals) from ``prior`` (4 × 4,
-    source → target) and fuse ICP's result with the prior (module docstring).
-    ``prior_information``: Λ (6 × 6) of the prior over the world twist T = Exp(δ)·prior,
-    δ = (ω, v): ω the rotation (1/rad², target axes) about the source's origin (the
-    camera), v that origin's translation (1/m²); None: no information. ``systematic``:
-    Σ_s (6 × 6; rad², m²) of ICP's own error beyond σ²·H⁻¹, ω about the source centroid
-    and v the centroid's translation; None: none. With ``keep_prior_where_degenerate``
-    ICP gives no information in its weakly constrained directions (there the prior
-    decides, or is kept where it says nothing either), else ICP's result stands there
-    unless the prior informs them. A result failing fitness or RMSE is the prior."""
-    if len(source.points) < 10 or len(target.points) < 10 or not target.has_normals():
-        # nothing to register against (e.g. a blank or covered frame): the prior, rejected
-        return IcpResult(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
-    estimation = reg.TransformationEstimationPointToPlane(reg.HuberLoss(cfg.huber_m))
-    refine = 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m
-    n_source = len(source.points)
-    coarse = source
-    if refine and keep_prior_where_degenerate and 0 < cfg.coarse_source_points < n_source:  # k = ⌈n / N⌉
-        coarse = source.uniform_down_sample(-(-n_source // cfg.coarse_source_points))
-    result = reg.registration_icp(coarse, target, cfg.max_correspondence_m, prior, estimation,
-                                  cfg.criteria(cfg.max_iterations))
-    registered = coarse  # the cloud whose indices ``result`` holds
-    if refine:
-        refined = reg.registration_icp(source, target, cfg.refine_correspondence_m, result.transformation,
-                                       estimation, cfg.criteria(cfg.refine_iterations))
-        if len(refined.correspondence_set) >= 10:
-            result, registered = refined, source
-    corr = np.asarray(result.correspondence_set)
-    if len(corr) < 10:
-        return IcpResult(prior.copy(), float(result.fitness), float("inf"), np.zeros(6), 6, False, np.eye(6))
-    T = np.asarray(result.transformation)
-    src = (np.asarray(registered.points)[corr[:, 0]] @ T[:3, :3].T) + T[:3, 3]
-    normals = np.asarray(target.normals)[corr[:, 1]]
-    H, c, length = normal_equations(src, normals)
-    lam, vec = np.linalg.eigh(H)
-    lam_n = lam / len(corr)
-    weak = lam_n < cfg.degenerate_eigen
-    accepted = result.fitness >= cfg.min_fitness and result.inlier_rmse <= cfg.max_rmse_m
-    if not accepted:
-        return IcpResult(prior.copy(), float(result.fitness), float(result.inlier_rmse), lam_n, int(weak.sum()),
-                         False, vec[:, weak].T)
-    to_a = np.r_[np.full(3, 1.0 / length), np.ones(3)]              # (ω, v) -> (ω·L, v): divide rows by this
-    # ICP's information over its constrained eigen-directions, with the systematic error added
-    keep = ~weak if keep_prior_where_degenerate else np.ones(6, bool)
-    v = vec[:, keep]
-    sigma2 = max(float(result.inlier_rmse), 1e-3) ** 2
-    cov = np.diag(sigma2 / np.maximum(lam[keep], 1e-12 * max(float(lam.max()), 1e-300)))
-    if systematic is not None:
-        sys_a = np.asarray(systematic, float) / to_a[:, None] / to_a[None, :]
-        cov = cov + v.T @ sys_a @ v
-    h_icp = v @ np.linalg.solve(cov, v.T)
-    if keep_prior_where_degenerate:
-        # translations weakly constrained even with the rotation held (the translation block's
-        # eigen-directions): where a prior fixes the rotation, ICP's translation there is noise too
-        lam_t, vec_t = np.linalg.eigh(H[3:, 3:])
-        weak_t = vec_t[:, lam_t / len(corr) < cfg.degenerate_eigen]
-        if weak_t.shape[1]:  # marginalise them out (Schur complement): the rest is ICP's, unbiased by them
-            u = np.vstack([np.zeros((3, weak_t.shape[1])), weak_t])
-            hu = h_icp @ u
-            m_lam, m_vec = np.linalg.eigh(u.T @ hu)
-            ok = m_lam > 1e-9 * max(float(np.abs(h_icp).max()), 1e-300)  # not already without information
-            w = hu @ m_vec[:, ok]
-            h_icp = h_icp - (w / m_lam[ok]) @ w.T
-    # the prior's information over its twist about the camera, in (ω·L, v): finite components
-    # weigh, components of at least EXACT_INFORMATION are constraints
-    info_p = np.zeros((6, 6)) if prior_information is None else np.asarray(prior_information, float)
-    lam_p, u_p = np.linalg.eigh(info_p)
-    exact = lam_p >= 0.5 * EXACT_INFORMATION
-    lam_f = to_a[:, None] * ((u_p[:, ~exact] * lam_p[~exact]) @ u_p[:, ~exact].T) * to_a[None, :]
-    c_exact = u_p[:, exact].T * to_a[None, :]                     # rows: exact components of (ω·L, v)
-
-    def prior_jacobian(est: np.ndarray) -> np.ndarray:
-        """The prior's twist (about the camera at ``est``) from the centroid twist (both (ω·L, v))."""
-        return _shift(est[:3, 3] - c) * to_a[None, :] / to_a[:, None]
-
-    # directions neither informs keep the prior
-    j0 = prior_jacobian(prior)
-    scale = max(float(np.abs(h_icp).max()), 1.0)                 # exact rows weigh like ICP's strongest
-    informed = h_icp + j0.T @ (lam_f + scale * c_exact.T @ c_exact) @ j0
-    lam_a, vec_a = np.linalg.eigh(informed / max(float(np.abs(informed).max()), 1e-300))
-    none = lam_a <= 1e-12
-    # weighted least squares on SE(3) under the exact components as constraints (KKT):
-    # Gauss-Newton steps, each linearised at the estimate, the prior's residual taken exactly
-    # about the camera (the first step from the prior is the linear fusion; the second removes
-    # its second-order error, ~½·|ω|²·|camera − c|)
-    est = prior
-    for _ in range(2):
-        inv = np.linalg.inv(est)
-        j = prior_jacobian(est)
-        r_p = _twist(prior @ inv, est[:3, 3], length)
-        con = np.vstack([c_exact @ j, vec_a[:, none].T])
-        d = np.concatenate([c_exact @ r_p, vec_a[:, none].T @ _twist(prior @ inv, c, length)])
-        a = h_icp + j.T @ lam_f @ j
-        rhs = h_icp @ _twist(T @ inv, c, length) + j.T @ lam_f @ r_p
-        n = len(con)
-        kkt = np.block([[a, con.T], [con, np.zeros((n, n))]])
-        x = np.linalg.solve(kkt, np.concatenate([rhs, d]))[:6]
-        est = _from_twist(x, c, length) @ est
-    return IcpResult(est, float(result.fitness), float(result.inlier_rmse), lam_n, int(weak.sum()), True,
-                     vec[:, weak].T, _unscale(h_icp, to_a), c)
-
+        systematic: np.ndarray | None = None) -> Alignment:
+    """``Open3dPointToPlane(cfg).align`` as a function (``prior``: its ``init``)."""
+    return Open3dPointToPlane(cfg).align(source, target, prior, prior_information=prior_information,
+                                         systematic=systematic, keep_prior_where_degenerate=keep_prior_where_degenerate)
 
 def _unscale(h_a: np.ndarray, to_a: np.ndarray) -> np.ndarray:
     """Information over (ω·L, v) as information over (ω, v)."""

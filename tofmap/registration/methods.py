@@ -10,7 +10,8 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
 - Method 3, ICP only: ICP from the constant-velocity guess T_k−1·(T_k−2⁻¹·T_k−1)
   (the first frame is placed by the navigation where there is one, else at the origin).
 - Method 4, navigation then ICP: ICP from T_k−1·(N_k−1⁻¹·N_k), its result fused with
-  the navigation's relative motion by their information (``tofmap.registration.icp``):
+  the navigation's relative motion by their information (the ``Aligner``,
+  ``tofmap.registration.icp``):
   the navigation's from its calibrated noise model over the frame interval
   (``tofmap.nav.noise.NavNoise``), ICP's from the point-to-plane normal equations plus
   its systematic frame-to-map error (``IcpConfig``). Where the geometry cannot
@@ -40,7 +41,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
 from tofmap.nav.noise import NavNoise
-from tofmap.registration.icp import EXACT_INFORMATION, ROTATION_KEPT, IcpConfig, IcpResult, icp
+from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Aligner, Alignment
+from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
 
 METHODS = (1, 2, 3, 4)
 BACKENDS = ("open3d", "kiss-icp")
@@ -124,7 +126,7 @@ class LocalMap:
         return self._merged
 
 
-def frame_row(k: int, frame: PreparedFrame, source: str, res: IcpResult | None, covered: bool) -> dict:
+def frame_row(k: int, frame: PreparedFrame, source: str, res: Alignment | None, covered: bool) -> dict:
     """One line of frames.csv: where frame k's pose came from, with ICP's diagnostics."""
     row = {"frame": k, "t": frame.t, "source": source, "nav_covered": bool(covered),
            "points": int(np.isfinite(frame.xyz[..., 2]).sum()), "registration_points": len(frame.cloud.points),
@@ -144,8 +146,10 @@ class Registrar:
 
     def __init__(self, cfg: RegistrationConfig, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
                  on_final: Callable[[list[PreparedFrame], np.ndarray], None],
-                 nav_information: np.ndarray | None = None, nav_noise: NavNoise | None = None):
-        """``nav_information``: (N, 6, 6) information of each navigation camera pose in
+                 nav_information: np.ndarray | None = None, nav_noise: NavNoise | None = None,
+                 aligner: Aligner | None = None):
+        """``aligner`` registers frames to the local map and segments to each other (None:
+        ``Open3dPointToPlane(cfg.icp)``). ``nav_information``: (N, 6, 6) information of each navigation camera pose in
         the world's rotation (1/rad²) and translation (1/m²) components, for a partial
         prior (method 4 only); None: a full navigation solution (methods 1, 2, 4).
         ``nav_noise``: the full navigation's noise model (method 4's fusion), usually
@@ -157,6 +161,7 @@ class Registrar:
         if cfg.tilt_prior not in ("fuse", "keep", "guess"):
             raise ValueError(f"tilt_prior must be fuse, keep or guess, not {cfg.tilt_prior!r}")
         self.cfg = cfg
+        self.aligner = aligner or Open3dPointToPlane(cfg.icp)
         self.nav_information = nav_information
         self.keyframe_every = 1                 # set by ``set_frame_period``
         self.uses_nav = cfg.method in (1, 2, 4)
@@ -228,7 +233,7 @@ class Registrar:
         corr, report = stitch_correction(
             [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
             [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
-            self.cfg.icp, self.cfg.stitch_voxel_m, weight,
+            self.aligner, self.cfg.stitch_voxel_m, weight,
             keep_rotation=self.cfg.method == 4 and self.nav_information is None)
         report["segment_start_frame"] = self.current_idx[0]
         self.stitches.append(report)
@@ -253,21 +258,21 @@ class Registrar:
         if cfg.method == 1:
             T, source = nav[k].copy(), "nav"
         elif cfg.method == 3 or not nav_ok:
-            res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            res = self.aligner.align(frame.source, self.local.cloud(), cv, keep_prior_where_degenerate=False)
             T = res.T
             source = "icp" if res.accepted else "constant velocity (icp rejected)"
             if cfg.method != 3:  # uncovered, or covered after an uncovered frame: no relative motion
                 source += " (no navigation)" if not cov else " (no navigation motion)"
         elif cfg.method == 2:
-            res = icp(frame.source, self.local.cloud(), cv, cfg.icp, keep_prior_where_degenerate=False)
+            res = self.aligner.align(frame.source, self.local.cloud(), cv, keep_prior_where_degenerate=False)
             T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
             source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
         elif self.nav_information is not None:  # method 4, partial prior
             guess = _towards(cv, nav[k], self.nav_information[k], self._guess_fraction(self.nav_information[k]))
             info = self._prior_information(self.nav_information[k])
             # the prior knows only some components: elsewhere ICP decides, as in method 3
-            res = icp(frame.source, self.local.cloud(), guess, cfg.icp, keep_prior_where_degenerate=False,
-                      prior_information=info)
+            res = self.aligner.align(frame.source, self.local.cloud(), guess, keep_prior_where_degenerate=False,
+                                     prior_information=info)
             T = res.T
             if res.accepted:  # how far the constant-velocity guess's tilt was off
                 miss = tilt_angle(cv[:3, :3], T[:3, :3]) ** 2
@@ -278,8 +283,9 @@ class Registrar:
             info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t)  # since the previous frame
             if cfg.nav_rotation:
                 info = info + ROTATION_KEPT
-            res = icp(frame.source, self.local.cloud(), prev @ nav_rel, cfg.icp, keep_prior_where_degenerate=True,
-                      prior_information=info, systematic=cfg.icp.systematic())
+            res = self.aligner.align(frame.source, self.local.cloud(), prev @ nav_rel,
+                                     keep_prior_where_degenerate=True, prior_information=info,
+                                     systematic=cfg.icp.systematic())
             T = res.T
             gated = False
             if res.accepted and self.gates_icp:
@@ -321,11 +327,11 @@ class Registrar:
         return EXACT_INFORMATION * projector if self.cfg.tilt_prior == "keep" else np.zeros((6, 6))
 
 
-def innovation_gate(res: IcpResult, prior: np.ndarray, weight_info_t: np.ndarray, gate_info_t: np.ndarray,
+def innovation_gate(res: Alignment, prior: np.ndarray, weight_info_t: np.ndarray, gate_info_t: np.ndarray,
                     quantile: float) -> tuple[float, int, float]:
     """Mahalanobis test of ICP's translation against the navigation's, the rotation the
     prior's (``nav_rotation``): returns (d², degrees of freedom, χ² limit at ``quantile``).
-    ``res``: ``icp`` fused with ``prior`` (4 × 4, T_WC) under the translation information
+    ``res``: the alignment fused with ``prior`` (4 × 4, T_WC) under the translation information
     ``weight_info_t`` (3 × 3, 1/m²); ``gate_info_t``: the navigation's translation
     information the gate assumes (its noise with the bursts). ICP's own estimate y (m,
     world axes, from the prior) over the directions its information H (translation

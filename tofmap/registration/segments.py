@@ -1,5 +1,5 @@
 """Segment stitching: the frames are cut into segments of ``segment`` frames and each
-segment's merged cloud is aligned by ICP to the previous segment's, automatically —
+segment's merged cloud is aligned (``Aligner``) to the previous segment's, automatically —
 the study did this by hand every 100 frames. The correction moves the segment and
 everything after it rigidly; directions the two clouds cannot constrain keep the
 registration's poses."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from tofmap.registration.icp import ROTATION_KEPT, IcpConfig, IcpResult, icp
+from tofmap.registration.aligner import ROTATION_KEPT, Aligner
 from tofmap.registration.methods import blend_se3
 
 
@@ -23,10 +23,10 @@ def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel
 
 
 def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np.ndarray,
-                      cur_clouds: list[o3d.geometry.PointCloud], cur_poses: np.ndarray, icp_cfg: IcpConfig,
+                      cur_clouds: list[o3d.geometry.PointCloud], cur_poses: np.ndarray, aligner: Aligner,
                       voxel: float, weight: float = 1.0, keep_rotation: bool = False) -> tuple[np.ndarray, dict]:
-    """The world-frame correction (4 × 4) that aligns the current segment's merged cloud
-    to the previous one's (``weight`` scales it on SE(3): method 2 uses W_ICP;
+    """The world-frame correction (4 × 4) that ``aligner`` finds for the current segment's
+    merged cloud against the previous one's (``weight`` scales it on SE(3): method 2 uses W_ICP;
     ``keep_rotation``: a translation only, as method 4 keeps the navigation's rotation),
     and a report: accepted, fitness, RMSE, degenerate directions, size of the correction."""
     prev = merged_cloud(prev_clouds, prev_poses, voxel)
@@ -34,8 +34,8 @@ def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np
     if len(prev.points) < 50 or len(cur.points) < 50:
         return np.eye(4), {"accepted": False, "fitness": 0.0, "rmse_m": float("nan"), "degenerate_directions": 6,
                            "correction_m": 0.0, "correction_deg": 0.0}
-    res: IcpResult = icp(cur, prev, np.eye(4), icp_cfg, keep_prior_where_degenerate=True,
-                         prior_information=ROTATION_KEPT if keep_rotation else None)
+    res = aligner.align(cur, prev, np.eye(4), keep_prior_where_degenerate=True,
+                        prior_information=ROTATION_KEPT if keep_rotation else None)
     corr = blend_se3(res.T, np.eye(4), weight) if res.accepted else np.eye(4)
     angle = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
     return corr, {"accepted": res.accepted, "fitness": res.fitness, "rmse_m": res.rmse,
