@@ -210,3 +210,15 @@ def test_register_las_option_chooses_the_file(amplitude_run, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["register", str(rec_path), "-o", str(tmp_path / "bad"), "--las", "xyz"])
     assert exc.value.code == 2 and "'xyz' is not one of 'laz', 'las', 'none'" in capsys.readouterr().err
+
+
+def test_a_mesh_with_unused_vertices_writes_in_every_format(tmp_path):
+    """A Poisson mesh cropped by density keeps vertices no triangle uses; OBJ drops them,
+    which the read-back check must not take for a truncated file."""
+    box = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0)
+    unused = np.vstack([np.asarray(box.vertices), [[5.0, 5.0, 5.0], [6.0, 6.0, 6.0]]])
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(unused), box.triangles)
+    for name in ("m.ply", "m.obj", "m.glb"):
+        write_mesh(tmp_path / name, mesh)
+    back = o3d.io.read_triangle_mesh(str(tmp_path / "m.obj"))
+    assert len(back.triangles) == 12 and len(back.vertices) >= 8

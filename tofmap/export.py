@@ -177,6 +177,7 @@ def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> No
     if len(mesh.vertices) == 0 or len(mesh.triangles) == 0:
         raise TofmapError("the mesh is empty (no triangles): nothing was reconstructed to write", path=paths[0])
     world = to_trimesh(mesh, canonical=True)
+    referenced = int(np.unique(world.faces).size)  # vertices a triangle uses (OBJ keeps only those)
     gltf = None
     for path in paths:
         tm = world
@@ -192,7 +193,7 @@ def write_meshes(paths: list[str | Path], mesh: o3d.geometry.TriangleMesh) -> No
                 raise
             except Exception as exc:  # trimesh raises assorted errors; the user needs the file named
                 raise TofmapError(f"could not write the mesh: {exc}", path=path) from exc
-            _check_mesh(tmp, path, len(mesh.vertices), len(mesh.triangles))
+            _check_mesh(tmp, path, len(tm.vertices), referenced, len(tm.faces))
 
 
 def glb_counts(path: str | Path) -> tuple[int, int]:
@@ -207,7 +208,10 @@ def glb_counts(path: str | Path) -> tuple[int, int]:
     return accessors[primitive["attributes"]["POSITION"]]["count"], accessors[primitive["indices"]]["count"] // 3
 
 
-def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_triangles: int) -> None:
+def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_referenced: int, n_triangles: int) -> None:
+    """Refuse ``tmp`` (written for ``path``) unless it reads back with ``n_triangles``
+    triangles and at least the ``n_referenced`` vertices they use (a GLB: exactly
+    ``n_vertices``)."""
     if tmp.suffix.lower() == ".glb":
         with open(tmp, "rb") as fh:
             head = fh.read(12)
@@ -219,9 +223,9 @@ def _check_mesh(tmp: Path, path: Path, n_vertices: int, n_triangles: int) -> Non
                               f"{n_vertices} and {n_triangles}; nothing was left under this name", path=path)
         return
     back = o3d.io.read_triangle_mesh(str(tmp))
-    if len(back.triangles) != n_triangles or len(back.vertices) < n_vertices:
+    if len(back.triangles) != n_triangles or len(back.vertices) < n_referenced:
         raise TofmapError(f"could not write: read back {len(back.vertices)} vertices and {len(back.triangles)} "
-                          f"triangles of {n_vertices} and {n_triangles}; nothing was left under this name", path=path)
+                          f"triangles of {n_referenced} and {n_triangles}; nothing was left under this name", path=path)
 
 
 def las_intensity(amplitude: np.ndarray | None, n: int) -> np.ndarray:
