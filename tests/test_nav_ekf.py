@@ -15,6 +15,7 @@ from tofmap.nav import ekf
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import estimate_navigation
 from tofmap.read.recording import open_recording
+from tofmap.rigid import so3_exp, so3_log
 from tofmap.sim import SimConfig, simulate
 
 ARDRONE = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardrone2" / "getExpData7_24_8.mat"
@@ -62,8 +63,8 @@ def test_yaw_jacobian_of_a_world_frame_rotation_error():
     for k in range(3):
         d = np.zeros(3)
         d[k] = 1e-6
-        assert (ekf._yaw_pitch(ekf._exp(d) @ r)[0] - yaw) / 1e-6 == pytest.approx(h[k], abs=1e-5)
-    np.testing.assert_allclose(ekf._log(ekf._exp(np.array([0.3, -1.2, 0.5]))), [0.3, -1.2, 0.5], atol=1e-12)
+        assert (ekf._yaw_pitch(so3_exp(d) @ r)[0] - yaw) / 1e-6 == pytest.approx(h[k], abs=1e-5)
+    np.testing.assert_allclose(so3_log(so3_exp(np.array([0.3, -1.2, 0.5]))), [0.3, -1.2, 0.5], atol=1e-12)
 
 
 def test_flight_attitude_and_states(sims):

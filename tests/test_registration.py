@@ -18,8 +18,9 @@ from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
 from tofmap.registration.icp import IcpConfig, icp
-from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
+from tofmap.registration.methods import RegistrationConfig, register_frames
 from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
+from tofmap.rigid import blend_se3
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at
 from poses import pose

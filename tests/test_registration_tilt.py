@@ -19,6 +19,7 @@ from tofmap.registration.aligner import EXACT_INFORMATION
 from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.pipeline import MapConfig, register_recording
+from tofmap.rigid import tilt_angle
 from tofmap.sim import SimConfig, simulate
 from tofmap.trajectory import read_tum
 
@@ -157,7 +158,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
 
 
 def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
-    from tofmap.registration.methods import _towards, tilt_angle, tilt_information
+    from tofmap.registration.methods import _towards, tilt_information
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -223,7 +224,7 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
     for f in frames:
         reg.add(f)
     poses = reg.finish()
-    deg = lambda a, b: np.degrees(methods.tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
+    deg = lambda a, b: np.degrees(tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
     assert deg(seen[0], prior[1]) < 1e-6  # frame 1: no history yet, the prior's tilt
     to_prior = [deg(g, prior[k]) for k, g in enumerate(seen, 1)][5:]
     assert min(to_prior) > 2.0, min(to_prior)  # measured: 3.6–4.4°

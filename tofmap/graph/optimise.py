@@ -37,6 +37,7 @@ from tofmap.graph.walls import WallConfig, wall_edges
 from tofmap.nav.estimate import NavResult
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import DEGENERATE_EIGEN
+from tofmap.rigid import twist
 from tofmap.trajectory import Trajectory
 
 reg = o3d.pipelines.registration
@@ -103,11 +104,6 @@ def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
                         velocity_density=cfg.velocity_density, velocity_bias=cfg.velocity_bias,
                         velocity_scale=cfg.velocity_scale)
     return NavNoise.from_calibration(nav.inputs.calibration if nav is not None else None, defaults)
-
-
-def _twist(T: np.ndarray) -> np.ndarray:
-    """(ω, v) of a 4 × 4 near the identity, as open3d's residual."""
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
 def spread_corrections(poses: np.ndarray, t: np.ndarray, keyframes: np.ndarray, before: np.ndarray,
@@ -220,7 +216,7 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
         key = (c.j, c.i)
         residual = None
         if key in loop_info:  # eᵀΛe of the loop edge at the optimised poses
-            e = _twist(np.linalg.inv(r.T_ij) @ np.linalg.inv(after[c.i]) @ after[c.j])
+            e = twist(np.linalg.inv(r.T_ij) @ np.linalg.inv(after[c.i]) @ after[c.j])
             residual = float(e @ loop_info[key] @ e)
         asked = np.linalg.inv(c.T_ij_estimate) @ r.T_ij      # what the loop asks to change
         report.append({

@@ -44,7 +44,7 @@ from tofmap.nav import attitude as att
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
                                  odometry_accel_world, complementary_estimate)
-from tofmap.rigid import skew
+from tofmap.rigid import skew, so3_exp, so3_log
 from tofmap.units import STANDARD_GRAVITY
 
 DEG = math.pi / 180.0
@@ -123,23 +123,6 @@ def _noise(inp: NavInputs, ek: EkfConfig) -> _Noise:
     g, gw = pick("gyro", ek.default_gyro_noise_density, ek.default_gyro_bias_walk)
     a, aw = pick("accel", ek.default_accel_noise_density, ek.default_accel_bias_walk)
     return _Noise(g, a, gw, aw)
-
-
-def _exp(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation matrix of rotation vector ``phi`` (rad)."""
-    a = math.sqrt(phi @ phi)
-    k = skew(phi)
-    if a < 1e-9:
-        return np.eye(3) + k
-    return np.eye(3) + (math.sin(a) / a) * k + ((1.0 - math.cos(a)) / (a * a)) * (k @ k)
-
-
-def _log(r: np.ndarray) -> np.ndarray:
-    """The rotation vector (rad) of rotation matrix ``r`` (angle below π)."""
-    c = max(-1.0, min(1.0, 0.5 * (r[0, 0] + r[1, 1] + r[2, 2] - 1.0)))
-    a = math.acos(c)
-    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    return v if a < 1e-9 else v * (a / math.sin(a))
 
 
 def _orthonormal(r: np.ndarray) -> np.ndarray:
@@ -342,7 +325,7 @@ class _Filter:
                     H[0, 8] = 1.0
                     update(H, np.array([z.mean() - p[2]]), np.array([ek.altitude_std ** 2]), True)
             # inject the error into the nominal state
-            R = _orthonormal(_exp(dx[TH]) @ R)
+            R = _orthonormal(so3_exp(dx[TH]) @ R)
             v, p, bg, ba = v + dx[VEL], p + dx[POS], bg + dx[BG], ba + dx[BA]
             P = 0.5 * (P + P.T)
             post.append((R, v, p, bg, ba))
@@ -356,7 +339,7 @@ class _Filter:
 
 def _difference(a: tuple, b: tuple) -> np.ndarray:
     """a ⊖ b: the 15-vector error that takes nominal state b to a."""
-    th = _log(a[0] @ b[0].T)
+    th = so3_log(a[0] @ b[0].T)
     return np.concatenate([th] + [x - y for x, y in zip(a[1:], b[1:])])
 
 
@@ -375,7 +358,7 @@ def _outputs(s: _Segment, smooth: bool) -> tuple[np.ndarray, np.ndarray, np.ndar
             C = np.linalg.solve(s.p_prior[j + 1], s.phi[j] @ s.p_post[j]).T
             corr[j] = C @ end[j + 1]
             R0, v0, p0, bg0, ba0 = s.post[j]
-            xs = (_exp(corr[j][TH]) @ R0, v0 + corr[j][VEL], p0 + corr[j][POS], bg0 + corr[j][BG], ba0 + corr[j][BA])
+            xs = (so3_exp(corr[j][TH]) @ R0, v0 + corr[j][VEL], p0 + corr[j][POS], bg0 + corr[j][BG], ba0 + corr[j][BA])
     # per sample: the propagated state plus the correction, (1 − λ)·corr[j] + λ·end[j + 1]
     delta = np.zeros((n, N_ERR))
     rot, vel, pos = s.rot.copy(), s.vel.copy(), s.pos.copy()

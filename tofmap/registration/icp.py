@@ -27,11 +27,10 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial.transform import Rotation
 
 from tofmap.registration.aligner import (DEGENERATE_EIGEN, EXACT_INFORMATION, Alignment, degeneracy,
                                          normal_equations)
-from tofmap.rigid import skew
+from tofmap.rigid import from_twist_about, twist_about, twist_shift
 
 reg = o3d.pipelines.registration
 #: correspondences a fit needs at least (fewer: the prior, rejected)
@@ -111,29 +110,6 @@ class Fit(NamedTuple):
     rmse: float
     correspondences: np.ndarray
     points: np.ndarray
-
-
-def _twist(T_delta: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
-    """(ω·L, v) of x ↦ R(x − c) + c + v, the motion T_delta."""
-    R, t = T_delta[:3, :3], T_delta[:3, 3]
-    omega = Rotation.from_matrix(R, assume_valid=True).as_rotvec()
-    return np.concatenate([omega * length, R @ c + t - c])
-
-
-def _from_twist(xi: np.ndarray, c: np.ndarray, length: float) -> np.ndarray:
-    R = Rotation.from_rotvec(xi[:3] / length).as_matrix()
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = c + xi[3:] - R @ c
-    return T
-
-
-def _shift(d: np.ndarray) -> np.ndarray:
-    """M (6 × 6) with ξ_p = M · ξ_c: a small motion as a twist (ω, v_c) about the centroid
-    c, and as one (ω, v_p) about the point p = c + ``d`` (m): v_p = v_c + ω × d."""
-    m = np.eye(6)
-    m[3:, :3] = -skew(d)  # ω × d = −[d]× ω
-    return m
 
 
 class Open3dPointToPlane:
@@ -237,7 +213,7 @@ class Open3dPointToPlane:
 
         def prior_jacobian(est: np.ndarray) -> np.ndarray:
             """The prior's twist (about the camera at ``est``) from the centroid twist (both (ω·L, v))."""
-            return _shift(est[:3, 3] - c) * to_a[None, :] / to_a[:, None]
+            return twist_shift(est[:3, 3] - c) * to_a[None, :] / to_a[:, None]
 
         # directions neither informs keep the prior
         j0 = prior_jacobian(prior)
@@ -253,15 +229,15 @@ class Open3dPointToPlane:
         for _ in range(2):
             inv = np.linalg.inv(est)
             j = prior_jacobian(est)
-            r_p = _twist(prior @ inv, est[:3, 3], length)
+            r_p = twist_about(prior @ inv, est[:3, 3], length)
             con = np.vstack([c_exact @ j, vec_a[:, none].T])
-            d = np.concatenate([c_exact @ r_p, vec_a[:, none].T @ _twist(prior @ inv, c, length)])
+            d = np.concatenate([c_exact @ r_p, vec_a[:, none].T @ twist_about(prior @ inv, c, length)])
             a = h_icp + j.T @ lam_f @ j
-            rhs = h_icp @ _twist(T @ inv, c, length) + j.T @ lam_f @ r_p
+            rhs = h_icp @ twist_about(T @ inv, c, length) + j.T @ lam_f @ r_p
             n = len(con)
             kkt = np.block([[a, con.T], [con, np.zeros((n, n))]])
             x = np.linalg.solve(kkt, np.concatenate([rhs, d]))[:6]
-            est = _from_twist(x, c, length) @ est
+            est = from_twist_about(x, c, length) @ est
         return Alignment(est, fit.fitness, fit.rmse, lam_n, int(weak.sum()), True, vec[:, weak].T,
                          _unscale(h_icp, to_a), c)
 

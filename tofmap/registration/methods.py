@@ -37,12 +37,13 @@ from typing import Callable, Iterable
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Aligner, Alignment
 from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
+from tofmap.rigid import blend_se3, tilt_angle, up_rotation_to
 
 METHODS = (1, 2, 3, 4)
 BACKENDS = ("open3d", "kiss-icp")
@@ -85,15 +86,6 @@ class RegistrationConfig:
     max_sync_gap_s: float = 0.05
     frames: FramePrepConfig = field(default_factory=FramePrepConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
-
-
-def blend_se3(a: np.ndarray, b: np.ndarray, weight_a: float) -> np.ndarray:
-    """weight_a·a + (1 − weight_a)·b on SE(3): rotation by slerp, translation linearly."""
-    rots = Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]]))
-    out = np.eye(4)
-    out[:3, :3] = Slerp([0.0, 1.0], rots)([1.0 - weight_a]).as_matrix()[0]
-    out[:3, 3] = weight_a * a[:3, 3] + (1.0 - weight_a) * b[:3, 3]
-    return out
 
 
 class LocalMap:
@@ -391,27 +383,6 @@ def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: f
     if np.any(info[3:, 3:]):
         out[:3, 3] += _range_projector(info[3:, 3:]) @ (prior[:3, 3] - guess[:3, 3])
     return out
-
-
-def tilt_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle (rad) between the world's up seen from two camera rotations R_WC
-    (3 × 3): their tilt difference, blind to yaw."""
-    return float(np.arccos(np.clip(R_a[2] @ R_b[2], -1.0, 1.0)))  # Rᵀ·z is R's third row
-
-
-def up_rotation_to(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The smallest rotation (3 × 3) taking unit vector ``a`` to unit vector ``b``."""
-    axis = np.cross(a, b)
-    s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * _perpendicular(a)).as_matrix()
-    return Rotation.from_rotvec(axis / s * np.arctan2(s, c)).as_matrix()
-
-
-def _perpendicular(a: np.ndarray) -> np.ndarray:
-    e = np.eye(3)[int(np.argmin(np.abs(a)))]
-    v = np.cross(a, e)
-    return v / np.linalg.norm(v)
 
 
 def tilt_information(sigma_rad: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.registration.aligner import ROTATION_KEPT, Aligner
-from tofmap.registration.methods import blend_se3
+from tofmap.rigid import blend_se3
 
 
 def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
