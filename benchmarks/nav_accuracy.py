@@ -45,7 +45,8 @@ from scipy.spatial.transform import Rotation
 from tofmap.evaluation.attitude import AttitudeError, align, attitude_error
 from tofmap.evaluation.navigation import overlap, position_error
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import NavResult, estimate_navigation
+from tofmap.nav.estimate import estimate_navigation
+from tofmap.nav.inputs import NavResult
 from tofmap.nav.filters import iir_lowpass, moving_average
 from tofmap.read.recording import Recording, open_recording
 from tofmap.trajectory import Trajectory

@@ -16,7 +16,8 @@ from tofmap.evaluation.attitude import align, attitude_error
 from tofmap.nav import attitude as att
 from tofmap.nav.calibration import Calibration, calibrate_still, detect_still, fit_hard_iron
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import estimate_navigation, firmware_attitude
+from tofmap.nav.complementary import firmware_attitude
+from tofmap.nav.estimate import estimate_navigation
 from tofmap.nav.fit import Hold, fit_to_holds
 from tofmap.read.recording import open_recording
 from tofmap.sim import SimConfig, simulate

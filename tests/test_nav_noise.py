@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from tofmap.nav.calibration import Calibration, SensorCalibration
-from tofmap.nav.noise import NavNoise, burst_sigma, noise_stats, white_sigma
+from tofmap.nav.noise import NavNoise
+from tofmap.nav.still_stats import burst_sigma, noise_stats, white_sigma
 
 
 def _bursty(rng, n=6000, sigma=1.0, burst_sigma=20.0, bursts=4, length=200):

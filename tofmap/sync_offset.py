@@ -268,7 +268,7 @@ def estimate_time_offset(rec, nav=None, config: TimeOffsetConfig | None = None, 
     (outliers, still calibration or ``calibration``) here. ``registration`` (a
     RegistrationConfig) sets the frame preparation and ICP of the odometry."""
     from tofmap.nav.config import NavConfig
-    from tofmap.nav.estimate import prepare
+    from tofmap.nav.inputs import prepare
 
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames: the clock offset needs them", path=rec.path)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from tofmap.graph.information import point_to_plane_information
 from tofmap.graph.loops import LoopConfig, LoopResult, find_candidates, verify
 from tofmap.graph.walls import WallConfig, wall_edges
-from tofmap.nav.estimate import NavResult
+from tofmap.nav.inputs import NavResult
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import DEGENERATE_EIGEN
 from tofmap.rigid import twist

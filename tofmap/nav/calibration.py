@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
-from tofmap.nav.noise import noise_stats
+from tofmap.nav.still_stats import noise_stats
 from tofmap.nav.outliers import replace_outliers
 from tofmap.units import STANDARD_GRAVITY
 
@@ -39,7 +39,7 @@ class SensorCalibration:
     """One sensor, per axis: bias (subtracted before fusion), noise std, white-noise
     density (unit/√Hz), bias instability, and the range seen (min, max); the noise std
     and density with the bursts of larger noise the robust ones leave out
-    (``tofmap.nav.noise.burst_sigma``; empty in files written before they were kept)."""
+    (``tofmap.nav.still_stats.burst_sigma``; empty in files written before they were kept)."""
 
     bias: list[float]
     noise_std: list[float]

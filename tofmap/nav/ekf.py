@@ -1,5 +1,5 @@
 """Error-state extended Kalman filter (ESKF) with Rauch–Tung–Striebel smoothing: the
-alternative to the complementary filters of ``tofmap.nav.estimate``.
+alternative to the complementary filters of ``tofmap.nav.complementary``.
 
 Nominal state: attitude R_WB (3 × 3), world velocity v_W (m/s), world position p_W (m),
 gyro bias b_g (rad/s, body) and accelerometer bias b_a (m/s², body). Error state
@@ -42,8 +42,9 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.nav import attitude as att
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
-                                 odometry_accel_world, complementary_estimate)
+from tofmap.nav.complementary import complementary_estimate
+from tofmap.nav.inputs import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
+                               odometry_accel_world)
 from tofmap.rigid import skew, so3_exp, so3_log
 from tofmap.units import STANDARD_GRAVITY
 

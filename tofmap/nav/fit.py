@@ -16,7 +16,8 @@ from tofmap.errors import TofmapError
 from tofmap.nav import attitude as att
 from tofmap.nav.calibration import Calibration, fit_hard_iron
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import complementary_estimate, prepare
+from tofmap.nav.complementary import complementary_estimate
+from tofmap.nav.inputs import prepare
 from tofmap.read.navdata_text import NavData
 
 X_GRID = (0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02)

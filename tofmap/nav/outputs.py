@@ -13,7 +13,7 @@ from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.evaluation.navigation import evaluate_navigation
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import NavResult
+from tofmap.nav.inputs import NavResult
 from tofmap.read.recording import Recording
 from tofmap.trajectory import Trajectory, write_tum
 

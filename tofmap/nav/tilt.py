@@ -32,8 +32,8 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import NavInputs, NavResult, segments_between_gaps
 from tofmap.nav.filters import iir_lowpass
+from tofmap.nav.inputs import NavInputs, NavResult, segments_between_gaps
 from tofmap.read.navdata_text import NavData
 from tofmap.units import STANDARD_GRAVITY
 

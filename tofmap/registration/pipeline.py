@@ -25,7 +25,8 @@ from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
-from tofmap.nav.estimate import NavResult, estimate_navigation
+from tofmap.nav.estimate import estimate_navigation
+from tofmap.nav.inputs import NavResult
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
