@@ -170,7 +170,8 @@ def run_one(spec: dict) -> None:
         from tofmap.export import write_point_cloud
         from tofmap.frames.prepare import prepare_frame
         from tofmap.mapping.voxel_map import VoxelMap
-        from tofmap.registration.pipeline import MapConfig, tsdf_for
+        from tofmap.mapping.build import tsdf_for
+        from tofmap.registration.pipeline import MapConfig
 
         rec = _open(spec)
         traj, idx = camera_trajectory(rec)

@@ -194,7 +194,8 @@ def test_false_loop_is_rejected_and_true_loops_kept(loop):
 
 @pytest.mark.slow
 def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
-    from tofmap.graph.run import graph_frames, optimise_run, rebuild_map
+    from tofmap.graph.run import graph_frames, optimise_run
+    from tofmap.mapping.build import rebuild_map
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, register_recording
 

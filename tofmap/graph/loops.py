@@ -19,6 +19,7 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.graph.information import point_to_plane_information
+from tofmap.mapping.clouds import merged_at_poses
 from tofmap.registration.icp import Fit, IcpConfig, Open3dPointToPlane, Stage
 
 reg = o3d.pipelines.registration
@@ -130,12 +131,8 @@ def segment_cloud(k: int, poses: np.ndarray, clouds: list[o3d.geometry.PointClou
     """Keyframe k's cloud with its ``cfg.segment`` neighbours either side, in camera k's
     frame (placed by the estimate), voxelised."""
     inv = np.linalg.inv(poses[k])
-    merged = o3d.geometry.PointCloud()
-    for m in range(max(0, k - cfg.segment), min(len(clouds), k + cfg.segment + 1)):
-        merged += o3d.geometry.PointCloud(clouds[m]).transform(inv @ poses[m])
-    merged = merged.voxel_down_sample(cfg.segment_voxel_m)
-    merged.normalize_normals()
-    return merged
+    near = range(max(0, k - cfg.segment), min(len(clouds), k + cfg.segment + 1))
+    return merged_at_poses([clouds[m] for m in near], [inv @ poses[m] for m in near], cfg.segment_voxel_m)
 
 
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,

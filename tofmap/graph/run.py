@@ -1,6 +1,6 @@
 """The pose graph on a registration run: ``optimise_run`` takes what
 ``register_recording`` returned (with the keyframes it kept, or the recording, whose
-frames are then re-read for the keyframes), ``rebuild_map`` re-reads and re-prepares
+frames are then re-read for the keyframes), ``tofmap.mapping.build.rebuild_map`` re-reads and re-prepares
 every frame and maps it at the corrected poses (the registration keeps only two
 segments of frames in memory).
 ``register_to_folder`` is what ``tofmap register`` runs: the clock offset, the
@@ -15,24 +15,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from tofmap.atomic import atomic_write_text
 from tofmap.errors import TofmapError
-from tofmap.frames.prefetch import PreparedFrames
-from tofmap.frames.prepare import prepare_frame
 from tofmap.graph.keyframes import KeyframeCollector, prepared_keyframes, select_keyframes
 from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
 from tofmap.graph.walls import wall_search_points
-from tofmap.mapping.mesh import TsdfMesher
-from tofmap.mapping.voxel_map import VoxelMap
+from tofmap.mapping.build import rebuild_map, remap_worker
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
 from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, navigation_kind,
-                                          register_recording, write_run)
+from tofmap.registration.pipeline import MapConfig, RegistrationRun, navigation_kind, register_recording, write_run
 from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
 from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
 
@@ -112,55 +107,6 @@ def graph_frames(frames: pd.DataFrame, before: np.ndarray, result: GraphResult) 
     out["graph_correction_m"] = np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1)
     out["graph_correction_deg"] = np.degrees(Rotation.from_matrix(delta[:, :3, :3]).magnitude())
     return out
-
-
-#: in mapping every REMAP_IN_CALLER-th frame is prepared in the caller's process and the
-#: others by the worker process: the worker's share of reading and preparing is then about
-#: the caller's share plus its integration into the map, so both cores stay busy
-REMAP_IN_CALLER = 3
-
-
-def remap_worker(rec: Recording, reg_cfg: RegistrationConfig | None = None) -> PreparedFrames:
-    """The frame-preparation worker of ``rebuild_map`` (its frames, without the
-    registration's clouds), which may be started ahead so that its start-up overlaps other
-    work: in a worker process, every frame but each REMAP_IN_CALLER-th (the caller
-    prepares those); where it would be a thread (short recordings, frame sources that
-    cannot be pickled), every frame, as the caller must then not read frames itself."""
-    reg_cfg = reg_cfg or RegistrationConfig()
-    frame_cfg = replace(reg_cfg.frames, clouds=False)
-    n = 0 if rec.frames is None else len(rec.frames)
-    worker = PreparedFrames(rec.frames, frame_cfg,
-                            indices=[k for k in range(n) if k % REMAP_IN_CALLER != REMAP_IN_CALLER - 1])
-    if not worker.in_process:
-        worker.close()
-        worker = PreparedFrames(rec.frames, frame_cfg)
-    return worker
-
-
-def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig | None = None,
-                reg_cfg: RegistrationConfig | None = None, progress: bool = False,
-                worker: PreparedFrames | None = None) -> tuple[VoxelMap, TsdfMesher | None, list[str]]:
-    """The voxel map and mesher of every frame of ``rec`` re-prepared (``reg_cfg.frames``)
-    and integrated at ``poses`` (N, 4, 4, T_WC), as the registration maps them (organised
-    frames without the registration's clouds: the map uses the kept points only); and
-    notes. ``worker``: ``remap_worker(rec, reg_cfg)`` started earlier (closed here)."""
-    map_cfg = map_cfg or MapConfig()
-    reg_cfg = reg_cfg or RegistrationConfig()
-    n = 0 if rec.frames is None else len(rec.frames)
-    with worker if worker is not None else remap_worker(rec, reg_cfg) as frames:
-        if n != len(poses):
-            raise TofmapError(f"{len(poses)} poses for {n} frames", path=rec.path)
-        notes: list[str] = []
-        vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
-        frame_cfg = replace(reg_cfg.frames, clouds=False)
-        from_worker, served = iter(frames), set(frames.order)
-        for k in tqdm(range(n), desc="mapping", unit="frame", disable=not progress, mininterval=0.5):
-            prepared = next(from_worker, None) if k in served else prepare_frame(rec.frames[k], frame_cfg)
-            if prepared is None or prepared.index != k:
-                raise RuntimeError(f"the mapping worker returned frame "
-                                   f"{None if prepared is None else prepared.index} for frame {k}")
-            integrate([prepared], poses[k:k + 1])
-    return vmap, mesher, notes
 
 
 def keyframe_collector(cfg: GraphConfig | None = None) -> KeyframeCollector:

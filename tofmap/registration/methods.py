@@ -40,6 +40,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
+from tofmap.mapping.clouds import merged_at_poses
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Aligner, Alignment
 from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
@@ -110,11 +111,7 @@ class LocalMap:
 
     def cloud(self) -> o3d.geometry.PointCloud:
         if self._merged is None:
-            merged = o3d.geometry.PointCloud()
-            for _, c in self.items:
-                merged += c
-            self._merged = merged.voxel_down_sample(self.voxel)
-            self._merged.normalize_normals()  # voxel averaging shortens them
+            self._merged = merged_at_poses([c for _, c in self.items], None, self.voxel)
         return self._merged
 
 

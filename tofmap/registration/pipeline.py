@@ -20,7 +20,8 @@ from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.export import las_intensity, write_las, write_meshes, write_point_cloud
 from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
-from tofmap.frames.prepare import PreparedFrame, pixel_stride
+from tofmap.frames.prepare import PreparedFrame
+from tofmap.mapping.build import MapConfig, map_model
 from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
@@ -36,33 +37,6 @@ from tofmap.trajectory import Trajectory, write_kitti, write_tum
 
 if TYPE_CHECKING:
     from tofmap.graph.keyframes import KeyframeCollector
-
-
-@dataclass
-class MapConfig:
-    """The model: the point map ("tsdf": the surface points of a TSDF fused from the
-    organised frames; "voxel": voxel means; unorganised frames always give a voxel map)
-    and the mesh ("tsdf" from the same TSDF, "poisson" from the point map, or "none").
-
-    The TSDF averages each surface's range noise along the rays over every frame that
-    sees it, where a voxel map keeps the noise's spread (with the true poses the
-    simulated workspace's walls are 0.3–0.9 cm RMS from a plane in the TSDF map, 1.9–3.2 cm
-    in 2 cm voxel means). 3 cm voxels: a Pico Flexx pixel spans 1.5–2 cm at 3–4 m and its
-    range noise reaches σ ≈ 2 cm there, so finer voxels add cost (2 cm: 3–6× the
-    integration time) and little detail; the 9 cm truncation (3 voxels) exceeds the
-    noise's ±2σ, so one surface's samples fall into one zero crossing.
-
-    ``las``: the point map also for surveying tools, with the frames' mean amplitude as
-    intensity: "laz" (map.laz, ~6 bytes a point), "las" (map.las, 30 bytes a point) or
-    "none"."""
-
-    map: str = "tsdf"
-    voxel_m: float = 0.02
-    min_voxel_count: int = 1
-    mesh: str = "tsdf"
-    tsdf_voxel_m: float = 0.03
-    tsdf_trunc_m: float = 0.09
-    las: str = "laz"
 
 
 @dataclass
@@ -141,47 +115,6 @@ def tilt_prior_poses(rec: Recording, time_offset_s: float, max_gap_s: float):
     sigma = np.interp(rec.frames.timestamps - time_offset_s, nav.states["t"].to_numpy(),
                       nav.states["tilt_sigma_rad"].to_numpy())
     return nav, T_WC, covered, tilt_information(sigma)
-
-
-def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> TsdfMesher | None:
-    """The TSDF that takes ``rec``'s prepared frames (thinned as ``cfg.frames`` thins
-    them), with the layout's own intrinsics or the recording's camera, fusing the
-    amplitude where it is the point map and the first frame has one; None for
-    unorganised frames."""
-    first = rec.frames[0]
-    if not first.organised:
-        return None
-    kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m,
-              stride=pixel_stride(first.shape, cfg.frames.max_pixels), amplitude=map_cfg.map == "tsdf" and first.amplitude is not None)
-    if hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
-        intr = rec.frames.intrinsics()
-        h, w = first.shape
-        return TsdfMesher(intr["fx"], intr["fy"], intr["cx"], intr["cy"], w, h, **kw)
-    return TsdfMesher.for_camera(rec.camera, **kw)
-
-
-def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes: list[str]):
-    """An empty point map (voxel map, or None when the map is the TSDF's surface) and
-    TSDF mesher (or None) for ``rec``, and ``integrate(frames, poses)`` that adds prepared
-    frames at their poses T_WC (with their amplitude) to both."""
-    if map_cfg.map not in ("tsdf", "voxel"):
-        raise TofmapError(f"unknown map '{map_cfg.map}'; known: tsdf, voxel")
-    if map_cfg.las not in ("laz", "las", "none"):
-        raise TofmapError(f"unknown LAS output '{map_cfg.las}'; known: laz, las, none")
-    mesher = None
-    if map_cfg.mesh == "tsdf" or map_cfg.map == "tsdf":
-        mesher = tsdf_for(rec, cfg, map_cfg)
-        if mesher is None:
-            notes.append("unorganised frames: no TSDF (the map is a voxel map, no TSDF mesh)")
-    vmap = VoxelMap(map_cfg.voxel_m) if mesher is None or map_cfg.map == "voxel" else None
-
-    def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
-        for f, T in zip(frames, poses):
-            if vmap is not None:
-                vmap.integrate(f.points @ T[:3, :3].T + T[:3, 3], amplitude=f.point_amplitude)
-            if mesher is not None:
-                mesher.integrate(f.xyz, T, f.amplitude)
-    return vmap, mesher, integrate
 
 
 def registration_timing(build_map: bool) -> str:

@@ -8,18 +8,14 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from tofmap.mapping.clouds import merged_at_poses
 from tofmap.registration.aligner import ROTATION_KEPT, Aligner
 from tofmap.rigid import blend_se3
 
 
 def merged_cloud(clouds: list[o3d.geometry.PointCloud], poses: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
     """Camera-frame clouds placed by their poses (world), merged and voxelised."""
-    merged = o3d.geometry.PointCloud()
-    for c, T in zip(clouds, poses):
-        merged += o3d.geometry.PointCloud(c).transform(T)
-    merged = merged.voxel_down_sample(voxel)
-    merged.normalize_normals()  # voxel averaging shortens them
-    return merged
+    return merged_at_poses(clouds, poses, voxel)
 
 
 def stitch_correction(prev_clouds: list[o3d.geometry.PointCloud], prev_poses: np.ndarray,
