@@ -15,11 +15,12 @@ from scipy.spatial.transform import Rotation
 from tofmap.demo import camera_trajectory
 from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_organised, knn_denoise_points, \
     organised_normals, prepare_frame
+from tofmap.nav.priors import navigation_camera_poses
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
 from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig, register_frames
-from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
+from tofmap.registration.pipeline import MapConfig, register_recording
 from tofmap.rigid import blend_se3
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at

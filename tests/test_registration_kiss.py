@@ -19,9 +19,9 @@ from tofmap.demo import camera_trajectory  # noqa: E402
 from tofmap.evaluation.trajectory import ate  # noqa: E402
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame  # noqa: E402
 from tofmap.nav.estimate import estimate_navigation  # noqa: E402
+from tofmap.nav.priors import navigation_camera_poses  # noqa: E402
 from tofmap.read.recording import open_recording  # noqa: E402
 from tofmap.registration.kiss import kiss_config, kiss_register  # noqa: E402
-from tofmap.registration.pipeline import navigation_camera_poses  # noqa: E402
 from tofmap.sim import simulate  # noqa: E402
 from tofmap.trajectory import Trajectory  # noqa: E402
 

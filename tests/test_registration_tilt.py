@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame
+from tofmap.nav.priors import tilt_information
 from tofmap.nav.tilt import estimate_tilt, up_rotation
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
@@ -137,7 +138,7 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
 
 
 def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position():
-    from tofmap.registration.methods import Registrar, _towards, tilt_information
+    from tofmap.registration.methods import Registrar, _towards
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -158,7 +159,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
 
 
 def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
-    from tofmap.registration.methods import _towards, tilt_information
+    from tofmap.registration.methods import _towards
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -181,7 +182,7 @@ def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
 def test_the_guess_weighs_the_constant_velocity_guess_against_the_prior_by_their_variances():
     """σ_cv² / (σ_cv² + σ_prior²) of the way to the prior's tilt: wholly before any
     frame is registered and where the tilt is kept exactly."""
-    from tofmap.registration.methods import Registrar, tilt_information
+    from tofmap.registration.methods import Registrar
 
     sigma = 0.05
     info = tilt_information(np.array([sigma]))
@@ -219,7 +220,7 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
             return super().align(source, target, init, **kw)
 
     reg = methods.Registrar(cfg, prior, np.ones(len(frames), bool), lambda f, p: None,
-                            methods.tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
+                            tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
     reg.set_frame_period(float(np.median(np.diff(t))))
     for f in frames:
         reg.add(f)

@@ -142,7 +142,8 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     files written and listed, and the report shows the loop closures."""
     from tofmap.graph.run import register_to_folder
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, navigation_camera_poses
+    from tofmap.nav.priors import navigation_camera_poses
+    from tofmap.registration.pipeline import MapConfig
 
     rec = simulated_wiggle(tmp_path / "rec", -0.06, seed=28)
     out = tmp_path / "out"

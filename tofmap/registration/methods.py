@@ -382,15 +382,6 @@ def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: f
     return out
 
 
-def tilt_information(sigma_rad: np.ndarray) -> np.ndarray:
-    """(N, 6, 6) information of a tilt-only prior: 1/σ² on the rotations about the
-    world's horizontal axes x and y, nothing on yaw and translation."""
-    sigma = np.asarray(sigma_rad, dtype=float)
-    out = np.zeros((len(sigma), 6, 6))
-    out[:, 0, 0] = out[:, 1, 1] = 1.0 / sigma ** 2
-    return out
-
-
 def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
                     cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
     """Poses (N, 4, 4) T_WC and one diagnostics row per frame, for frames in memory."""

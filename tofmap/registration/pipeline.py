@@ -30,9 +30,10 @@ from tofmap.nav.estimate import estimate_navigation
 from tofmap.nav.inputs import NavResult
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
+from tofmap.nav.priors import navigation_camera_poses, tilt_prior_poses
 from tofmap.read.recording import Recording
 from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
-from tofmap.sync import Coverage, format_runs, index_runs, nav_poses_at
+from tofmap.sync import Coverage, format_runs, index_runs
 from tofmap.trajectory import Trajectory, write_kitti, write_tum
 
 if TYPE_CHECKING:
@@ -90,31 +91,6 @@ def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
               comment="tofmap navigation: world <- body, navdata clock")
     write_states(out / "nav_states.csv", nav)
     return ["nav_trajectory.tum", "nav_states.csv"]
-
-
-def navigation_camera_poses(rec: Recording, nav: NavResult, time_offset_s: float, max_gap_s: float):
-    """Navigation camera poses T_WC = T_WB · T_BC at the frame times, and the covered mask."""
-    T_WB, covered = nav_poses_at(nav.states, rec.frames.timestamps, time_offset_s, max_gap_s)
-    return T_WB @ rec.camera.T_body_camera, covered
-
-
-def tilt_prior_poses(rec: Recording, time_offset_s: float, max_gap_s: float):
-    """An accelerometer-only prior (``tofmap.nav.tilt``) at the frame times: the tilt
-    estimate, camera poses T_WC (tilt only: yaw arbitrary, position at the origin),
-    the covered mask and the per-frame information (tilt only). Camera-axis
-    accelerometers (TUM) are the camera; body-axis ones go through the mounting."""
-    from tofmap.nav.tilt import estimate_tilt
-    from tofmap.registration.methods import tilt_information
-
-    nav = estimate_tilt(rec.navdata)
-    states = nav.states.assign(x=0.0, y=0.0, z=0.0)  # position unknown: the origin
-    T_WS, covered = nav_poses_at(states, rec.frames.timestamps, time_offset_s, max_gap_s)
-    T_SC = rec.camera.T_body_camera if rec.navdata.axes == "body" else np.eye(4)
-    T_WC = T_WS @ T_SC
-    T_WC[:, :3, 3] = 0.0
-    sigma = np.interp(rec.frames.timestamps - time_offset_s, nav.states["t"].to_numpy(),
-                      nav.states["tilt_sigma_rad"].to_numpy())
-    return nav, T_WC, covered, tilt_information(sigma)
 
 
 def registration_timing(build_map: bool) -> str:
