@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from tofmap.errors import TofmapError
 from tofmap.frames.prepare import FramePrepConfig, prepare_frame
+from tofmap.nav.priors import tilt_information
 from tofmap.nav.tilt import estimate_tilt, up_rotation
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
@@ -19,6 +20,7 @@ from tofmap.registration.aligner import EXACT_INFORMATION
 from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.pipeline import MapConfig, register_recording
+from tofmap.rigid import tilt_angle
 from tofmap.sim import SimConfig, simulate
 from tofmap.trajectory import read_tum
 
@@ -136,7 +138,7 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
 
 
 def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position():
-    from tofmap.registration.methods import Registrar, _towards, tilt_information
+    from tofmap.registration.methods import Registrar, _towards
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -157,7 +159,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
 
 
 def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
-    from tofmap.registration.methods import _towards, tilt_angle, tilt_information
+    from tofmap.registration.methods import _towards
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -180,7 +182,7 @@ def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
 def test_the_guess_weighs_the_constant_velocity_guess_against_the_prior_by_their_variances():
     """σ_cv² / (σ_cv² + σ_prior²) of the way to the prior's tilt: wholly before any
     frame is registered and where the tilt is kept exactly."""
-    from tofmap.registration.methods import Registrar, tilt_information
+    from tofmap.registration.methods import Registrar
 
     sigma = 0.05
     info = tilt_information(np.array([sigma]))
@@ -218,12 +220,12 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
             return super().align(source, target, init, **kw)
 
     reg = methods.Registrar(cfg, prior, np.ones(len(frames), bool), lambda f, p: None,
-                            methods.tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
+                            tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
     reg.set_frame_period(float(np.median(np.diff(t))))
     for f in frames:
         reg.add(f)
     poses = reg.finish()
-    deg = lambda a, b: np.degrees(methods.tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
+    deg = lambda a, b: np.degrees(tilt_angle(a[:3, :3], b[:3, :3]))  # noqa: E731
     assert deg(seen[0], prior[1]) < 1e-6  # frame 1: no history yet, the prior's tilt
     to_prior = [deg(g, prior[k]) for k, g in enumerate(seen, 1)][5:]
     assert min(to_prior) > 2.0, min(to_prior)  # measured: 3.6–4.4°
