@@ -18,7 +18,8 @@ from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
 from tofmap.registration.icp import IcpConfig, icp
-from tofmap.registration.methods import RegistrationConfig, blend_se3, register_frames
+from tofmap.registration.methods import RegistrationConfig, blend_se3
+from tofmap.registration.registrar import register_frames
 from tofmap.registration.pipeline import MapConfig, navigation_camera_poses, register_recording
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at
@@ -398,7 +399,7 @@ def test_large_frames_are_thinned_to_the_pixels_registration_needs():
 
 
 def test_local_map_frames_are_spaced_in_time():
-    from tofmap.registration.methods import Registrar
+    from tofmap.registration.registrar import Registrar
 
     for period, every in ((0.2, 1), (1 / 30, 6), (0.5, 1)):
         reg = Registrar(RegistrationConfig(method=3), None, None, lambda frames, poses: None)

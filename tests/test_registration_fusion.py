@@ -129,7 +129,8 @@ def test_fused_method_4_does_not_accumulate_icps_translation_drift(turn):
     kept: method 4 before the fusion) drifts with ICP's frame-to-map bias."""
     from tofmap.evaluation.run import body_to_camera
     from tofmap.nav.noise import NavNoise
-    from tofmap.registration.methods import Registrar, RegistrationConfig
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.registrar import Registrar
     from tofmap.trajectory import read_tum
 
     rec, frames = turn
@@ -194,7 +195,8 @@ def test_the_innovation_gate_rejects_a_confident_icp_far_beyond_the_navigation()
 def test_the_gate_keeps_the_navigation_in_method_4(box):
     """In the Registrar a gated frame takes the navigation's relative motion, flagged."""
     from tofmap.nav.noise import NavNoise
-    from tofmap.registration.methods import GATED_SOURCE, Registrar, RegistrationConfig
+    from tofmap.registration.methods import GATED_SOURCE, RegistrationConfig
+    from tofmap.registration.registrar import Registrar
 
     class Frame:                                                   # the PreparedFrame fields method 4 reads
         def __init__(self, t, cloud):

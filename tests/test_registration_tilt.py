@@ -136,7 +136,8 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
 
 
 def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position():
-    from tofmap.registration.methods import Registrar, _towards, tilt_information
+    from tofmap.registration.methods import _towards, tilt_information
+    from tofmap.registration.registrar import Registrar
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -152,7 +153,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
     for mode in ("fuse", "keep", "guess"):  # the first frame starts from that guess in every mode
         reg = Registrar(RegistrationConfig(method=4, tilt_prior=mode), np.stack([prior]), np.array([True]),
                         lambda f, p: None, tilt_information(np.array([0.05])))
-        used = reg._prior_information(info)
+        used = reg.method._prior_information(info)
         assert (np.count_nonzero(used) == 0) == (mode == "guess")
 
 
@@ -180,7 +181,8 @@ def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
 def test_the_guess_weighs_the_constant_velocity_guess_against_the_prior_by_their_variances():
     """σ_cv² / (σ_cv² + σ_prior²) of the way to the prior's tilt: wholly before any
     frame is registered and where the tilt is kept exactly."""
-    from tofmap.registration.methods import Registrar, tilt_information
+    from tofmap.registration.methods import tilt_information
+    from tofmap.registration.registrar import Registrar
 
     sigma = 0.05
     info = tilt_information(np.array([sigma]))
@@ -189,8 +191,8 @@ def test_the_guess_weighs_the_constant_velocity_guess_against_the_prior_by_their
                                 ("fuse", 0.0, 0.0), ("guess", sigma ** 2, 0.5), ("keep", 0.0, 1.0)]:
         reg = Registrar(RegistrationConfig(method=4, tilt_prior=mode), poses, np.array([True]), lambda f, p: None,
                         info)
-        reg.cv_tilt_var = var
-        assert reg._guess_fraction(info[0]) == pytest.approx(expected), (mode, var)
+        reg.method.cv_tilt_var = var
+        assert reg.method._guess_fraction(info[0]) == pytest.approx(expected), (mode, var)
 
 
 def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only):
@@ -199,6 +201,8 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
     of that: after the first frames ICP starts (almost) from the constant-velocity guess,
     not from the prior; the result stays within ICP's own accuracy of the true tilt."""
     import tofmap.registration.methods as methods
+    from tofmap.registration.icp import Open3dPointToPlane
+    from tofmap.registration.registrar import Registrar
 
     full, _ = accel_only
     rec = open_recording(full)
@@ -212,12 +216,12 @@ def test_a_noisy_tilt_prior_leaves_the_guess_where_the_motion_puts_it(accel_only
     seen = []
     cfg = RegistrationConfig(method=4)
 
-    class Spy(methods.Open3dPointToPlane):
+    class Spy(Open3dPointToPlane):
         def align(self, source, target, init, **kw):
             seen.append(init.copy())
             return super().align(source, target, init, **kw)
 
-    reg = methods.Registrar(cfg, prior, np.ones(len(frames), bool), lambda f, p: None,
+    reg = Registrar(cfg, prior, np.ones(len(frames), bool), lambda f, p: None,
                             methods.tilt_information(np.full(len(frames), np.radians(4.0))), aligner=Spy(cfg.icp))
     reg.set_frame_period(float(np.median(np.diff(t))))
     for f in frames:

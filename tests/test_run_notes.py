@@ -15,7 +15,8 @@ from tofmap.cli import main
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import open_recording
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import MapConfig, kiss_source, register_recording, write_run
+from tofmap.registration.kiss import kiss_source
+from tofmap.registration.pipeline import MapConfig, register_recording, write_run
 from tofmap.sim import simulate
 
 FRAMES = 24

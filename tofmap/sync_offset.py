@@ -108,7 +108,8 @@ def odometry_body_rotations(rec, registration=None, progress: bool = False) -> t
     from dataclasses import replace
 
     from tofmap.frames.prepare import prepare_frame
-    from tofmap.registration.methods import RegistrationConfig, register_frames
+    from tofmap.registration.methods import RegistrationConfig
+    from tofmap.registration.registrar import register_frames
 
     cfg = replace(registration or RegistrationConfig(), method=3, stitch=False)
     n = len(rec.frames)

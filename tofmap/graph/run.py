@@ -30,7 +30,7 @@ from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
 from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
-from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.methods import RegistrationConfig, method_class
 from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, navigation_kind,
                                           register_recording, write_run)
 from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
@@ -85,11 +85,12 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
 
 def vertical_known(run: RegistrationRun, reg_cfg: RegistrationConfig) -> bool | str:
     """True where the run's poses keep the world's z up (the wall search needs it), else
-    why not: a navigation with tilt whose tilt the registration keeps or fuses (methods
-    1, 2 and 4 with the open3d backend; method 3's and KISS-ICP's tilt is ICP's own)."""
+    why not: a navigation with tilt whose tilt the registration keeps or fuses (a method
+    that ``keeps_vertical``, 1, 2 and 4, with the open3d backend; method 3's and
+    KISS-ICP's tilt is ICP's own)."""
     if run.nav is None or "tilt" not in run.nav.known:
         return "no navigation tilt: the world's vertical is unknown"
-    if reg_cfg.method == 3 or reg_cfg.backend != "open3d":
+    if not method_class(reg_cfg.method).keeps_vertical or reg_cfg.backend != "open3d":
         return f"method {reg_cfg.method} with {reg_cfg.backend}: the poses' tilt is ICP's"
     return True
 

@@ -27,6 +27,12 @@ prediction is kept for that frame.
 Poses: KISS-ICP runs in its own frame (first frame at identity); the returned camera
 poses T_WC (camera → world, metres) are that trajectory put on the first prior
 (``priors[0]``), or on identity without priors.
+
+As the registration backend (``tofmap register --backend kiss-icp``), ``KissIcp`` is a
+registration method object (``tofmap.registration.methods.RegistrationMethod``) wrapping
+method 3 or 4: the frame loop (``tofmap.registration.registrar.Registrar``) drives it like
+any method, and it keeps its own map (``own_map``: no local map, no segment stitching,
+each pose final at once).
 """
 from __future__ import annotations
 
@@ -34,6 +40,8 @@ from typing import Iterable
 
 import numpy as np
 from tqdm import tqdm
+
+from tofmap.registration.methods import FrameStep, RegistrationMethod
 
 
 def kiss_config(max_range: float = 4.0, min_range: float = 0.1, voxel_size: float | None = None,
@@ -115,3 +123,52 @@ def kiss_register(frames: Iterable, priors: np.ndarray | None = None, voxel_size
     total = len(frames) if hasattr(frames, "__len__") else None
     poses = [odo.add(f) for f in tqdm(frames, total=total, desc="KISS-ICP", unit="frame", disable=not progress)]
     return np.stack(poses) if poses else np.empty((0, 4, 4))
+
+
+class KissIcp(RegistrationMethod):
+    """``method`` (one that the kiss-icp backend serves: ``kiss_prediction`` not None) run by
+    KISS-ICP's odometry (``KissOdometry``) on each prepared frame's points. With the
+    prediction "navigation" its priors are the navigation's camera poses ``nav_T_WC``
+    (N, 4, 4, T_WC) where ``covered`` (NaN elsewhere: KISS-ICP's own prediction there);
+    without, KISS-ICP's frame is put on the navigation's first pose where it covers frame
+    0. Ranges (m) as the frame preparation's."""
+
+    stitches = False
+    own_map = True
+    keeps_vertical = False
+
+    def __init__(self, method: RegistrationMethod, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
+                 max_range: float, min_range: float):
+        super().__init__(method.cfg)
+        self.method = method
+        self.number, self.name, self.navigation = method.number, method.name, method.navigation
+        self.kiss_prediction = method.kiss_prediction
+        self.covered = covered
+        # frames the navigation does not cover get no prior (NaN: KISS-ICP keeps its own prediction there)
+        self.priors = np.where(covered[:, None, None], nav_T_WC, np.nan) \
+            if method.kiss_prediction == "navigation" else None
+        origin = None
+        if self.priors is None and nav_T_WC is not None and covered[0]:  # start in the navigation's world
+            origin = nav_T_WC[0]
+        self.odometry = KissOdometry(self.priors, max_range=max_range, min_range=min_range, origin=origin)
+
+    def first_pose(self, frame, nav: np.ndarray | None, covered: bool) -> tuple[np.ndarray, str]:
+        return self.odometry.add(frame), kiss_source(self.priors, self.covered, 0)
+
+    def register(self, step: FrameStep, align) -> tuple[np.ndarray, str, None]:
+        return self.odometry.add(step.frame), kiss_source(self.priors, self.covered, step.k), None
+
+    def notes(self, frames) -> list[str]:
+        return ["backend kiss-icp: no degeneracy handling and no segment stitching"]
+
+
+def kiss_source(priors: np.ndarray | None, covered: np.ndarray | None, k: int) -> str:
+    """frames.csv source of KISS-ICP's frame k: with the navigation's prior where it had
+    one (the first frame: placed on it; later ones: the relative motion from frame k − 1,
+    both covered), else KISS-ICP's own constant-velocity prediction: "no navigation" for
+    an uncovered frame, "no navigation motion" for a covered one after an uncovered one."""
+    if priors is None:
+        return "kiss-icp"
+    if not covered[k]:
+        return "kiss-icp (no navigation)"
+    return "kiss-icp (navigation prior)" if k == 0 or covered[k - 1] else "kiss-icp (no navigation motion)"

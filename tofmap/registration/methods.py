@@ -1,17 +1,19 @@
-"""The four registration methods, frame by frame, against a local map.
+"""The four registration methods as objects behind one protocol (``RegistrationMethod``),
+looked up by number in ``METHODS``; the frame loop that asks them is
+``tofmap.registration.registrar.Registrar``.
 
 Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
-- Method 1, navigation only: T_k = N_k (the navigation's camera pose); the navigation
-  must cover every frame.
-- Method 2, weighted: the relative motion is the SE(3) blend of the navigation's
-  N_k−1⁻¹·N_k and the ICP's T_k−1⁻¹·T_k^ICP with weight W_n — rotation by slerp,
-  translation linearly (not the study's element-wise sum of matrices); the ICP runs
+- Method 1, navigation only (``Navigation``): T_k = N_k (the navigation's camera pose);
+  the navigation must cover every frame.
+- Method 2, weighted (``Weighted``): the relative motion is the SE(3) blend of the
+  navigation's N_k−1⁻¹·N_k and the ICP's T_k−1⁻¹·T_k^ICP with weight W_n — rotation by
+  slerp, translation linearly (not the study's element-wise sum of matrices); the ICP runs
   from the constant-velocity guess, as in method 3.
-- Method 3, ICP only: ICP from the constant-velocity guess T_k−1·(T_k−2⁻¹·T_k−1)
+- Method 3, ICP only (``IcpOnly``): ICP from the constant-velocity guess T_k−1·(T_k−2⁻¹·T_k−1)
   (the first frame is placed by the navigation where there is one, else at the origin).
-- Method 4, navigation then ICP: ICP from T_k−1·(N_k−1⁻¹·N_k), its result fused with
-  the navigation's relative motion by their information (the ``Aligner``,
-  ``tofmap.registration.icp``):
+- Method 4, navigation then ICP (``NavigationThenIcp``): ICP from T_k−1·(N_k−1⁻¹·N_k), its
+  result fused with the navigation's relative motion by their information (the
+  ``Aligner``, ``tofmap.registration.icp``):
   the navigation's from its calibrated noise model over the frame interval
   (``tofmap.nav.noise.NavNoise``), ICP's from the point-to-plane normal equations plus
   its systematic frame-to-map error (``IcpConfig``). Where the geometry cannot
@@ -22,12 +24,14 @@ Poses are T_WC (camera → world, 4 × 4) in the navigation world frame.
   With a partial navigation prior (per-frame information on some components only,
   e.g. an accelerometer's tilt: ``tofmap.nav.tilt``) method 4 starts ICP from the
   constant-velocity guess moved toward the prior in the components it knows, by their
-  variances (``Registrar._guess_fraction``: the constant-velocity guess's from its
+  variances (``NavigationThenIcp._guess_fraction``: the constant-velocity guess's from its
   tilt error on the frames before), and fuses
   ICP's result with the prior by their information (``tilt_prior``: "fuse"), keeps
   the prior's components exactly ("keep"), or uses the prior for the guess only
   ("guess"); the other components come from ICP as in method 3.
-ICP registers each frame to a local map of the last frames (world coordinates).
+Methods 2 and 4 register a frame without the navigation's relative motion (it or the
+frame before uncovered) by ICP alone, as method 3. ICP registers each frame to a local
+map of the last frames (world coordinates).
 """
 from __future__ import annotations
 
@@ -41,13 +45,16 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
 from tofmap.nav.noise import NavNoise
-from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Aligner, Alignment
-from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
+from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Alignment
+from tofmap.registration.icp import IcpConfig
 
-METHODS = (1, 2, 3, 4)
 BACKENDS = ("open3d", "kiss-icp")
+#: what a method needs from the navigation (``RegistrationMethod.navigation``): nothing (a
+#: navigation only places the first frame), a full navigation (gyroscope and accelerometer
+#: in body axes), or that or an accelerometer-only tilt prior
+NO_NAVIGATION, FULL_NAVIGATION, FULL_OR_TILT = "none", "full", "full or tilt"
 #: weight of each new frame in the running mean of the constant-velocity guess's tilt error
-#: (``Registrar._guess_fraction``): a memory of about the local map's ten frames
+#: (``NavigationThenIcp._guess_fraction``): a memory of about the local map's ten frames
 CV_TILT_MEMORY = 0.1
 #: frames.csv source of a method-4 frame whose ICP translation the innovation gate refused
 GATED_SOURCE = "nav (icp gated)"
@@ -138,171 +145,233 @@ def frame_row(k: int, frame: PreparedFrame, source: str, res: Alignment | None, 
     return row
 
 
-class Registrar:
-    """Registers frames one at a time (``add``) by ``cfg.method``; every ``cfg.segment``
-    frames the finished segment is stitched to the one before (methods 2–4) and handed,
-    with its final poses, to ``on_final(frames, poses)``; ``finish()`` ends the last.
-    Memory holds two segments of prepared frames at most."""
+@dataclass
+class FrameStep:
+    """What the frame loop knows when frame k ≥ 1 arrives. Poses are T_WC (4 × 4, camera →
+    world, metres) in the navigation's world frame."""
 
-    def __init__(self, cfg: RegistrationConfig, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
-                 on_final: Callable[[list[PreparedFrame], np.ndarray], None],
-                 nav_information: np.ndarray | None = None, nav_noise: NavNoise | None = None,
-                 aligner: Aligner | None = None):
-        """``aligner`` registers frames to the local map and segments to each other (None:
-        ``Open3dPointToPlane(cfg.icp)``). ``nav_information``: (N, 6, 6) information of each navigation camera pose in
-        the world's rotation (1/rad²) and translation (1/m²) components, for a partial
-        prior (method 4 only); None: a full navigation solution (methods 1, 2, 4).
-        ``nav_noise``: the full navigation's noise model (method 4's fusion), usually
-        from its still calibration (``NavNoise.from_calibration``); None: its defaults."""
-        if cfg.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}")
-        if nav_information is not None and cfg.method != 4:
-            raise ValueError("a partial navigation prior serves method 4 only")
-        if cfg.tilt_prior not in ("fuse", "keep", "guess"):
-            raise ValueError(f"tilt_prior must be fuse, keep or guess, not {cfg.tilt_prior!r}")
+    k: int
+    frame: PreparedFrame
+    previous: np.ndarray                 # T_k−1, as registered
+    constant_velocity: np.ndarray        # T_k−1·(T_k−2⁻¹·T_k−1); T_k−1 at k = 1
+    nav: np.ndarray | None               # N_k, the navigation's camera pose (None: no navigation)
+    nav_motion: np.ndarray | None        # N_k−1⁻¹·N_k where the method uses navigation and both are covered
+    covered: bool                        # the navigation covers frame k
+    dt: float                            # s since frame k−1
+
+
+#: ``align(guess, **keywords)``: frame k's ``source`` cloud aligned to the local map from
+#: ``guess`` (T_WC), the keywords ``Aligner.align``'s
+AlignToMap = Callable[..., Alignment]
+
+
+class RegistrationMethod:
+    """One registration method: what the frame loop (``tofmap.registration.registrar``) asks.
+
+    Class attributes: ``number`` and ``name``; ``navigation`` what it needs from the
+    navigation (``NO_NAVIGATION``: none, a navigation only places the first frame;
+    ``FULL_NAVIGATION``: gyroscope and accelerometer in body axes; ``FULL_OR_TILT``: that
+    or an accelerometer-only tilt prior); ``every_frame``: the navigation must cover every
+    frame; ``stitches``: segments are stitched; ``keeps_vertical``: the poses keep the
+    navigation's tilt (the world's z up); ``kiss_prediction``: KISS-ICP's motion
+    prediction when the kiss-icp backend runs it (``"constant velocity"`` or
+    ``"navigation"``; None: the backend does not serve it); ``own_map``: the method keeps
+    its own map (no local map, no segments, each pose final at once).
+
+    Frame 0 is placed by ``first_pose``; frame k ≥ 1 by ``register``: ``guess`` (ICP's
+    initial T_WC), ``prior_information`` (6 × 6 Λ of the guess, 1/rad², 1/m²; None),
+    ``align`` (the aligner's ``Alignment`` against the local map) and ``fuse`` (the
+    pose and frames.csv source from the alignment and the prior)."""
+
+    number: int = 0
+    name: str = ""
+    navigation: str = NO_NAVIGATION
+    every_frame: bool = False
+    stitches: bool = True
+    keeps_vertical: bool = True
+    kiss_prediction: str | None = None
+    own_map: bool = False
+
+    def __init__(self, cfg: RegistrationConfig, nav_information: np.ndarray | None = None,
+                 nav_noise: NavNoise | None = None):
         self.cfg = cfg
-        self.aligner = aligner or Open3dPointToPlane(cfg.icp)
-        self.nav_information = nav_information
-        self.keyframe_every = 1                 # set by ``set_frame_period``
-        self.uses_nav = cfg.method in (1, 2, 4)
-        if self.uses_nav and nav_T_WC is None:
-            raise ValueError(f"method {cfg.method} needs navigation poses")
-        if cfg.method == 1 and covered is not None and not np.all(covered):
-            raise ValueError("method 1 (navigation only) needs the navigation to cover every frame")
-        self.nav, self.covered, self.on_final = nav_T_WC, covered, on_final
-        self.nav_noise = nav_noise or NavNoise()
-        self.gate_noise = self.nav_noise.with_bursts()   # the innovation gate's (``gates_icp``)
-        self.cv_tilt_var: float | None = None   # method 4, partial prior: ``_guess_fraction``
-        self.local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
-        self.poses: list[np.ndarray] = []
-        self.rows: list[dict] = []
-        self.stitches: list[dict] = []
-        self.previous: tuple[list[PreparedFrame], list[int]] | None = None  # last finished segment
-        self.current: list[PreparedFrame] = []
-        self.current_idx: list[int] = []
 
-    def add(self, frame: PreparedFrame) -> None:
-        k = len(self.poses)
-        if k and k % self.cfg.segment == 0:
-            self._close_segment()
-        T, row = self._register(k, frame)
-        row["segment"] = k // self.cfg.segment
-        self.poses.append(T)
-        self.rows.append(row)
-        if k % self.keyframe_every == 0:
-            self.local.add(k, frame.cloud, T)
-        self.current.append(frame)
-        self.current_idx.append(k)
+    @property
+    def stitch_weight(self) -> float:
+        """The share (0–1) of a segment's stitching correction applied, on SE(3)."""
+        return 1.0
+
+    @property
+    def stitch_keeps_rotation(self) -> bool:
+        """Whether stitching corrects the translation only."""
+        return False
 
     @property
     def gates_icp(self) -> bool:
-        """Whether method 4 tests ICP's translation against the full navigation's
+        """Whether ICP's result is tested against the navigation (``innovation_gate``)."""
+        return False
+
+    def first_pose(self, frame: PreparedFrame, nav: np.ndarray | None, covered: bool) -> tuple[np.ndarray, str]:
+        """Frame 0's T_WC and source: the navigation's pose where it covers the frame, else
+        the origin (every method starts in the navigation's world where there is one)."""
+        use = nav is not None and covered
+        return (nav[0].copy() if use else np.eye(4)), ("nav" if use else "origin")
+
+    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+        """Frame k's T_WC, frames.csv source and the alignment (None: no ICP). A method
+        using the navigation registers a frame without its relative motion by ICP alone."""
+        if self.navigation != NO_NAVIGATION and step.nav_motion is None:
+            return icp_alone(step, align, " (no navigation)" if not step.covered else " (no navigation motion)")
+        guess = self.guess(step)
+        info = self.prior_information(step)
+        res = self.align(align, guess, info)
+        T, source = self.fuse(step, guess, info, res)
+        return T, source, res
+
+    def guess(self, step: FrameStep) -> np.ndarray:
+        """ICP's initial guess T_WC: the constant-velocity guess."""
+        return step.constant_velocity
+
+    def prior_information(self, step: FrameStep) -> np.ndarray | None:
+        """Λ (6 × 6) of the guess for the aligner; None: the aligner's result stands alone."""
+        return None
+
+    def align(self, align: AlignToMap, guess: np.ndarray, info: np.ndarray | None) -> Alignment:
+        return align(guess, keep_prior_where_degenerate=False, prior_information=info)
+
+    def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
+             res: Alignment) -> tuple[np.ndarray, str]:
+        """The pose and source from the alignment: ICP's result."""
+        return res.T, "icp" if res.accepted else "constant velocity (icp rejected)"
+
+    def notes(self, frames) -> list[str]:
+        """Lines for the run's notes from its frames.csv table (a DataFrame)."""
+        return []
+
+
+def icp_alone(step: FrameStep, align: AlignToMap, suffix: str = "") -> tuple[np.ndarray, str, Alignment]:
+    """ICP from the constant-velocity guess, as method 3; ``suffix`` is added to the source."""
+    res = align(step.constant_velocity, keep_prior_where_degenerate=False)
+    return res.T, ("icp" if res.accepted else "constant velocity (icp rejected)") + suffix, res
+
+
+class Navigation(RegistrationMethod):
+    """Method 1: T_k = N_k, the navigation's camera pose; the navigation covers every frame."""
+
+    number, name = 1, "navigation only"
+    navigation = FULL_NAVIGATION
+    every_frame = True
+    stitches = False
+
+    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+        return step.nav.copy(), "nav", None
+
+
+class Weighted(RegistrationMethod):
+    """Method 2: the relative motion is the SE(3) blend (``blend_se3``) of the navigation's
+    and ICP's (from the constant-velocity guess) with weight W_n = ``cfg.nav_weight``;
+    stitching applies W_ICP = 1 − W_n of its correction."""
+
+    number, name = 2, "weighted"
+    navigation = FULL_NAVIGATION
+
+    @property
+    def stitch_weight(self) -> float:
+        return 1.0 - self.cfg.nav_weight
+
+    def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
+             res: Alignment) -> tuple[np.ndarray, str]:
+        prev = step.previous
+        T = prev @ blend_se3(step.nav_motion, np.linalg.inv(prev) @ res.T, self.cfg.nav_weight)
+        return T, "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
+
+
+class IcpOnly(RegistrationMethod):
+    """Method 3: ICP from the constant-velocity guess; the tilt is ICP's."""
+
+    number, name = 3, "ICP only"
+    keeps_vertical = False
+    kiss_prediction = "constant velocity"
+
+    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+        return icp_alone(step, align)
+
+
+class NavigationThenIcp(RegistrationMethod):
+    """Method 4: ICP from T_k−1·(N_k−1⁻¹·N_k), fused with the navigation's relative motion
+    by their information (``NavNoise.information``; the rotation kept with
+    ``cfg.nav_rotation``), behind an innovation gate; with a partial prior
+    (``nav_information``: (N, 6, 6), e.g. an accelerometer's tilt) ICP starts from the
+    constant-velocity guess moved toward the prior (``_towards``) and is fused with it as
+    ``cfg.tilt_prior`` says (module docstring)."""
+
+    number, name = 4, "navigation then ICP"
+    navigation = FULL_OR_TILT
+    kiss_prediction = "navigation"
+
+    def __init__(self, cfg: RegistrationConfig, nav_information: np.ndarray | None = None,
+                 nav_noise: NavNoise | None = None):
+        super().__init__(cfg)
+        self.nav_information = nav_information
+        self.nav_noise = nav_noise or NavNoise()
+        self.gate_noise = self.nav_noise.with_bursts()   # the innovation gate's (``gates_icp``)
+        self.cv_tilt_var: float | None = None            # partial prior: ``_guess_fraction``
+
+    @property
+    def stitch_keeps_rotation(self) -> bool:
+        return self.nav_information is None
+
+    @property
+    def gates_icp(self) -> bool:
+        """Whether ICP's translation is tested against the full navigation's
         (``innovation_gate``): it keeps the navigation's rotation and has a quantile."""
-        return (self.cfg.method == 4 and self.nav_information is None and self.cfg.nav_rotation
-                and self.cfg.nav_gate_quantile is not None)
+        return self.nav_information is None and self.cfg.nav_rotation and self.cfg.nav_gate_quantile is not None
 
-    def set_frame_period(self, period_s: float) -> None:
-        """Space the local map's frames ``cfg.local_map_spacing_s`` apart for frames
-        ``period_s`` apart (every n-th frame, n ≥ 1)."""
-        if np.isfinite(period_s) and period_s > 0:
-            self.keyframe_every = max(1, int(round(self.cfg.local_map_spacing_s / period_s)))
+    def guess(self, step: FrameStep) -> np.ndarray:
+        if self.nav_information is None:
+            return step.previous @ step.nav_motion
+        info = self.nav_information[step.k]
+        return _towards(step.constant_velocity, step.nav, info, self._guess_fraction(info))
 
-    def finish(self) -> np.ndarray:
-        """Close the last segment; the final poses (N, 4, 4)."""
-        if self.current:
-            self._close_segment()
-        if self.previous is not None:
-            self.on_final(self.previous[0], np.stack([self.poses[i] for i in self.previous[1]]))
-            self.previous = None
-        return np.stack(self.poses) if self.poses else np.empty((0, 4, 4))
+    def prior_information(self, step: FrameStep) -> np.ndarray:
+        if self.nav_information is not None:
+            return self._prior_information(self.nav_information[step.k])
+        info = self.nav_noise.information(step.nav_motion, step.dt, step.frame.t)  # since the previous frame
+        return info + ROTATION_KEPT if self.cfg.nav_rotation else info
 
-    def _close_segment(self) -> None:
-        if self.previous is not None:
-            if self.cfg.stitch and self.cfg.method != 1:
-                self._stitch()
-            self.on_final(self.previous[0], np.stack([self.poses[i] for i in self.previous[1]]))
-        self.previous = (self.current, self.current_idx)
-        self.current, self.current_idx = [], []
-
-    def _stitch(self) -> None:
-        """Align the current segment's merged cloud to the previous segment's."""
-        from tofmap.registration.segments import stitch_correction
-
-        prev_frames, prev_idx = self.previous
-        weight = (1.0 - self.cfg.nav_weight) if self.cfg.method == 2 else 1.0
-        corr, report = stitch_correction(
-            [f.cloud for f in prev_frames], np.stack([self.poses[i] for i in prev_idx]),
-            [f.cloud for f in self.current], np.stack([self.poses[i] for i in self.current_idx]),
-            self.aligner, self.cfg.stitch_voxel_m, weight,
-            keep_rotation=self.cfg.method == 4 and self.nav_information is None)
-        report["segment_start_frame"] = self.current_idx[0]
-        self.stitches.append(report)
-        if report["accepted"]:
-            first = self.current_idx[0]
-            for i in range(first, len(self.poses)):
-                self.poses[i] = corr @ self.poses[i]
-            self.local.correct(corr, first)
-
-    def _register(self, k: int, frame: PreparedFrame) -> tuple[np.ndarray, dict]:
-        cfg, nav, covered = self.cfg, self.nav, self.covered
-        cov = bool(covered[k]) if covered is not None else False
-        if k == 0:  # every method starts in the navigation's world where there is one
-            use = nav is not None and cov
-            T = nav[0].copy() if use else np.eye(4)
-            return T, frame_row(k, frame, "nav" if use else "origin", None, cov)
-        nav_ok = self.uses_nav and cov and bool(covered[k - 1])
-        prev = self.poses[-1]
-        cv = prev @ (np.linalg.inv(self.poses[-2]) @ prev) if k >= 2 else prev.copy()
-        nav_rel = np.linalg.inv(nav[k - 1]) @ nav[k] if nav_ok else None
-        res = None
-        if cfg.method == 1:
-            T, source = nav[k].copy(), "nav"
-        elif cfg.method == 3 or not nav_ok:
-            res = self.aligner.align(frame.source, self.local.cloud(), cv, keep_prior_where_degenerate=False)
-            T = res.T
-            source = "icp" if res.accepted else "constant velocity (icp rejected)"
-            if cfg.method != 3:  # uncovered, or covered after an uncovered frame: no relative motion
-                source += " (no navigation)" if not cov else " (no navigation motion)"
-        elif cfg.method == 2:
-            res = self.aligner.align(frame.source, self.local.cloud(), cv, keep_prior_where_degenerate=False)
-            T = prev @ blend_se3(nav_rel, np.linalg.inv(prev) @ res.T, cfg.nav_weight)
-            source = "nav+icp blend" if res.accepted else "nav+constant velocity blend (icp rejected)"
-        elif self.nav_information is not None:  # method 4, partial prior
-            guess = _towards(cv, nav[k], self.nav_information[k], self._guess_fraction(self.nav_information[k]))
-            info = self._prior_information(self.nav_information[k])
+    def align(self, align: AlignToMap, guess: np.ndarray, info: np.ndarray | None) -> Alignment:
+        if self.nav_information is not None:
             # the prior knows only some components: elsewhere ICP decides, as in method 3
-            res = self.aligner.align(frame.source, self.local.cloud(), guess, keep_prior_where_degenerate=False,
-                                     prior_information=info)
-            T = res.T
+            return align(guess, keep_prior_where_degenerate=False, prior_information=info)
+        return align(guess, keep_prior_where_degenerate=True, prior_information=info,
+                     systematic=self.cfg.icp.systematic())
+
+    def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
+             res: Alignment) -> tuple[np.ndarray, str]:
+        T = res.T
+        if self.nav_information is not None:
             if res.accepted:  # how far the constant-velocity guess's tilt was off
-                miss = tilt_angle(cv[:3, :3], T[:3, :3]) ** 2
+                miss = tilt_angle(step.constant_velocity[:3, :3], T[:3, :3]) ** 2
                 self.cv_tilt_var = miss if self.cv_tilt_var is None else (
                     self.cv_tilt_var + CV_TILT_MEMORY * (miss - self.cv_tilt_var))
-            source = "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
-        else:  # method 4
-            info = self.nav_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t)  # since the previous frame
-            if cfg.nav_rotation:
-                info = info + ROTATION_KEPT
-            res = self.aligner.align(frame.source, self.local.cloud(), prev @ nav_rel,
-                                     keep_prior_where_degenerate=True, prior_information=info,
-                                     systematic=cfg.icp.systematic())
-            T = res.T
-            gated = False
-            if res.accepted and self.gates_icp:
-                gate_info = self.gate_noise.information(nav_rel, frame.t - self.rows[-1]["t"], frame.t)
-                d2, _, limit = innovation_gate(res, prev @ nav_rel, info[3:, 3:], gate_info[3:, 3:],
-                                               cfg.nav_gate_quantile)
-                gated = d2 > limit
-            if gated:
-                T = prev @ nav_rel
-                source = GATED_SOURCE
-            elif not res.accepted:
-                source = "nav (icp rejected)"
-            elif res.degenerate:
-                source = f"nav+icp ({res.degenerate} directions from nav)"
-            else:
-                source = "nav+icp"
-        return T, frame_row(k, frame, source, res, cov)
+            return T, "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
+        if res.accepted and self.gates_icp:
+            gate_info = self.gate_noise.information(step.nav_motion, step.dt, step.frame.t)
+            d2, _, limit = innovation_gate(res, guess, info[3:, 3:], gate_info[3:, 3:], self.cfg.nav_gate_quantile)
+            if d2 > limit:
+                return guess.copy(), GATED_SOURCE
+        if not res.accepted:
+            return T, "nav (icp rejected)"
+        if res.degenerate:
+            return T, f"nav+icp ({res.degenerate} directions from nav)"
+        return T, "nav+icp"
+
+    def notes(self, frames) -> list[str]:
+        if not self.gates_icp:
+            return []
+        return [f"innovation gate (χ² quantile {self.cfg.nav_gate_quantile:g}): "
+                f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative motion "
+                f"(frames.csv source '{GATED_SOURCE}')"]
 
     def _guess_fraction(self, info: np.ndarray) -> float:
         """How far ICP's initial guess moves from the constant-velocity guess to a partial
@@ -325,6 +394,26 @@ class Registrar:
             return info
         projector = _range_projector(info)
         return EXACT_INFORMATION * projector if self.cfg.tilt_prior == "keep" else np.zeros((6, 6))
+
+
+#: the registration methods by number: a new method is a ``RegistrationMethod`` and an entry here
+METHODS: dict[int, type[RegistrationMethod]] = {1: Navigation, 2: Weighted, 3: IcpOnly, 4: NavigationThenIcp}
+
+
+def method_class(number: int) -> type[RegistrationMethod]:
+    """The class of method ``number`` (``METHODS``); ValueError for an unknown one."""
+    try:
+        return METHODS[number]
+    except (KeyError, TypeError):
+        raise ValueError(f"method must be one of {tuple(METHODS)}") from None
+
+
+def method_list(numbers: Iterable[int]) -> str:
+    """"method 4", "methods 3 and 4", "methods 1, 2 and 4"."""
+    numbers = [str(n) for n in numbers]
+    if len(numbers) == 1:
+        return f"method {numbers[0]}"
+    return "methods " + ", ".join(numbers[:-1]) + " and " + numbers[-1]
 
 
 def innovation_gate(res: Alignment, prior: np.ndarray, weight_info_t: np.ndarray, gate_info_t: np.ndarray,
@@ -421,15 +510,3 @@ def tilt_information(sigma_rad: np.ndarray) -> np.ndarray:
     out = np.zeros((len(sigma), 6, 6))
     out[:, 0, 0] = out[:, 1, 1] = 1.0 / sigma ** 2
     return out
-
-
-def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
-                    cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
-    """Poses (N, 4, 4) T_WC and one diagnostics row per frame, for frames in memory."""
-    reg = Registrar(cfg, nav_T_WC, covered, lambda frames, poses: None)
-    frames = list(frames)
-    if len(frames) > 1:
-        reg.set_frame_period(float(np.median(np.diff([f.t for f in frames]))))
-    for f in frames:
-        reg.add(f)
-    return reg.finish(), reg.rows

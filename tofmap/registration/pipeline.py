@@ -29,7 +29,9 @@ from tofmap.nav.estimate import NavResult, estimate_navigation
 from tofmap.nav.noise import NavNoise
 from tofmap.nav.outputs import write_states
 from tofmap.read.recording import Recording
-from tofmap.registration.methods import BACKENDS, GATED_SOURCE, METHODS, Registrar, RegistrationConfig, frame_row
+from tofmap.registration.methods import (BACKENDS, FULL_NAVIGATION, FULL_OR_TILT, METHODS, NO_NAVIGATION,
+                                         RegistrationConfig, RegistrationMethod, method_class, method_list)
+from tofmap.registration.registrar import Registrar
 from tofmap.sync import Coverage, format_runs, index_runs, nav_poses_at
 from tofmap.trajectory import Trajectory, write_kitti, write_tum
 
@@ -197,22 +199,27 @@ def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool
     """(a full navigation: gyroscope and accelerometer in body axes, an accelerometer
     only) of ``rec``; raises TofmapError where ``cfg``'s method or backend cannot run
     on it."""
-    if cfg.method not in METHODS:
-        raise TofmapError(f"unknown method {cfg.method}; known: " + ", ".join(map(str, METHODS)))
+    try:
+        method = method_class(cfg.method)
+    except ValueError:
+        raise TofmapError(f"unknown method {cfg.method}; known: " + ", ".join(map(str, METHODS))) from None
     if cfg.backend not in BACKENDS:
         raise TofmapError(f"unknown registration backend '{cfg.backend}'; known: " + ", ".join(BACKENDS))
     table = rec.navdata.table if rec.navdata is not None else {}
     has_nav = rec.navdata is not None and rec.navdata.axes == "body" and \
         all(c in table for c in ("gx", "gy", "gz", "ax", "ay", "az"))
     accel_only = not has_nav and all(c in table for c in ("ax", "ay", "az"))
-    if cfg.method in (1, 2) and not has_nav or cfg.method == 4 and not (has_nav or accel_only):
-        raise TofmapError(f"method {cfg.method} needs navigation data with a gyroscope and accelerometer in "
-                          "body axes" + (" (method 4: or an accelerometer)" if cfg.method == 4 else "")
+    if method.navigation == FULL_NAVIGATION and not has_nav or \
+            method.navigation == FULL_OR_TILT and not (has_nav or accel_only):
+        or_tilt = method.navigation == FULL_OR_TILT
+        raise TofmapError(f"method {method.number} needs navigation data with a gyroscope and accelerometer in "
+                          "body axes" + (f" (method {method.number}: or an accelerometer)" if or_tilt else "")
                           + "; this recording has none (use --method 3, ICP only)", path=rec.path)
     if cfg.backend == "kiss-icp":
-        if cfg.method not in (3, 4):
-            raise TofmapError(f"the kiss-icp backend serves methods 3 and 4, not method {cfg.method}")
-        if cfg.method == 4 and accel_only:
+        if method.kiss_prediction is None:
+            served = method_list(n for n, m in METHODS.items() if m.kiss_prediction is not None)
+            raise TofmapError(f"the kiss-icp backend serves {served}, not method {method.number}")
+        if method.navigation == FULL_OR_TILT and accel_only:
             raise TofmapError("the kiss-icp backend takes a full navigation prior; an accelerometer-only "
                               "tilt prior needs --backend open3d", path=rec.path)
     return has_nav, accel_only
@@ -222,7 +229,8 @@ def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, ma
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
                        progress: bool = True, nav_out: Path | None = None,
                        keyframes: KeyframeCollector | None = None, build_map: bool = True) -> RegistrationRun:
-    """Register every frame of ``rec`` by ``cfg.method`` and build the map. ``nav_out``:
+    """Register every frame of ``rec`` by ``cfg.method`` (``tofmap.registration.methods``)
+    and ``cfg.backend`` and build the map. ``nav_out``:
     the folder the navigation's files go into as soon as its poses at the frame times are
     taken (``write_navigation_files``; the run then holds no navigation states); the
     navdata is released then too (``Recording.release_navdata``). ``keyframes``: given
@@ -250,20 +258,21 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     t0 = time.perf_counter()
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
     has_nav, accel_only = kind  # navigation_kind's
+    method = method_class(cfg.method)
     nav_information = None
-    if cfg.method == 4 and accel_only:
+    if method.navigation == FULL_OR_TILT and accel_only:
         nav, nav_T_WC, covered, nav_information = tilt_prior_poses(rec, offset, cfg.max_sync_gap_s)
-        notes.append("method 4 with the accelerometer's tilt as the only navigation prior "
+        notes.append(f"method {method.number} with the accelerometer's tilt as the only navigation prior "
                      f"({cfg.tilt_prior}); yaw and translation from ICP")
         notes += nav.notes
-    if has_nav:  # method 3 uses it only to place the first frame
+    if has_nav:  # a method needing no navigation uses it only to place the first frame
         try:
             nav = estimate_navigation(rec.navdata, nav_cfg, calibration)
         except TofmapError as exc:
-            if cfg.method != 3:
+            if method.navigation != NO_NAVIGATION:
                 raise
             has_nav = False
-            notes.append(f"navigation failed ({exc.message}): method 3 starts at the origin")
+            notes.append(f"navigation failed ({exc.message}): method {method.number} starts at the origin")
     if has_nav:
         nav_T_WC, covered = navigation_camera_poses(rec, nav, offset, cfg.max_sync_gap_s)
     coverage = None if nav_T_WC is None else \
@@ -275,10 +284,10 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
         nav = nav.compact(states=not nav_files)
         rec.release_navdata()
     if coverage is not None:
-        check_coverage(coverage, cfg.method, rec.path)
+        check_coverage(coverage, method, rec.path)
         if not coverage.complete:
-            notes.append(coverage.describe() + ("; method 3 takes only the first frame's pose from it"
-                                                if cfg.method == 3 else ""))
+            notes.append(coverage.describe() + (f"; method {method.number} takes only the first frame's pose from it"
+                                                if method.navigation == NO_NAVIGATION else ""))
     timings["navigation"] = time.perf_counter() - t0
 
     vmap, mesher, map_frames = map_model(rec, cfg, map_cfg, notes)
@@ -289,9 +298,6 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
         if keyframes is not None:
             keyframes.add(frames, poses)
 
-    if cfg.backend == "kiss-icp":
-        return _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes,
-                                   progress, nav_files, prepared_frames, build_map)
     nav_noise = None  # method 4's fusion; the navigation's still period in the camera clock
     if has_nav:
         still = None if nav.inputs.still is None else tuple(t + offset for t in nav.inputs.still)
@@ -301,7 +307,8 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
         reg.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
-    for prepared in tqdm(prepared_frames, desc=f"registering (method {cfg.method})",
+    desc = "KISS-ICP" if reg.method.own_map else f"registering (method {cfg.method})"
+    for prepared in tqdm(prepared_frames, desc=desc,
                          unit="frame", disable=not progress, mininterval=0.5):
         for k, v in prepared.removed.items():
             removed[k] = removed.get(k, 0) + v
@@ -312,67 +319,22 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append(pose_sources_note(frames))
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
-    if reg.gates_icp:
-        notes.append(f"innovation gate (χ² quantile {cfg.nav_gate_quantile:g}): "
-                     f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative motion "
-                     f"(frames.csv source '{GATED_SOURCE}')")
+    notes += reg.method.notes(frames)
     return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered,
                            nav_files)
 
 
-def _register_with_kiss(rec, cfg, nav, nav_T_WC, covered, integrate, vmap, mesher, timings, notes, progress,
-                        nav_files, prepared_frames, build_map=True):
-    """KISS-ICP as the registration backend (methods 3 and 4; method 4 feeds it the
-    navigation's relative motions as its motion prediction). One pass over the frames:
-    each frame's KISS-ICP pose is final at once (KISS-ICP does not stitch segments), so
-    it goes to ``integrate`` (the map, unless it is built later) as it is registered."""
-    from tofmap.registration.kiss import KissOdometry
-
-    t1 = time.perf_counter()
-    # frames the navigation does not cover get no prior (NaN: KISS-ICP keeps its own prediction there)
-    priors = np.where(covered[:, None, None], nav_T_WC, np.nan) if cfg.method == 4 else None
-    origin = None
-    if priors is None and nav_T_WC is not None and covered[0]:  # start in the navigation's world
-        origin = nav_T_WC[0]
-    odo = KissOdometry(priors, max_range=cfg.frames.max_range_m, min_range=cfg.frames.min_range_m, origin=origin)
-    rows, poses = [], []
-    for k, prepared in enumerate(tqdm(prepared_frames, desc="KISS-ICP",
-                                      unit="frame", disable=not progress, mininterval=0.5)):
-        poses.append(odo.add(prepared))
-        integrate([prepared], poses[-1][None])
-        rows.append(frame_row(k, prepared, kiss_source(priors, covered, k), None,
-                              covered is not None and bool(covered[k])))
-    poses = np.stack(poses)
-    timings[registration_timing(build_map)] = time.perf_counter() - t1
-    frames = pd.DataFrame(rows)
-    notes.append(pose_sources_note(frames))
-    notes.append("backend kiss-icp: no degeneracy handling and no segment stitching")
-    traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
-    return RegistrationRun(traj, frames, [], nav, vmap, mesher, timings, notes, nav_T_WC, covered, nav_files)
-
-
-def kiss_source(priors: np.ndarray | None, covered: np.ndarray | None, k: int) -> str:
-    """frames.csv source of KISS-ICP's frame k: with the navigation's prior where it had
-    one (the first frame: placed on it; later ones: the relative motion from frame k − 1,
-    both covered), else KISS-ICP's own constant-velocity prediction: "no navigation" for
-    an uncovered frame, "no navigation motion" for a covered one after an uncovered one."""
-    if priors is None:
-        return "kiss-icp"
-    if not covered[k]:
-        return "kiss-icp (no navigation)"
-    return "kiss-icp (navigation prior)" if k == 0 or covered[k - 1] else "kiss-icp (no navigation motion)"
-
-
-def check_coverage(coverage: Coverage, method: int, path: Path) -> None:
-    """Raise TofmapError where the navigation covers no frame, or, for method 1
-    (navigation only, which has no other source of a pose), not every frame."""
+def check_coverage(coverage: Coverage, method: type[RegistrationMethod] | RegistrationMethod, path: Path) -> None:
+    """Raise TofmapError where the navigation covers no frame, or, for a method that needs
+    it at every frame (``every_frame``: method 1, navigation only, has no other source of
+    a pose), not every frame."""
     if not coverage.covered.any():
         raise TofmapError(f"no frame lies within the navigation's time span: {coverage.describe()}; "
                           "check the clocks or --time-offset", path=path)
-    if method == 1 and not coverage.complete:
-        raise TofmapError(f"method 1 (navigation only) has no pose for frames the navigation does not cover: "
-                          f"{coverage.describe()}; use --method 4 (navigation, then ICP; ICP alone where the "
-                          "navigation is missing) or --method 3 (ICP only)", path=path)
+    if method.every_frame and not coverage.complete:
+        raise TofmapError(f"method {method.number} ({method.name}) has no pose for frames the navigation does "
+                          f"not cover: {coverage.describe()}; use --method 4 (navigation, then ICP; ICP alone where "
+                          "the navigation is missing) or --method 3 (ICP only)", path=path)
 
 
 def pose_sources_note(frames: pd.DataFrame) -> str:
