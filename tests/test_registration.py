@@ -19,7 +19,8 @@ from tofmap.nav.priors import navigation_camera_poses
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
 from tofmap.registration.icp import IcpConfig, icp
-from tofmap.registration.methods import RegistrationConfig, register_frames
+from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.registrar import register_frames
 from tofmap.registration.pipeline import MapConfig, register_recording
 from tofmap.rigid import blend_se3
 from tofmap.sim import SimConfig, simulate
@@ -400,7 +401,7 @@ def test_large_frames_are_thinned_to_the_pixels_registration_needs():
 
 
 def test_local_map_frames_are_spaced_in_time():
-    from tofmap.registration.methods import Registrar
+    from tofmap.registration.registrar import Registrar
 
     for period, every in ((0.2, 1), (1 / 30, 6), (0.5, 1)):
         reg = Registrar(RegistrationConfig(method=3), None, None, lambda frames, poses: None)
