@@ -13,8 +13,9 @@ import pytest
 
 from poses import pose
 from tofmap.errors import TofmapError
+from tofmap.nav.priors import tilt_information
 from tofmap.registration.methods import (FULL_NAVIGATION, FULL_OR_TILT, GATED_SOURCE, METHODS, NO_NAVIGATION, FrameStep,
-                                         RegistrationConfig, RegistrationMethod, method_class, tilt_information)
+                                         RegistrationConfig, RegistrationMethod, method_class)
 from tofmap.registration.pipeline import navigation_kind
 from tofmap.registration.registrar import Registrar, register_frames
 
