@@ -410,3 +410,19 @@ def test_evaluate_against_recording_takes_everything_from_the_run_s_recording(tm
     assert d["compared"]["time_offset_s"] == 0.0 and d["compared"]["ground_truth_frame"] == "body"
     assert d["notes"] == [f"the recording {tmp_path / 'gone'} is not there: default camera mounting, clock offset 0 s"]
     assert f"note: {d['notes'][0]}" in format_evaluation(d)
+
+
+def test_a_tum_file_never_writes_a_negative_zero(tmp_path):
+    """A residue of −1e-19 m (a pose graph's correction of the anchored first pose) and its
+    +1e-19 twin write the same bytes; −0.6 µm still keeps its sign."""
+    from tofmap.trajectory import Trajectory, read_tum, write_tum
+
+    texts = []
+    for x in (-1e-19, 1e-19):
+        T = np.eye(4)
+        T[:3, 3] = [x, -6e-7, 2.0]
+        write_tum(tmp_path / "t.tum", Trajectory.from_matrices(np.array([1.0]), T[None]))
+        texts.append((tmp_path / "t.tum").read_text())
+    assert texts[0] == texts[1]
+    assert texts[0].splitlines()[-1].split()[1:4] == ["0.000000", "-0.000001", "2.000000"]
+    np.testing.assert_allclose(read_tum(tmp_path / "t.tum").positions, [[0.0, -1e-6, 2.0]])

@@ -88,8 +88,15 @@ def write_tum(path: str | Path, traj: Trajectory, comment: str = "") -> None:
     q = traj.rotations.as_quat()  # x, y, z, w
     lines = [f"# {c}" for c in comment.splitlines() if c] + ["# timestamp tx ty tz qx qy qz qw"]
     for t, p, qq in zip(traj.t, traj.positions, q):
-        lines.append(f"{t:.6f} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {qq[0]:.8f} {qq[1]:.8f} {qq[2]:.8f} {qq[3]:.8f}")
+        lines.append(" ".join([f"{t:.6f}"] + [_fixed(v, 6) for v in p] + [_fixed(v, 8) for v in qq]))
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _fixed(value: float, digits: int) -> str:
+    """``value`` with ``digits`` decimals; one that rounds to zero is "0.000…", never
+    "-0.000…" (the sign of a 1e-19 residue is noise)."""
+    text = f"{value:.{digits}f}"
+    return text[1:] if text[0] == "-" and not text.strip("-0.") else text
 
 
 def write_kitti(path: str | Path, traj: Trajectory) -> None:
