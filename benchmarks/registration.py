@@ -150,14 +150,15 @@ def run_one(spec: dict) -> None:
     from tofmap.registration.methods import RegistrationConfig
 
     if kind == "tofmap":  # what `tofmap register [--global]` runs
+        from tofmap.config import RunConfig
         from tofmap.graph.run import register_to_folder
         from tofmap.registration.pipeline import MapConfig
 
         rec = _open(spec)
         cfg = RegistrationConfig(method=int(spec["method"]))
         cfg.frames.source_seed = int(spec.get("seed", 0))
-        register_to_folder(rec, out, cfg, MapConfig(mesh="none"), global_graph=bool(spec.get("graph")),
-                           started=started, progress=False)
+        config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), global_graph=bool(spec.get("graph")))
+        register_to_folder(rec, out, config, started=started, progress=False)
     elif kind == "kiss":
         from tofmap.registration.kiss import kiss_register
 

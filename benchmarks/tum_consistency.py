@@ -100,13 +100,14 @@ def depth_multipliers(points: list[np.ndarray], pixels: list[np.ndarray], t: np.
 
 
 def run_tofmap(folder: Path, out: Path, global_graph: bool) -> Path:
+    from tofmap.config import RunConfig
     from tofmap.graph.run import register_to_folder
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig
 
-    register_to_folder(open_recording(folder), out, RegistrationConfig(method=4), MapConfig(mesh="none"),
-                       global_graph=global_graph, started=time.perf_counter(), progress=False)
+    config = RunConfig(registration=RegistrationConfig(method=4), map=MapConfig(mesh="none"), global_graph=global_graph)
+    register_to_folder(open_recording(folder), out, config, started=time.perf_counter(), progress=False)
     return out / "trajectory.tum"
 
 

@@ -73,10 +73,9 @@ def test_navigation_information_trusts_attitude_more_than_position():
     assert np.degrees(info[0, 0] ** -0.5) < 0.15 and info[3, 3] ** -0.5 > 0.03
 
 
-def test_nav_noise_falls_back_to_the_config_without_a_calibration():
-    cfg = GraphConfig()
-    noise = nav_noise_from(None, cfg)
-    assert noise.source == "defaults" and noise.gyro_density == cfg.gyro_density
+def test_nav_noise_falls_back_to_its_defaults_without_a_calibration():
+    noise = nav_noise_from(None)
+    assert noise.source == "defaults" and noise.gyro_density == NavNoise.gyro_density
 
 
 def test_keyframes_by_motion_and_gap():
@@ -153,7 +152,7 @@ def test_injected_drift_on_a_loop_is_removed(loop):
     before = end_error(T_drift, T_true)
     assert before[0] > 0.3 and before[1] > 3.0            # 10 m path, 540° turned
     res = optimise_keyframes(rec.frames.timestamps, T_drift, kf, clouds, cfg, nav_poses=T_drift,
-                             nav_noise=nav_noise_from(None, cfg))
+                             nav_noise=nav_noise_from(None))
     after = end_error(res.trajectory.matrices(), T_true)
     assert after[0] < 0.05 and after[1] < 1.0
     accepted = res.accepted_loops
@@ -183,7 +182,7 @@ def test_false_loop_is_rejected_and_true_loops_kept(loop):
     given = LoopResult(LoopCandidate(i, j, "given", 0.0, np.linalg.inv(kp[i]) @ kp[j]), wrong, 0.0, float("nan"),
                        True, "given", information=np.diag([3e3] * 3 + [5e3] * 3))
     res = optimise_keyframes(rec.frames.timestamps, T_drift, kf, clouds, cfg, nav_poses=T_drift,
-                             nav_noise=nav_noise_from(None, cfg), extra_loops=[given])
+                             nav_noise=nav_noise_from(None), extra_loops=[given])
     report = {lp["kind"]: [] for lp in res.loops}
     for lp in res.loops:
         report[lp["kind"]].append(lp)

@@ -140,6 +140,7 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     """--global and --estimate-time-offset together: the offset estimated, the registration
     and the pose graph at it (the graph takes the registration's navigation poses), both
     files written and listed, and the report shows the loop closures."""
+    from tofmap.config import RunConfig
     from tofmap.graph.run import register_to_folder
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, navigation_camera_poses
@@ -163,8 +164,8 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     assert "loop candidates accepted" in page and f"{len(loops['keyframes'])} keyframes;" in page
     # the library path: the run the graph takes carries the navigation poses at the estimated offset
     recording, cfg = open_recording(rec), RegistrationConfig(method=4)
-    done = register_to_folder(recording, tmp_path / "lib", cfg, MapConfig(mesh="none"), estimate_time_offset=True,
-                              progress=False)
+    config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), estimate_time_offset=True)
+    done = register_to_folder(recording, tmp_path / "lib", config, progress=False)
     assert done.time_offset.offset_s == pytest.approx(est["offset_s"], abs=1e-9) and done.graph is None
     assert done.run.nav.states is None  # written into the folder: the states are the files' now
     from tofmap.nav.estimate import estimate_navigation

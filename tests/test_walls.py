@@ -135,7 +135,7 @@ def test_injected_heading_drift_in_a_corridor_is_removed_by_the_walls(corridor):
     before = end_heading_and_position_error(drifted, T_true)
     assert before[0] > 0.9 and before[1] > 0.1
     args = (rec.frames.timestamps, drifted, kf, clouds, cfg)
-    kw = dict(nav_poses=drifted, nav_noise=nav_noise_from(None, cfg))
+    kw = dict(nav_poses=drifted, nav_noise=nav_noise_from(None))
     # no loop in a straight corridor: without the walls the graph changes nothing
     plain = optimise_keyframes(*args, **kw)
     assert not plain.accepted_loops and not plain.optimised

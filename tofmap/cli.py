@@ -5,6 +5,10 @@ import functools
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tofmap.read.config import ReadConfig
 
 
 def _interrupted(exc: BaseException) -> bool:
@@ -52,16 +56,15 @@ def _parse_topics(_ctx, _param, value):
 def _recording_options(select: bool):
     """The options that say how to read REC: --format, --topics, --lenient,
     --navdata-profile and, with ``select``, --start, --max-frames, --stride and --rate.
-    The command gets them as one dict ``reading``, for ``_open``."""
+    The command gets them as one ``reading`` (a ``ReadConfig``)."""
     def decorate(f):
         @functools.wraps(f)
         def command(*args, fmt, topics, lenient, navdata_profile, start=0, max_frames=None, stride=1,
                     rate_hz=None, **kwargs):
-            from tofmap.read.selection import FrameSelection
+            from tofmap.read.config import ReadConfig
 
-            reading = {"format": fmt, "topics": topics or None, "lenient": lenient,
-                       "navdata_profile": navdata_profile, "rate_hz": rate_hz,
-                       "selection": FrameSelection(start, max_frames, stride) if select else None}
+            reading = ReadConfig(format=fmt, topics=topics, lenient=lenient, navdata_profile=navdata_profile,
+                                 rate_hz=rate_hz, start=start, max_frames=max_frames, stride=stride)
             return f(*args, reading=reading, **kwargs)
 
         options = [
@@ -94,26 +97,6 @@ def _recording_options(select: bool):
     return decorate
 
 
-def _read_inputs(reading: dict) -> list[Path]:
-    """The files besides REC that reading it takes: a --navdata-profile FILE (an input,
-    never an output)."""
-    profile = reading["navdata_profile"]
-    return [Path(profile)] if profile is not None and Path(profile).is_file() else []
-
-
-def _open(rec: Path, reading: dict, min_frames: int = 0):
-    """The recording REC read as ``reading`` (from ``_recording_options``) says, cut to
-    its frame selection."""
-    from tofmap.read.recording import open_recording
-    from tofmap.read.selection import select_recording
-
-    opened = open_recording(rec, format=reading["format"], lenient=reading["lenient"], rate_hz=reading["rate_hz"],
-                            navdata_profile=reading["navdata_profile"], topics=reading["topics"])
-    if reading["selection"] is None:
-        return opened
-    return select_recording(opened, reading["selection"], min_frames=min_frames)
-
-
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="tofmap")
 def cli():
@@ -124,11 +107,11 @@ def cli():
 @click.argument("rec", type=REC)
 @_recording_options(select=True)
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
-def info(rec: Path, reading: dict, as_json: bool):
+def info(rec: Path, reading: ReadConfig, as_json: bool):
     """Print what recording REC holds: streams, units, rates, frames, problems found."""
     from tofmap.read.info import format_summary, summarise
 
-    summary = summarise(_open(rec, reading))
+    summary = summarise(reading.open(rec))
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
@@ -146,7 +129,7 @@ def _calibration_option(f):
               help="File name of the states table in OUT (.csv, or .parquet with pyarrow installed).")
 @_recording_options(select=True)
 @_overwrite_option
-def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, reading: dict,
+def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states_name: str, reading: ReadConfig,
         overwrite: bool):
     """Fuse REC's navdata into attitude, velocity and position; write them to OUT."""
     from tofmap.nav.calibration import Calibration
@@ -160,9 +143,9 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     if Path(states_name).name != states_name or Path(states_name).suffix not in (".csv", ".parquet"):
         raise click.BadParameter(f"'{states_name}': a file name ending in .csv or .parquet (it is written in OUT)",
                                  param_hint="--states")
-    inputs = [rec, recording_folder(rec), calibration_path, *_read_inputs(reading)]
+    inputs = [rec, recording_folder(rec), calibration_path, *reading.input_files()]
     refuse_inputs(out, inputs, replaces_folder=True)
-    recording = _open(rec, reading)
+    recording = reading.open(rec)
     if recording.navdata is None:
         raise TofmapError("the recording has no navdata", path=rec)
     calibration = Calibration.load(calibration_path) if calibration_path else None
@@ -237,44 +220,40 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
                    "map.las, or neither.")
 @click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
               show_default=True, help="Navigation fusion for methods 1, 2 and 4.")
+@click.option("--config", "config_path", type=REC, default=None, metavar="FILE",
+              help="A configuration file (TOML; a run's own config.toml reproduces it); options given here "
+                   "override it (docs/runs.md).")
 @_calibration_option
 @_recording_options(select=True)
 @_overwrite_option
-def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float, segment: int, no_stitch: bool,
-             time_offset: float | None, estimate_time_offset: bool, global_graph: bool, no_walls: bool, knn_k: int,
-             knn_radius: float,
-             map_kind: str, voxel: float, tilt_prior: str, mesh: str, las_format: str, nav_method: str,
-             calibration_path: Path | None, reading: dict, overwrite: bool):
+def register(rec: Path, out: Path, config_path: Path | None, calibration_path: Path | None, overwrite: bool,
+             **_options):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
-    from tofmap.graph.optimise import GraphConfig
+    from tofmap.config import RunConfig
     from tofmap.graph.run import register_to_folder
-    from tofmap.graph.walls import WallConfig
     from tofmap.nav.calibration import Calibration
-    from tofmap.nav.config import NavConfig
     from tofmap.read.recording import recording_folder
-    from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, format_run_summary
+    from tofmap.registration.pipeline import format_run_summary
     from tofmap.runfolder import refuse_inputs, run_folder
 
-    if estimate_time_offset and time_offset is not None:
-        raise click.UsageError("--estimate-time-offset and --time-offset exclude each other")
-    if no_walls and not global_graph:
-        raise click.UsageError("--no-walls needs --global")
     started = time.perf_counter()
-    inputs = [rec, recording_folder(rec), calibration_path, *_read_inputs(reading)]
+    ctx = click.get_current_context()
+    given = {name: key for name, key in REGISTER_OPTIONS.items()
+             if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
+    overrides = {key: _config_value(name, ctx.params[name]) for name, key in given.items()}
+    names = {key: "--" + name.replace("_", "-") for name, key in given.items()}
+    names.update({key: option for name, key in given.items() if (option := OPTION_NAMES.get(name))})
+    config = RunConfig.load(config_path, overrides, names) if config_path is not None else \
+        RunConfig.from_dict({}, overrides, option_names=names)
+    reading = config.read
+    inputs = [rec, recording_folder(rec), config.calibration, config_path, *reading.input_files()]
     refuse_inputs(out, inputs, replaces_folder=True)
-    recording = _open(rec, reading, min_frames=2)
-    cfg = RegistrationConfig(method=method, backend=backend, nav_weight=nav_weight, segment=segment, stitch=not no_stitch,
-                             time_offset_s=time_offset, tilt_prior=tilt_prior)
-    cfg = _frames_config(cfg, knn_k, knn_radius)
-    map_cfg = MapConfig(map=map_kind, voxel_m=voxel, mesh=mesh, las=las_format)
-    calibration = Calibration.load(calibration_path) if calibration_path else None
+    recording = reading.open(rec, min_frames=2)
+    calibration = Calibration.load(config.calibration) if config.calibration else None
     with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
-        done = register_to_folder(recording, tmp, cfg, map_cfg, NavConfig(method=nav_method), calibration,
-                                  estimate_time_offset=estimate_time_offset, global_graph=global_graph,
-                                  graph_cfg=GraphConfig(walls=WallConfig(enabled=not no_walls)), started=started)
+        done = register_to_folder(recording, tmp, config, calibration, started=started, command=_command_line())
     if done.time_offset is not None:
         from tofmap.sync_offset import format_time_offset
 
@@ -282,6 +261,32 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
             click.echo(line)
     for line in format_run_summary(done.summary, out):
         click.echo(line)
+
+
+#: register's options → the configuration's dotted keys (docs/runs.md, "The configuration file")
+REGISTER_OPTIONS = {
+    "method": "registration.method", "backend": "registration.backend", "nav_weight": "registration.nav_weight",
+    "segment": "registration.segment", "no_stitch": "registration.stitch", "time_offset": "registration.time_offset_s",
+    "estimate_time_offset": "estimate_time_offset", "global_graph": "global_graph",
+    "no_walls": "graph.walls.enabled", "knn_k": "registration.frames.knn_k",
+    "knn_radius": "registration.frames.knn_radius_m", "map_kind": "map.map", "voxel": "map.voxel_m",
+    "tilt_prior": "registration.tilt_prior", "mesh": "map.mesh", "las_format": "map.las",
+    "nav_method": "navigation.method", "calibration_path": "calibration",
+    "fmt": "read.format", "topics": "read.topics", "lenient": "read.lenient",
+    "navdata_profile": "read.navdata_profile", "start": "read.start", "max_frames": "read.max_frames",
+    "stride": "read.stride", "rate_hz": "read.rate_hz",
+}
+#: the options whose parameter name is not the option's
+OPTION_NAMES = {"global_graph": "--global", "map_kind": "--map", "las_format": "--las", "calibration_path": "--calibration",
+                "fmt": "--format", "rate_hz": "--rate"}
+
+
+def _config_value(name: str, value):
+    """An option's value as the configuration holds it (the negative flags as their
+    setting, paths as strings)."""
+    if name in ("no_stitch", "no_walls"):
+        return not value
+    return str(value) if isinstance(value, Path) else value
 
 
 @cli.command()
@@ -295,13 +300,13 @@ def register(rec: Path, out: Path, method: int, backend: str, nav_weight: float,
 @_recording_options(select=True)
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 def sync(rec: Path, max_lag: float, window: float, knn_k: int, knn_radius: float, calibration_path: Path | None,
-         reading: dict, as_json: bool):
+         reading: ReadConfig, as_json: bool):
     """Estimate REC's camera − navdata clock offset (gyro against ICP odometry); report only."""
     from tofmap.nav.calibration import Calibration
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.sync_offset import TimeOffsetConfig, estimate_time_offset, format_time_offset
 
-    recording = _open(rec, reading, min_frames=2)
+    recording = reading.open(rec, min_frames=2)
     calibration = Calibration.load(calibration_path) if calibration_path else None
     est = estimate_time_offset(recording, config=TimeOffsetConfig(window_s=window, max_lag_s=max_lag),
                                registration=_frames_config(RegistrationConfig(), knn_k, knn_radius),
@@ -363,7 +368,7 @@ def report(out: Path, html_path: Path | None, overwrite: bool):
                    "With holds, the weights x, w_tilt, w_yaw and the hard-iron offset are fitted.")
 @_recording_options(select=False)
 @_overwrite_option
-def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], reading: dict, overwrite: bool):
+def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], reading: ReadConfig, overwrite: bool):
     """Compute sensor biases, noise and Allan statistics from still recording REC."""
     from tofmap.nav.calibration import calibrate_still, fit_gyro_scale, format_calibration
     from tofmap.nav.fit import Hold, fit_to_holds
@@ -372,10 +377,10 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], r
 
     if Path(out).suffix.lower() != ".toml":
         raise click.BadParameter(f"'{out}': a calibration file name ending in .toml", param_hint="-o/--out")
-    refuse_inputs(out, [rec, recording_folder(rec), *_read_inputs(reading)])
+    refuse_inputs(out, [rec, recording_folder(rec), *reading.input_files()])
     refuse_existing_file(out, overwrite, "calibration file")
 
-    recording = _open(rec, reading)
+    recording = reading.open(rec)
     nav_data = recording.navdata
     if nav_data is None:
         raise TofmapError("the recording has no navdata", path=rec)
@@ -516,14 +521,16 @@ def demo(rec: Path | None, out: Path):
 
 
 def _command_line() -> str:
-    """The command being run, as typed (recorded in the run folder's marker)."""
-    return " ".join(["tofmap", *sys.argv[1:]])
+    """The command being run, as typed (recorded in the run folder's marker): the
+    arguments ``main`` was given, else the process's."""
+    given = click.get_current_context().obj
+    return " ".join(["tofmap", *(given if given is not None else sys.argv[1:])])
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: user errors print one line on stderr and exit 2, never a traceback."""
     try:
-        cli.main(args=argv, prog_name="tofmap", standalone_mode=False)
+        cli.main(args=argv, prog_name="tofmap", standalone_mode=False, obj=argv)
     except click.exceptions.Abort:  # click's form of a KeyboardInterrupt (Ctrl-C)
         click.echo("interrupted", err=True)
         sys.exit(130)

@@ -56,13 +56,6 @@ class GraphConfig:
     #: direction gets no ICP information — the aligner's threshold
     degenerate_eigen: float = DEGENERATE_EIGEN
     min_information: float = 1e-3           # 1/m², 1/rad² added to every ICP odometry edge (σ ≈ 30 m / 30 rad)
-    #: navigation noise where the calibration has none (tofmap.nav.noise.NavNoise's defaults; SI units)
-    gyro_density: float = NavNoise.gyro_density          # rad/s/√Hz
-    gyro_bias: float = NavNoise.gyro_bias                # rad/s
-    gyro_scale: float = NavNoise.gyro_scale              # scale-factor uncertainty (fraction)
-    velocity_density: float = NavNoise.velocity_density  # m/s/√Hz
-    velocity_bias: float = NavNoise.velocity_bias        # m/s
-    velocity_scale: float = NavNoise.velocity_scale      # optical-flow velocity scale uncertainty
     #: line-process threshold μ on a loop edge's Mahalanobis residual eᵀΛe (χ² with 6
     #: degrees of freedom at 99.9 % is 22.5)
     loop_chi2: float = 22.5
@@ -96,13 +89,10 @@ class GraphResult:
         return [lp for lp in self.loops if lp["accepted"]]
 
 
-def nav_noise_from(nav: NavResult | None, cfg: GraphConfig) -> NavNoise:
+def nav_noise_from(nav: NavResult | None) -> NavNoise:
     """The navigation noise model from the navigation's still calibration
-    (``NavNoise.from_calibration``), the config's values where it has none."""
-    defaults = NavNoise(gyro_density=cfg.gyro_density, gyro_bias=cfg.gyro_bias, gyro_scale=cfg.gyro_scale,
-                        velocity_density=cfg.velocity_density, velocity_bias=cfg.velocity_bias,
-                        velocity_scale=cfg.velocity_scale)
-    return NavNoise.from_calibration(nav.inputs.calibration if nav is not None else None, defaults)
+    (``NavNoise.from_calibration``), ``NavNoise``'s defaults where it has none."""
+    return NavNoise.from_calibration(nav.inputs.calibration if nav is not None else None)
 
 
 def _twist(T: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from tofmap.atomic import atomic_write_text
+from tofmap.config import CONFIG_FILE, RunConfig
 from tofmap.errors import TofmapError
 from tofmap.frames.prefetch import PreparedFrames
 from tofmap.frames.prepare import prepare_frame
@@ -27,7 +28,6 @@ from tofmap.graph.walls import wall_search_points
 from tofmap.mapping.mesh import TsdfMesher
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
-from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
 from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig
@@ -69,7 +69,7 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     # navigation edges need positions: a tilt-only prior has none
     nav = run.nav if run.nav is not None and "position" in run.nav.known and run.nav_poses is not None else None
     nav_poses, covered = (run.nav_poses, run.nav_covered) if nav is not None else (None, None)
-    noise = nav_noise_from(nav, cfg) if nav is not None else None
+    noise = nav_noise_from(nav) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
                                 tuple(rec.camera.fov_deg), tuple(rec.camera.range_m),
                                 wall_points=wall_points if vertical is True else None, progress=progress)
@@ -229,29 +229,33 @@ class RegisterOutput:
     time_offset: TimeOffsetEstimate | None
 
 
-def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig, map_cfg: MapConfig,
-                       nav_cfg: NavConfig | None = None, calibration: Calibration | None = None, *,
-                       estimate_time_offset: bool = False, global_graph: bool = False,
-                       graph_cfg: GraphConfig | None = None, started: float | None = None,
-                       progress: bool = True) -> RegisterOutput:
-    """``tofmap register``: with ``estimate_time_offset``, the camera − navdata clock
-    offset estimated first (``tofmap.sync_offset``, the registration's frame preparation)
-    and registered with where it is observable (else ``cfg``'s offset; the run's notes say
-    which); ``register_recording``; with ``global_graph``, the pose graph at that offset
-    (``globally_consistent``); then ``write_run`` into ``out`` with time_offset.json,
-    loops.json and (for part of a recording) selection.json where made, listed in summary.json. ``started``: ``time.perf_counter()``
-    at the start (default: now), for the run's wall time and frames/s."""
+def register_to_folder(rec: Recording, out: str | Path, config: RunConfig | None = None,
+                       calibration: Calibration | None = None, *, started: float | None = None,
+                       progress: bool = True, command: str | None = None) -> RegisterOutput:
+    """``tofmap register`` as ``config`` says (the recording ``rec`` read as its
+    ``read`` says; ``calibration`` the file its ``calibration`` names): with
+    ``estimate_time_offset``, the camera − navdata clock offset estimated first
+    (``tofmap.sync_offset``, the registration's frame preparation) and registered with
+    where it is observable (else the registration's offset; the run's notes say which);
+    ``register_recording``; with ``global_graph``, the pose graph at that offset
+    (``globally_consistent``); then ``write_run`` into ``out`` with config.toml
+    (``config`` and ``command``, the command line), time_offset.json, loops.json and
+    (for part of a recording) selection.json where made, listed in summary.json.
+    ``started``: ``time.perf_counter()`` at the start (default: now), for the run's wall
+    time and frames/s."""
     started = time.perf_counter() if started is None else started
+    config = config or RunConfig()
+    cfg, map_cfg, nav_cfg = config.registration, config.map, config.navigation
     navigation_kind(rec, cfg)  # a request the recording cannot serve fails before any work
     est = None
-    if estimate_time_offset:
+    if config.estimate_time_offset:
         est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)
         if est.observable:
             cfg = replace(cfg, time_offset_s=est.offset_s)
-    collected = keyframe_collector(graph_cfg) if global_graph else None
+    collected = keyframe_collector(config.graph) if config.global_graph else None
     run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out),
-                             keyframes=collected, build_map=not global_graph)  # the graph maps once, after
-    extra = {}
+                             keyframes=collected, build_map=not config.global_graph)  # the graph maps once, after
+    extra = {CONFIG_FILE: lambda path: config.write(path, command)}
     if rec.selection is not None:
         run.notes.append("selection: " + describe_selection(rec.selection))
         extra[SELECTION_FILE] = lambda path: write_selection(path, rec)
@@ -259,8 +263,8 @@ def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig,
         run.notes.append(offset_note(est))
         extra[TIME_OFFSET_FILE] = lambda path: write_time_offset(path, est)
     graph = None
-    if global_graph:
-        run, graph = globally_consistent(rec, run, cfg, map_cfg, graph_cfg, progress, collected, map_built=False)
+    if config.global_graph:
+        run, graph = globally_consistent(rec, run, cfg, map_cfg, config.graph, progress, collected, map_built=False)
         extra[LOOPS_FILE] = lambda path: write_loops(path, graph)
     summary = write_run(Path(out), run, rec, cfg, map_cfg, started, extra)
     return RegisterOutput(summary, run, graph, est)

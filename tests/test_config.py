@@ -1,0 +1,115 @@
+"""The configuration of ``tofmap register`` (tofmap.config): TOML read and written, a
+run's config.toml reproducing its trajectory, options overriding the file, and the
+checks made when a configuration is loaded."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tofmap.cli import main
+from tofmap.config import CONFIG_FILE, RunConfig
+from tofmap.errors import TofmapError
+from tofmap.graph.loops import LoopConfig
+from tofmap.graph.optimise import GraphConfig
+from tofmap.read.config import ReadConfig
+from tofmap.registration.methods import RegistrationConfig
+from tofmap.registration.pipeline import MapConfig
+
+DEMO = Path(__file__).resolve().parents[1] / "data" / "demo"
+
+
+def register(*args) -> None:
+    main(["register", str(DEMO), *map(str, args)])
+
+
+def test_a_runs_config_toml_reproduces_its_trajectory(tmp_path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    register("-o", first, "--method", "3", "--max-frames", "30", "--knn-k", "2", "--mesh", "none", "--las", "none")
+    summary = json.loads((first / "summary.json").read_text())
+    assert CONFIG_FILE in summary["files"]
+    written = (first / CONFIG_FILE).read_text()
+    assert written.startswith("# tofmap ") and "# command: tofmap register" in written
+    config = RunConfig.load(first / CONFIG_FILE)
+    assert config.registration.method == 3 and config.read.max_frames == 30
+    assert config.registration.frames.knn_k == 2 and config.map.mesh == "none"
+
+    register("-o", second, "--config", first / CONFIG_FILE)
+    assert (second / "trajectory.tum").read_bytes() == (first / "trajectory.tum").read_bytes()
+    assert RunConfig.load(second / CONFIG_FILE) == config
+
+
+def test_every_field_goes_through_toml_and_back(tmp_path):
+    config = RunConfig(global_graph=True, calibration=str(tmp_path / "calib.toml"),
+                       read=ReadConfig(topics={"frames": "/points"}, max_frames=12, stride=2),
+                       registration=RegistrationConfig(method=4, nav_gate_quantile=None, time_offset_s=-0.25),
+                       graph=GraphConfig(loop_chi2=30.5, loops=LoopConfig(icp_distances_m=(0.2, 0.1))),
+                       map=MapConfig(map="voxel", voxel_m=0.05))
+    config.write(tmp_path / CONFIG_FILE, command="tofmap register REC -o OUT")
+    text = (tmp_path / CONFIG_FILE).read_text()
+    assert 'nav_gate_quantile = "none"' in text and "loop_chi2 = 30.5" in text
+    assert RunConfig.load(tmp_path / CONFIG_FILE) == config
+    assert set(RunConfig().to_dict()) == set(RunConfig.load(tmp_path / CONFIG_FILE).to_dict())
+
+
+def test_relative_paths_in_a_file_are_taken_from_its_folder(tmp_path):
+    (tmp_path / "run.toml").write_text('calibration = "calib/calib.toml"\n')
+    assert RunConfig.load(tmp_path / "run.toml").calibration == str(tmp_path / "calib" / "calib.toml")
+
+
+@pytest.mark.parametrize("text, named", [
+    ("[map]\nvoxel = 0.05\n", ["unknown key 'voxel'", "[map]", "voxel_m"]),           # unknown key
+    ("[registration.icp]\nhuber = 0.1\n", ["unknown key 'huber'", "[registration.icp]", "huber_m"]),
+    ('[map]\nmap = "octree"\n', ["[map] map", '"octree"', "tsdf, voxel"]),              # no such choice
+    ('[registration]\nbackend = "icp"\n', ["[registration] backend", "open3d, kiss-icp"]),
+    ("[map]\nvoxel_m = 0.05\n", ["[map] voxel_m", 'map.map = "voxel"']),                # not applicable
+    ("[registration]\nnav_weight = 0.25\n", ["[registration] nav_weight", "registration.method = 2"]),
+    ('[registration]\nmethod = 1\nbackend = "kiss-icp"\n', ["[registration] backend", "method = 3 or 4"]),
+    ('[registration]\nmethod = 3\ntilt_prior = "keep"\n', ["[registration] tilt_prior", "method = 4"]),
+    ("[graph.walls]\nenabled = false\n", ["[graph.walls] enabled", "global_graph = true"]),
+    ('[registration]\nsegment = "100"\n', ["[registration] segment", "expected an integer"]),  # wrong type
+    ("[registration]\nstitch = 1\n", ["[registration] stitch", "expected true or false"]),
+    ("[registration]\nsegment = 1\n", ["[registration] segment", "out of range"]),
+    ("estimate_time_offset = true\n[registration]\ntime_offset_s = 0.1\n",
+     ["[registration] time_offset_s", "exclude each other"]),
+])
+def test_a_file_that_cannot_run_is_refused_naming_the_file_and_key(tmp_path, text, named):
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    with pytest.raises(TofmapError) as caught:
+        RunConfig.load(path)
+    assert str(caught.value).startswith(f"{path}: ")
+    for part in named:
+        assert part in str(caught.value)
+
+
+def test_the_command_line_says_what_is_wrong_with_a_file_in_one_line(tmp_path, capsys):
+    path = tmp_path / "run.toml"
+    path.write_text('[map]\nmap = "octree"\n')
+    with pytest.raises(SystemExit) as caught:
+        register("-o", tmp_path / "out", "--config", path)
+    err = capsys.readouterr().err
+    assert caught.value.code == 2 and err.strip() == f'tofmap: error: {path}: [map] map: no such choice "octree"; ' \
+                                                     "known: tsdf, voxel"
+    assert not (tmp_path / "out").exists()
+
+
+def test_options_override_the_file_and_are_checked_with_it(tmp_path, capsys):
+    path = tmp_path / "run.toml"
+    path.write_text("[registration]\nmethod = 2\nnav_weight = 0.25\n")
+    assert RunConfig.load(path).registration.nav_weight == 0.25
+    with pytest.raises(SystemExit) as caught:
+        register("-o", tmp_path / "out", "--config", path, "--method", "4")
+    err = capsys.readouterr().err
+    assert caught.value.code == 2 and f"{path}: [registration] nav_weight" in err and "method = 2" in err
+    with pytest.raises(SystemExit) as caught:
+        register("-o", tmp_path / "out", "--voxel", "0.05")
+    assert caught.value.code == 2 and capsys.readouterr().err.strip() == "tofmap: error: --voxel needs --map voxel"
+
+
+def test_a_configuration_made_in_python_is_checked_when_made():
+    with pytest.raises(TofmapError) as caught:
+        RunConfig(map=MapConfig(map="voxel", mesh="poisson", tsdf_voxel_m=0.05))
+    assert caught.value.field == "map.tsdf_voxel_m"
+    assert RunConfig(map=MapConfig(map="voxel", voxel_m=0.05)).map.voxel_m == 0.05

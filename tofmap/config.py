@@ -1,0 +1,335 @@
+"""The configuration of ``tofmap register``: one root, ``RunConfig``, whose fields are
+the stages' own configurations, read from and written to TOML (one table per nested
+configuration, units in the key names) and checked once, when it is made:
+
+- a key no configuration has, a value of the wrong type, a string option with no such
+  choice, a number out of its range;
+- an option that does not apply to the run: a setting that differs from its default
+  where the chosen method, backend, map or mesh does not use it (``APPLIES``).
+
+A value that is None in Python is the string "none" in TOML (TOML has no null).
+Relative paths in a file (``calibration``, a navdata profile file) are taken from the
+file's folder; ``write`` writes absolute ones, so a run's config.toml reads the same
+files from anywhere."""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import tomli_w
+
+from tofmap.errors import TofmapError
+from tofmap.graph.optimise import GraphConfig
+from tofmap.nav.config import NavConfig
+from tofmap.read.config import ReadConfig
+from tofmap.read.recording import FORMATS
+from tofmap.read.rosbag import ROLES
+from tofmap.read.text import read_toml
+from tofmap.registration.methods import BACKENDS, METHODS, RegistrationConfig
+from tofmap.registration.pipeline import MapConfig
+
+#: config.toml: the configuration a run used, in its folder
+CONFIG_FILE = "config.toml"
+NONE = "none"
+
+
+@dataclass
+class RunConfig:
+    """Everything ``tofmap register`` runs with: how the recording is read, the
+    navigation (with ``calibration``, a calib.toml from ``tofmap calibrate``; None:
+    calibrated on the still start), ``estimate_time_offset`` (the camera − navdata clock
+    offset estimated first, as ``tofmap sync``), the registration, the pose graph (run
+    when ``global_graph``) and the map. Checked when made (module docstring)."""
+
+    global_graph: bool = False
+    estimate_time_offset: bool = False
+    calibration: str | None = None
+    read: ReadConfig = field(default_factory=ReadConfig)
+    navigation: NavConfig = field(default_factory=NavConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+
+    def __post_init__(self):
+        check(self)
+
+    @classmethod
+    def load(cls, path: str | Path, overrides: dict[str, Any] | None = None,
+             option_names: dict[str, str] | None = None) -> "RunConfig":
+        """The configuration in the TOML file ``path``, with ``overrides`` (dotted key →
+        value, e.g. "map.voxel_m", as from the command line: ``from_dict``) on top."""
+        return cls.from_dict(read_toml(path), overrides, Path(path), option_names)
+
+    @classmethod
+    def from_dict(cls, data: dict, overrides: dict[str, Any] | None = None, source: Path | None = None,
+                  option_names: dict[str, str] | None = None) -> "RunConfig":
+        """The configuration in ``data`` (nested tables, as TOML reads them; read from the
+        file ``source``) with ``overrides`` (dotted key → value) on top; errors name the
+        file and key, or for an override its ``option_names`` entry (e.g. "--voxel")."""
+        data = copy.deepcopy(data)
+        if source is not None:
+            _paths_from(data, source.parent)
+        names = dict(option_names or {})
+        for key, value in (overrides or {}).items():
+            *tables, name = key.split(".")
+            table = data
+            for t in tables:
+                table = table.setdefault(t, {})
+                if not isinstance(table, dict):
+                    break  # a table given as a value: ``_build`` refuses it
+            else:
+                table[name] = value
+            names.setdefault(key, f"config {key}")
+
+        def where(key: str) -> tuple[str, Path | None]:
+            return (names[key], None) if key in names else (_key_name(key), source)
+
+        fields = _build(cls, data, "", where, source, construct=False)
+        try:
+            return cls(**fields)
+        except NotApplicable as exc:
+            if names.get(exc.field, "").startswith("-"):  # set by a command-line option
+                raise TofmapError(exc.needs[1].format(option=names[exc.field])) from None
+            shown, path = where(exc.field)
+            raise TofmapError(f"{shown}: {exc.message}", path=path) from None
+        except TofmapError as exc:
+            shown, path = where(exc.field)
+            raise TofmapError(f"{shown}: {exc.message}", path=path) from None
+
+    def to_dict(self) -> dict:
+        """Every field, nested tables per configuration, None as "none" (TOML-ready)."""
+        return _to_dict(self)
+
+    def write(self, path: str | Path, command: str | None = None) -> None:
+        """The whole configuration as TOML at ``path`` (atomically), tofmap's version and
+        ``command`` (the command line) as comments at the top, paths absolute."""
+        from tofmap import __version__
+        from tofmap.atomic import atomic_write_text
+
+        data = self.to_dict()
+        if self.calibration is not None:
+            data["calibration"] = str(Path(self.calibration).resolve())
+        profile = self.read.navdata_profile
+        if profile is not None and Path(profile).is_file():
+            data["read"]["navdata_profile"] = str(Path(profile).resolve())
+        header = [f"# tofmap {__version__}: the configuration of a `tofmap register` run "
+                  "(tofmap register REC --config config.toml)"]
+        if command is not None:
+            header.append("# command: " + command.replace("\r", "\\r").replace("\n", "\\n"))
+        atomic_write_text(path, "\n".join(header) + "\n" + tomli_w.dumps(data))
+
+
+# ------------------------------------------------------------------ checks when made
+
+
+#: string (and integer) options and their choices
+CHOICES: dict[str, tuple] = {
+    "read.format": (None, *FORMATS),
+    "navigation.method": ("complementary", "ekf"),
+    "registration.method": METHODS,
+    "registration.backend": BACKENDS,
+    "registration.tilt_prior": ("fuse", "keep", "guess"),
+    "map.map": ("tsdf", "voxel"),
+    "map.mesh": ("tsdf", "poisson", "none"),
+    "map.las": ("laz", "las", "none"),
+}
+#: numbers and their ranges: (lowest, highest, whether the lowest is excluded)
+RANGES: dict[str, tuple[float | None, float | None, bool]] = {
+    "registration.nav_weight": (0.0, 1.0, False),
+    "registration.segment": (2, None, False),
+    "registration.frames.knn_k": (0, None, False),
+    "registration.frames.knn_radius_m": (0.0, None, True),
+    "map.voxel_m": (0.001, None, False),
+    "read.start": (0, None, False),
+    "read.max_frames": (1, None, False),
+    "read.stride": (1, None, False),
+}
+
+
+@dataclass(frozen=True)
+class Applies:
+    """Settings (dotted keys; a table: each of its keys) that apply only where ``when``
+    holds for the configuration: differing from their defaults elsewhere is an error,
+    which says ``needs``: the condition in the file's terms, and the command line's message
+    ("{option}": the option that set it)."""
+
+    keys: tuple[str, ...]
+    when: Callable[[RunConfig], bool]
+    needs: tuple[str, str]
+
+
+APPLIES = (
+    Applies(("registration.backend",), lambda c: c.registration.method in (3, 4),
+            ("registration.method = 3 or 4", "{option} needs --method 3 or 4")),
+    Applies(("registration.nav_weight",), lambda c: c.registration.method == 2,
+            ("registration.method = 2", "{option} needs --method 2")),
+    Applies(("registration.tilt_prior", "registration.nav_rotation", "registration.nav_gate_quantile"),
+            lambda c: c.registration.method == 4, ("registration.method = 4", "{option} needs --method 4")),
+    Applies(("map.voxel_m", "map.min_voxel_count"), lambda c: c.map.map == "voxel",
+            ('map.map = "voxel"', "{option} needs --map voxel")),
+    Applies(("map.tsdf_voxel_m", "map.tsdf_trunc_m"), lambda c: "tsdf" in (c.map.map, c.map.mesh),
+            ('map.map or map.mesh = "tsdf"', "{option} needs --map tsdf or --mesh tsdf")),
+    Applies(("graph",), lambda c: c.global_graph, ("global_graph = true", "{option} needs --global")),
+    Applies(("registration.time_offset_s",), lambda c: not c.estimate_time_offset,
+            ("estimate_time_offset = false: the two exclude each other",
+             "--estimate-time-offset and --time-offset exclude each other")),
+)
+
+
+class NotApplicable(TofmapError):
+    """A setting that differs from its default where it does not apply; ``needs`` as
+    ``Applies.needs``."""
+
+    def __init__(self, key: str, value, default, needs: tuple[str, str]):
+        self.needs = needs
+        super().__init__(f"{_shown(value)} (default {_shown(default)}) does not apply to this run: it needs "
+                         f"{needs[0]}", field=key)
+
+
+def check(cfg: RunConfig) -> None:
+    """TofmapError (its ``field`` the dotted key) where a choice, range or applicability
+    rule (``CHOICES``, ``RANGES``, ``APPLIES``) fails."""
+    for key, choices in CHOICES.items():
+        value = _get(cfg, key)
+        if value not in choices:
+            known = ", ".join(str(c) for c in choices if c is not None)
+            raise TofmapError(f"no such choice {_shown(value)}; known: {known}", field=key)
+    for key, (low, high, low_open) in RANGES.items():
+        value = _get(cfg, key)
+        if value is None:
+            continue
+        if low is not None and (value <= low if low_open else value < low) or high is not None and value > high:
+            bounds = f"> {low}" if low_open else f"≥ {low}" if high is None else f"in [{low}, {high}]"
+            raise TofmapError(f"{_shown(value)} is out of range: must be {bounds}", field=key)
+    for key, value in cfg.read.topics.items():
+        if key not in ROLES or not isinstance(value, str):
+            raise TofmapError(f"no such role '{key}' (or its topic is not a string); known roles: "
+                              + ", ".join(ROLES), field="read.topics")
+    default = _defaults()
+    for rule in APPLIES:
+        if rule.when(cfg):
+            continue
+        for key in rule.keys:
+            for name, value, was in _differences(_get(cfg, key), _get(default, key), key):
+                raise NotApplicable(name, value, was, rule.needs)
+
+
+@functools.cache
+def _defaults() -> RunConfig:
+    """The default configuration (made without ``check``, which compares with it)."""
+    default = RunConfig.__new__(RunConfig)
+    for f in dataclasses.fields(RunConfig):
+        setattr(default, f.name, f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
+    return default
+
+
+def _differences(value, default, key: str):
+    """(dotted key, value, default) of each setting under ``key`` that differs from its default."""
+    if dataclasses.is_dataclass(value):
+        for f in dataclasses.fields(value):
+            yield from _differences(getattr(value, f.name), getattr(default, f.name), f"{key}.{f.name}")
+    elif value != default:
+        yield key, value, default
+
+
+def _get(obj, key: str):
+    for name in key.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+def _shown(value) -> str:
+    return f'"{NONE}"' if value is None else f'"{value}"' if isinstance(value, str) else \
+        str(value).lower() if isinstance(value, bool) else repr(value)
+
+
+def _key_name(key: str) -> str:
+    """A dotted key as the TOML file spells it: [table] key."""
+    *tables, name = key.split(".")
+    return f"[{'.'.join(tables)}] {name}" if tables else f"{name} (top level)"
+
+
+# ------------------------------------------------------------------ TOML ↔ dataclasses
+
+
+def _build(cls, data: dict, prefix: str, where, source: Path | None, construct: bool = True):
+    """An instance of the dataclass ``cls`` (or with ``construct`` False its fields) from
+    the table ``data``; unknown keys and wrong types are TofmapErrors naming ``where(key)``."""
+    hints = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls)]
+    if not isinstance(data, dict):
+        shown, path = where(prefix.rstrip("."))
+        raise TofmapError(f"{shown}: expected a table of settings, got {type(data).__name__}", path=path)
+    values = {}
+    for name, value in data.items():
+        key = prefix + name
+        if name not in known:
+            table = f"[{prefix.rstrip('.')}]" if prefix else "the top level"
+            raise TofmapError(f"unknown key '{name}' in {table}; known keys: " + ", ".join(known), path=source)
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            values[name] = _build(hint, value, key + ".", where, source)
+        else:
+            values[name] = _typed(value, hint, key, where)
+    return cls(**values) if construct else values
+
+
+def _typed(value, hint, key: str, where):
+    """``value`` as the type ``hint`` asks (int → float where a float is asked, a list
+    → a tuple, "none" → None where None is allowed), or a TofmapError."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        if value == NONE and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+    origin = typing.get_origin(hint)
+    ok = {bool: lambda v: isinstance(v, bool),
+          int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+          float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+          str: lambda v: isinstance(v, str)}
+    if origin is tuple and isinstance(value, list) and all(ok[args[0]](v) for v in value):
+        return tuple(args[0](v) for v in value)
+    if origin is dict and isinstance(value, dict) and all(isinstance(v, str) for v in value.values()):
+        return dict(value)
+    if hint in ok and ok[hint](value):
+        return hint(value)
+    expected = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        hint, "a list of numbers" if origin is tuple else "a table of strings" if origin is dict else str(hint))
+    if type(None) in args:
+        expected += f' or "{NONE}"'
+    shown, path = where(key)
+    raise TofmapError(f"{shown}: expected {expected}, got {_shown(value)} ({type(value).__name__})", path=path)
+
+
+def _to_dict(obj) -> dict:
+    out = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = _to_dict(value)
+        elif value is None:
+            out[f.name] = NONE
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        elif isinstance(value, float):
+            out[f.name] = float(value)  # a numpy float as a plain one
+        else:
+            out[f.name] = value
+    return out
+
+
+def _paths_from(data: dict, folder: Path) -> None:
+    """Take ``data``'s relative ``calibration`` and navdata profile file (a .toml) from ``folder``."""
+    calibration = data.get("calibration")
+    if isinstance(calibration, str) and calibration != NONE:
+        data["calibration"] = str(folder / calibration)
+    read = data.get("read")
+    profile = read.get("navdata_profile") if isinstance(read, dict) else None
+    if isinstance(profile, str) and profile.lower().endswith(".toml"):
+        read["navdata_profile"] = str(folder / profile)
