@@ -18,7 +18,7 @@ layout with a ground truth) replace the default set.
 Every cell is one subprocess (``python benchmarks/registration.py _run SPEC``), so
 that time and peak RSS are per run. Per recording:
 
-* methods 1–4 and "method 4 + graph" (``tofmap.graph.run.register_to_folder``, what
+* methods 1–4 and "method 4 + graph" (``tofmap.register`` + ``Run.write``, what
   ``tofmap register [--global]`` runs, ``MapConfig(mesh="none")``) where the recording
   has navigation in body axes; otherwise method 3 and, with an accelerometer (TUM:
   camera axes, no gyro), method 4 with the accelerometer's tilt as its only prior
@@ -151,14 +151,14 @@ def run_one(spec: dict) -> None:
 
     if kind == "tofmap":  # what `tofmap register [--global]` runs
         from tofmap.config import RunConfig
-        from tofmap.graph.run import register_to_folder
+        from tofmap.pipeline import register
         from tofmap.registration.pipeline import MapConfig
 
         rec = _open(spec)
         cfg = RegistrationConfig(method=int(spec["method"]))
         cfg.frames.source_seed = int(spec.get("seed", 0))
         config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), global_graph=bool(spec.get("graph")))
-        register_to_folder(rec, out, config, started=started, progress=False)
+        register(rec, config, nav_folder=out, started=started).write(out)
     elif kind == "kiss":
         from tofmap.registration.kiss import kiss_register
 

@@ -101,13 +101,13 @@ def depth_multipliers(points: list[np.ndarray], pixels: list[np.ndarray], t: np.
 
 def run_tofmap(folder: Path, out: Path, global_graph: bool) -> Path:
     from tofmap.config import RunConfig
-    from tofmap.graph.run import register_to_folder
+    from tofmap.pipeline import register
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig
 
     config = RunConfig(registration=RegistrationConfig(method=4), map=MapConfig(mesh="none"), global_graph=global_graph)
-    register_to_folder(open_recording(folder), out, config, started=time.perf_counter(), progress=False)
+    register(open_recording(folder), config, nav_folder=out, started=time.perf_counter()).write(out)
     return out / "trajectory.tum"
 
 

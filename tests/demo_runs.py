@@ -18,19 +18,22 @@ atexit.register(shutil.rmtree, _WORK, ignore_errors=True)
 
 @cache
 def demo_run(method: int = 4) -> Path:
-    """A run folder of data/demo by ``method`` (write_run; the TSDF mesh for method 4 only,
+    """A run folder of data/demo by ``method`` (``tofmap.register``; the TSDF mesh for method 4 only,
     as examples/inspect.ipynb makes them), evaluated against the ground truth and scene.ply
     (evaluation.json with ``map``). Treat it as read-only: tests that change a run copy it first."""
     from tofmap.evaluation.run import evaluate_against_recording
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+    from tofmap.config import RunConfig
+    from tofmap.pipeline import register
+    from tofmap.registration.pipeline import MapConfig
 
     started = time.perf_counter()
     out = _WORK / f"method{method}"
     rec = open_recording(DEMO)
-    cfg, map_cfg = RegistrationConfig(method=method), MapConfig(mesh="tsdf" if method == 4 else "none")
-    write_run(out, register_recording(rec, cfg, map_cfg, progress=False), rec, cfg, map_cfg, started)
+    config = RunConfig(registration=RegistrationConfig(method=method),
+                       map=MapConfig(mesh="tsdf" if method == 4 else "none"))
+    register(rec, config, started=started).write(out)
     evaluate_against_recording(out, rec, plot=False)  # scene.ply found in the recording
     return out
 

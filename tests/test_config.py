@@ -113,3 +113,27 @@ def test_a_configuration_made_in_python_is_checked_when_made():
         RunConfig(map=MapConfig(map="voxel", mesh="poisson", tsdf_voxel_m=0.05))
     assert caught.value.field == "map.tsdf_voxel_m"
     assert RunConfig(map=MapConfig(map="voxel", voxel_m=0.05)).map.voxel_m == 0.05
+
+
+def test_the_public_entry_point_writes_what_the_command_writes(tmp_path):
+    import tofmap
+
+    register("-o", tmp_path / "cli", "--method", "3", "--max-frames", "20", "--mesh", "none", "--las", "none")
+    config = tofmap.RunConfig(read=ReadConfig(max_frames=20), registration=RegistrationConfig(method=3),
+                              map=MapConfig(mesh="none", las="none"))
+    assert RunConfig.load(tmp_path / "cli" / CONFIG_FILE) == config
+    summary = tofmap.register(config.read.open(DEMO, min_frames=2), config).write(tmp_path / "lib")
+    # the navigation's files written during the run into one folder, the run written into another
+    early = tofmap.register(config.read.open(DEMO, min_frames=2), config, nav_folder=tmp_path / "early")
+    assert early.registration.nav.states is None
+    early.write(tmp_path / "later")
+    for name in ("trajectory.tum", "frames.csv", "nav_states.csv", "nav_trajectory.tum", "map.ply"):
+        expected = (tmp_path / "cli" / name).read_bytes()
+        assert (tmp_path / "lib" / name).read_bytes() == expected and (tmp_path / "later" / name).read_bytes() == expected
+    assert summary["files"] == json.loads((tmp_path / "cli" / "summary.json").read_text())["files"]
+
+
+def test_a_wrong_type_made_in_python_is_refused_naming_the_setting():
+    with pytest.raises(TofmapError) as caught:
+        RunConfig(registration=RegistrationConfig(segment="100"))
+    assert caught.value.field == "registration.segment" and "expected an integer" in str(caught.value)

@@ -239,7 +239,8 @@ def test_global_registration_recovers_a_loop_the_estimate_has_lost(loop):
 def test_globally_consistent_run_writes_a_complete_output(tmp_path):
     import json
 
-    from tofmap.graph.run import globally_consistent, write_loops
+    from tofmap.graph.run import write_loops
+    from tofmap.pipeline import globally_consistent
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, register_recording, write_run
 
@@ -349,10 +350,11 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
 
 @pytest.mark.slow
 def test_keyframes_kept_during_the_registration_are_those_picked_afterwards(tmp_path):
-    """``register_to_folder --global`` keeps the keyframes as the registration hands over
+    """``tofmap.register`` with the graph keeps the keyframes as the registration hands over
     its final poses (segments stitched) and maps once, after the graph: the same graph
     result as keyframes re-read afterwards, and a full map."""
-    from tofmap.graph.run import globally_consistent, keyframe_collector, optimise_run
+    from tofmap.graph.run import keyframe_collector, optimise_run
+    from tofmap.pipeline import globally_consistent
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, register_recording
 

@@ -141,7 +141,7 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     and the pose graph at it (the graph takes the registration's navigation poses), both
     files written and listed, and the report shows the loop closures."""
     from tofmap.config import RunConfig
-    from tofmap.graph.run import register_to_folder
+    from tofmap.pipeline import register
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.registration.pipeline import MapConfig, navigation_camera_poses
 
@@ -165,14 +165,14 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     # the library path: the run the graph takes carries the navigation poses at the estimated offset
     recording, cfg = open_recording(rec), RegistrationConfig(method=4)
     config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), estimate_time_offset=True)
-    done = register_to_folder(recording, tmp_path / "lib", config, progress=False)
+    done = register(recording, config, nav_folder=tmp_path / "lib")
     assert done.time_offset.offset_s == pytest.approx(est["offset_s"], abs=1e-9) and done.graph is None
-    assert done.run.nav.states is None  # written into the folder: the states are the files' now
+    assert done.registration.nav.states is None  # written into the folder: the states are the files' now
     from tofmap.nav.estimate import estimate_navigation
 
     nav = estimate_navigation(recording.navdata)
     expected, covered = navigation_camera_poses(recording, nav, est["offset_s"], cfg.max_sync_gap_s)
-    assert covered.any() and np.allclose(done.run.nav_poses[covered], expected[covered])
+    assert covered.any() and np.allclose(done.registration.nav_poses[covered], expected[covered])
 
 
 def test_cli_refuses_both_offset_options(tmp_path):

@@ -8,4 +8,12 @@ def __getattr__(name: str):
         from tofmap.inspect import run
 
         return getattr(run, name)
+    if name in ("register", "Run"):
+        from tofmap import pipeline
+
+        return getattr(pipeline, name)
+    if name == "RunConfig":
+        from tofmap.config import RunConfig
+
+        return RunConfig
     raise AttributeError(f"module 'tofmap' has no attribute {name!r}")

@@ -226,44 +226,41 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @_calibration_option
 @_recording_options(select=True)
 @_overwrite_option
-def register(rec: Path, out: Path, config_path: Path | None, calibration_path: Path | None, overwrite: bool,
-             **_options):
+def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **_options):
     """Register REC's frames into a model: map, mesh and camera trajectory in OUT."""
     import time
 
+    from tofmap import pipeline
     from tofmap.config import RunConfig
-    from tofmap.graph.run import register_to_folder
-    from tofmap.nav.calibration import Calibration
     from tofmap.read.recording import recording_folder
     from tofmap.registration.pipeline import format_run_summary
     from tofmap.runfolder import refuse_inputs, run_folder
 
     started = time.perf_counter()
-    ctx = click.get_current_context()
+    ctx = click.get_current_context()  # the options, read with their sources: those given override the file
     given = {name: key for name, key in REGISTER_OPTIONS.items()
              if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
     overrides = {key: _config_value(name, ctx.params[name]) for name, key in given.items()}
-    names = {key: "--" + name.replace("_", "-") for name, key in given.items()}
-    names.update({key: option for name, key in given.items() if (option := OPTION_NAMES.get(name))})
+    names = {key: OPTION_NAMES.get(name, "--" + name.replace("_", "-")) for name, key in given.items()}
     config = RunConfig.load(config_path, overrides, names) if config_path is not None else \
         RunConfig.from_dict({}, overrides, option_names=names)
     reading = config.read
     inputs = [rec, recording_folder(rec), config.calibration, config_path, *reading.input_files()]
     refuse_inputs(out, inputs, replaces_folder=True)
     recording = reading.open(rec, min_frames=2)
-    calibration = Calibration.load(config.calibration) if config.calibration else None
     with run_folder(out, inputs=inputs, overwrite=overwrite, command=_command_line()) as tmp:
-        done = register_to_folder(recording, tmp, config, calibration, started=started, command=_command_line())
-    if done.time_offset is not None:
+        run = pipeline.register(recording, config, progress=True, nav_folder=tmp, started=started)
+        summary = run.write(tmp, command=_command_line())
+    if run.time_offset is not None:
         from tofmap.sync_offset import format_time_offset
 
-        for line in format_time_offset(done.time_offset):
+        for line in format_time_offset(run.time_offset):
             click.echo(line)
-    for line in format_run_summary(done.summary, out):
+    for line in format_run_summary(summary, out):
         click.echo(line)
 
 
-#: register's options → the configuration's dotted keys (docs/runs.md, "The configuration file")
+#: register's options → the configuration's dotted keys (docs/runs.md, "The configuration of a run")
 REGISTER_OPTIONS = {
     "method": "registration.method", "backend": "registration.backend", "nav_weight": "registration.nav_weight",
     "segment": "registration.segment", "no_stitch": "registration.stitch", "time_offset": "registration.time_offset_s",
@@ -277,8 +274,8 @@ REGISTER_OPTIONS = {
     "stride": "read.stride", "rate_hz": "read.rate_hz",
 }
 #: the options whose parameter name is not the option's
-OPTION_NAMES = {"global_graph": "--global", "map_kind": "--map", "las_format": "--las", "calibration_path": "--calibration",
-                "fmt": "--format", "rate_hz": "--rate"}
+OPTION_NAMES = {"global_graph": "--global", "map_kind": "--map", "las_format": "--las",
+                "calibration_path": "--calibration", "fmt": "--format", "rate_hz": "--rate"}
 
 
 def _config_value(name: str, value):

@@ -194,7 +194,8 @@ class NotApplicable(TofmapError):
 
 def check(cfg: RunConfig) -> None:
     """TofmapError (its ``field`` the dotted key) where a choice, range or applicability
-    rule (``CHOICES``, ``RANGES``, ``APPLIES``) fails."""
+    rule (``CHOICES``, ``RANGES``, ``APPLIES``) fails, or a setting is not of its type."""
+    _check_types(cfg)
     for key, choices in CHOICES.items():
         value = _get(cfg, key)
         if value not in choices:
@@ -207,10 +208,9 @@ def check(cfg: RunConfig) -> None:
         if low is not None and (value <= low if low_open else value < low) or high is not None and value > high:
             bounds = f"> {low}" if low_open else f"≥ {low}" if high is None else f"in [{low}, {high}]"
             raise TofmapError(f"{_shown(value)} is out of range: must be {bounds}", field=key)
-    for key, value in cfg.read.topics.items():
-        if key not in ROLES or not isinstance(value, str):
-            raise TofmapError(f"no such role '{key}' (or its topic is not a string); known roles: "
-                              + ", ".join(ROLES), field="read.topics")
+    for key in cfg.read.topics:
+        if key not in ROLES:
+            raise TofmapError(f"no such role '{key}'; known roles: " + ", ".join(ROLES), field="read.topics")
     default = _defaults()
     for rule in APPLIES:
         if rule.when(cfg):
@@ -260,7 +260,8 @@ def _key_name(key: str) -> str:
 
 def _build(cls, data: dict, prefix: str, where, source: Path | None, construct: bool = True):
     """An instance of the dataclass ``cls`` (or with ``construct`` False its fields) from
-    the table ``data``; unknown keys and wrong types are TofmapErrors naming ``where(key)``."""
+    the table ``data`` (read from the file ``source``); unknown keys and wrong types are
+    TofmapErrors naming the file and key, or ``where(key)``: (how the key is shown, its file)."""
     hints = typing.get_type_hints(cls)
     known = [f.name for f in dataclasses.fields(cls)]
     if not isinstance(data, dict):
@@ -275,53 +276,67 @@ def _build(cls, data: dict, prefix: str, where, source: Path | None, construct: 
         hint = hints[name]
         if dataclasses.is_dataclass(hint):
             values[name] = _build(hint, value, key + ".", where, source)
-        else:
-            values[name] = _typed(value, hint, key, where)
+            continue
+        try:
+            values[name] = _typed(value, hint, key)
+        except TofmapError as exc:
+            shown, path = where(key)
+            raise TofmapError(f"{shown}: {exc.message}", path=path) from None
     return cls(**values) if construct else values
 
 
-def _typed(value, hint, key: str, where):
-    """``value`` as the type ``hint`` asks (int → float where a float is asked, a list
-    → a tuple, "none" → None where None is allowed), or a TofmapError."""
+#: whether a value is of a type (a bool is no number, as TOML keeps them apart)
+_IS = {bool: lambda v: isinstance(v, bool),
+       int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+       float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+       str: lambda v: isinstance(v, str)}
+
+
+def _typed(value, hint, key: str):
+    """``value`` (as TOML gives it) as the type ``hint`` asks (int → float where a float
+    is asked, a list → a tuple, "none" → None where None is allowed), or a TofmapError
+    (its ``field`` ``key``)."""
     args = typing.get_args(hint)
     if typing.get_origin(hint) in (typing.Union, types.UnionType):
         if value == NONE and type(None) in args:
             return None
         hint = next(a for a in args if a is not type(None))
     origin = typing.get_origin(hint)
-    ok = {bool: lambda v: isinstance(v, bool),
-          int: lambda v: isinstance(v, int) and not isinstance(v, bool),
-          float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
-          str: lambda v: isinstance(v, str)}
-    if origin is tuple and isinstance(value, list) and all(ok[args[0]](v) for v in value):
+    if origin is tuple and isinstance(value, list) and all(_IS[args[0]](v) for v in value):
         return tuple(args[0](v) for v in value)
     if origin is dict and isinstance(value, dict) and all(isinstance(v, str) for v in value.values()):
         return dict(value)
-    if hint in ok and ok[hint](value):
+    if hint in _IS and _IS[hint](value):
         return hint(value)
     expected = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
         hint, "a list of numbers" if origin is tuple else "a table of strings" if origin is dict else str(hint))
     if type(None) in args:
         expected += f' or "{NONE}"'
-    shown, path = where(key)
-    raise TofmapError(f"{shown}: expected {expected}, got {_shown(value)} ({type(value).__name__})", path=path)
+    raise TofmapError(f"expected {expected}, got {_shown(value)} ({type(value).__name__})", field=key)
+
+
+def _check_types(obj, prefix: str = "") -> None:
+    """TofmapError where a setting of the dataclass ``obj`` (made in Python) is not of its type."""
+    for name, hint in typing.get_type_hints(type(obj)).items():
+        value = getattr(obj, name)
+        if dataclasses.is_dataclass(hint):
+            _check_types(value, f"{prefix}{name}.")
+        else:
+            _typed(_to_toml(value), hint, prefix + name)
 
 
 def _to_dict(obj) -> dict:
-    out = {}
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            out[f.name] = _to_dict(value)
-        elif value is None:
-            out[f.name] = NONE
-        elif isinstance(value, tuple):
-            out[f.name] = list(value)
-        elif isinstance(value, float):
-            out[f.name] = float(value)  # a numpy float as a plain one
-        else:
-            out[f.name] = value
-    return out
+    return {f.name: _to_dict(getattr(obj, f.name)) if dataclasses.is_dataclass(getattr(obj, f.name))
+            else _to_toml(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+
+
+def _to_toml(value):
+    """A setting as TOML holds it: None as "none", a tuple as a list, a numpy float as a plain one."""
+    if value is None:
+        return NONE
+    if isinstance(value, tuple):
+        return list(value)
+    return float(value) if isinstance(value, float) else value
 
 
 def _paths_from(data: dict, folder: Path) -> None:

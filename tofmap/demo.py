@@ -1,5 +1,5 @@
 """``tofmap demo``: the whole pipeline on the bundled recording — read, navigation,
-registration (method 4), map and mesh, evaluation against the bundled ground truth
+registration (method 4, ``tofmap.register``), map and mesh, evaluation against the bundled ground truth
 and scene, and the HTML report."""
 from __future__ import annotations
 
@@ -12,13 +12,15 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.atomic import atomic_write_text
+from tofmap.config import RunConfig
 from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.inspect.report import write_report
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import MapConfig, format_run_summary, register_recording, write_run
+from tofmap.pipeline import register
+from tofmap.registration.pipeline import format_run_summary
 from tofmap.trajectory import Trajectory
 
 BUNDLED = Path(__file__).resolve().parents[1] / "data" / "demo"
@@ -65,9 +67,9 @@ def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> 
         yield "the recording has no frames: nothing to register"
         return
     method = 4 if rec.navdata is not None and rec.navdata.axes == "body" else 3
-    cfg, map_cfg = RegistrationConfig(method=method), MapConfig()
-    run = register_recording(rec, cfg, map_cfg)
-    yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), shown)
+    run = register(rec, RunConfig(registration=RegistrationConfig(method=method)), progress=True, nav_folder=out,
+                   started=started)
+    yield from format_run_summary(run.write(out), shown)
     if rec.ground_truth is not None:
         yield ""
         # the recording's ground truth, and its scene.ply (simulations) for the map's accuracy

@@ -2,14 +2,12 @@
 ``register_recording`` returned (with the keyframes it kept, or the recording, whose
 frames are then re-read for the keyframes), ``rebuild_map`` re-reads and re-prepares
 every frame and maps it at the corrected poses (the registration keeps only two
-segments of frames in memory).
-``register_to_folder`` is what ``tofmap register`` runs: the clock offset, the
-registration, the graph and the files, each stage as asked."""
+segments of frames in memory). ``tofmap.pipeline`` composes them into ``tofmap register``."""
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +16,6 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from tofmap.atomic import atomic_write_text
-from tofmap.config import CONFIG_FILE, RunConfig
 from tofmap.errors import TofmapError
 from tofmap.frames.prefetch import PreparedFrames
 from tofmap.frames.prepare import prepare_frame
@@ -27,14 +24,9 @@ from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, opti
 from tofmap.graph.walls import wall_search_points
 from tofmap.mapping.mesh import TsdfMesher
 from tofmap.mapping.voxel_map import VoxelMap
-from tofmap.nav.calibration import Calibration
 from tofmap.read.recording import Recording
-from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import (MapConfig, RegistrationRun, map_model, navigation_kind,
-                                          register_recording, write_run)
-from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
-from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
+from tofmap.registration.pipeline import MapConfig, RegistrationRun, map_model
 
 LOOPS_FILE = "loops.json"
 
@@ -170,43 +162,6 @@ def keyframe_collector(cfg: GraphConfig | None = None) -> KeyframeCollector:
                              cfg.walls.block_px)
 
 
-def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: RegistrationConfig, map_cfg: MapConfig,
-                        cfg: GraphConfig | None = None, progress: bool = False,
-                        collected: KeyframeCollector | None = None,
-                        map_built: bool = True) -> tuple[RegistrationRun, GraphResult]:
-    """``run`` after the pose graph: corrected trajectory, the per-frame table with the
-    graph's columns (``graph_frames``), the map re-built at the corrected poses (kept
-    when the optimiser did not run: the poses did not change), timings and notes added.
-    ``collected``: the keyframes kept during the registration; ``map_built`` False: the
-    registration left the map empty (``register_recording(build_map=False)``), so it is
-    built here in any case (timing "mapping" instead of "re-mapping")."""
-    t0 = time.perf_counter()
-    before = run.trajectory.matrices()
-    # the map is built in any case: its worker starts now, its start-up overlapping the graph
-    worker = remap_worker(rec, reg_cfg) if not map_built else None
-    try:
-        result = optimise_run(rec, run, cfg, reg_cfg, progress, collected)
-    except BaseException:
-        if worker is not None:
-            worker.close()
-        raise
-    timings = {**run.timings_s, "pose_graph": time.perf_counter() - t0}
-    accepted = result.accepted_loops
-    notes = run.notes + result.notes + [
-        f"pose graph: {len(result.keyframes)} keyframes, {len(accepted)} of {len(result.loops)} loop candidates "
-        f"accepted ({sum(not lp['verified'] for lp in result.loops)} rejected by verification, "
-        f"{sum(lp['verified'] and not lp['kept_by_optimiser'] for lp in result.loops)} by the optimiser)"]
-    vmap, mesher = run.voxel_map, run.mesher
-    if result.optimised or not map_built:
-        t1 = time.perf_counter()
-        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress, worker)
-        timings["re-mapping" if map_built else "mapping"] = time.perf_counter() - t1
-        notes += [n for n in map_notes if n not in notes]
-    new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,
-                  mesher=mesher, timings_s=timings, notes=notes)
-    return new, result
-
-
 def write_loops(path: str | Path, result: GraphResult) -> None:
     """The loop-closure report (one entry per candidate: keyframes, frames, kind,
     fitness, RMSE, verification, optimiser verdict, residual, correction) and the
@@ -215,56 +170,3 @@ def write_loops(path: str | Path, result: GraphResult) -> None:
            else {k: v for k, v in vars(result.nav_noise).items()},
            "timings_s": result.timings_s, "notes": result.notes, "walls": result.walls, "loops": result.loops}
     atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
-
-
-@dataclass
-class RegisterOutput:
-    """What ``register_to_folder`` did: the summary it wrote (summary.json), the run
-    (after the graph, where it ran), the graph's result and the clock-offset estimate,
-    None where not asked for."""
-
-    summary: dict
-    run: RegistrationRun
-    graph: GraphResult | None
-    time_offset: TimeOffsetEstimate | None
-
-
-def register_to_folder(rec: Recording, out: str | Path, config: RunConfig | None = None,
-                       calibration: Calibration | None = None, *, started: float | None = None,
-                       progress: bool = True, command: str | None = None) -> RegisterOutput:
-    """``tofmap register`` as ``config`` says (the recording ``rec`` read as its
-    ``read`` says; ``calibration`` the file its ``calibration`` names): with
-    ``estimate_time_offset``, the camera − navdata clock offset estimated first
-    (``tofmap.sync_offset``, the registration's frame preparation) and registered with
-    where it is observable (else the registration's offset; the run's notes say which);
-    ``register_recording``; with ``global_graph``, the pose graph at that offset
-    (``globally_consistent``); then ``write_run`` into ``out`` with config.toml
-    (``config`` and ``command``, the command line), time_offset.json, loops.json and
-    (for part of a recording) selection.json where made, listed in summary.json.
-    ``started``: ``time.perf_counter()`` at the start (default: now), for the run's wall
-    time and frames/s."""
-    started = time.perf_counter() if started is None else started
-    config = config or RunConfig()
-    cfg, map_cfg, nav_cfg = config.registration, config.map, config.navigation
-    navigation_kind(rec, cfg)  # a request the recording cannot serve fails before any work
-    est = None
-    if config.estimate_time_offset:
-        est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)
-        if est.observable:
-            cfg = replace(cfg, time_offset_s=est.offset_s)
-    collected = keyframe_collector(config.graph) if config.global_graph else None
-    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out),
-                             keyframes=collected, build_map=not config.global_graph)  # the graph maps once, after
-    extra = {CONFIG_FILE: lambda path: config.write(path, command)}
-    if rec.selection is not None:
-        run.notes.append("selection: " + describe_selection(rec.selection))
-        extra[SELECTION_FILE] = lambda path: write_selection(path, rec)
-    if est is not None:
-        run.notes.append(offset_note(est))
-        extra[TIME_OFFSET_FILE] = lambda path: write_time_offset(path, est)
-    graph = None
-    if config.global_graph:
-        run, graph = globally_consistent(rec, run, cfg, map_cfg, config.graph, progress, collected, map_built=False)
-        extra[LOOPS_FILE] = lambda path: write_loops(path, graph)
-    summary = write_run(Path(out), run, rec, cfg, map_cfg, started, extra)
-    return RegisterOutput(summary, run, graph, est)
