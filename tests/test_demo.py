@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from tofmap.config import RunConfig
 from tofmap.trajectory import read_tum
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +38,8 @@ def test_demo_end_to_end(tmp_path):
     assert len(read_tum(out / "trajectory.tum")) == 80
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == 4 and summary["frames"] == 80
+    assert "config.toml" in summary["files"] and "# command: tofmap demo --out" in (out / "config.toml").read_text()
+    assert RunConfig.load(out / "config.toml").registration.method == 4
     evaluation = json.loads((out / "evaluation.json").read_text())
     assert evaluation["frames_evaluated"] == 80 and evaluation["rpe_rot_rmse_deg"] < 0.5
     # the map against the bundled scene.ply, found by the demo itself

@@ -513,7 +513,7 @@ def demo(rec: Path | None, out: Path):
 
     earlier_demo = (marker_command(out) or "").startswith("tofmap demo")
     with run_folder(out, inputs=[rec or BUNDLED], overwrite=earlier_demo, command=_command_line()) as tmp:
-        for line in run_demo(rec, tmp, shown_as=out):
+        for line in run_demo(rec, tmp, shown_as=out, command=_command_line()):
             click.echo(line)
 
 

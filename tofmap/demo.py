@@ -51,10 +51,11 @@ def ground_truth_map(rec: Recording, voxel: float = MAP_VOXEL_M) -> o3d.geometry
     return merged.voxel_down_sample(voxel)
 
 
-def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> Iterator[str]:
+def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None,
+             command: str | None = None) -> Iterator[str]:
     """Run the demo into the folder ``out`` and yield the lines it prints, which name the
     folder ``shown_as`` (default ``out``: the CLI writes into a temporary folder that
-    becomes ``shown_as`` at the end)."""
+    becomes ``shown_as`` at the end); ``command``: the command line, for config.toml."""
     started = time.perf_counter()
     shown = out if shown_as is None else shown_as
     rec = open_recording(rec_path or BUNDLED)
@@ -69,7 +70,7 @@ def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> 
     method = 4 if rec.navdata is not None and rec.navdata.axes == "body" else 3
     run = register(rec, RunConfig(registration=RegistrationConfig(method=method)), progress=True, nav_folder=out,
                    started=started)
-    yield from format_run_summary(run.write(out), shown)
+    yield from format_run_summary(run.write(out, command), shown)
     if rec.ground_truth is not None:
         yield ""
         # the recording's ground truth, and its scene.ply (simulations) for the map's accuracy
