@@ -165,7 +165,8 @@ def amplitude_run(tmp_path_factory):
     run folder with map.las (TSDF map) and one with a voxel map (map.laz)."""
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+    from tofmap.mapping.build import MapConfig
+    from tofmap.registration.pipeline import register_recording, write_run
     from tofmap.sim import simulate
 
     root = tmp_path_factory.mktemp("amp")

@@ -73,10 +73,9 @@ def test_navigation_information_trusts_attitude_more_than_position():
     assert np.degrees(info[0, 0] ** -0.5) < 0.15 and info[3, 3] ** -0.5 > 0.03
 
 
-def test_nav_noise_falls_back_to_the_config_without_a_calibration():
-    cfg = GraphConfig()
-    noise = nav_noise_from(None, cfg)
-    assert noise.source == "defaults" and noise.gyro_density == cfg.gyro_density
+def test_nav_noise_falls_back_to_its_defaults_without_a_calibration():
+    noise = nav_noise_from(None)
+    assert noise.source == "defaults" and noise.gyro_density == NavNoise.gyro_density
 
 
 def test_keyframes_by_motion_and_gap():
@@ -153,7 +152,7 @@ def test_injected_drift_on_a_loop_is_removed(loop):
     before = end_error(T_drift, T_true)
     assert before[0] > 0.3 and before[1] > 3.0            # 10 m path, 540° turned
     res = optimise_keyframes(rec.frames.timestamps, T_drift, kf, clouds, cfg, nav_poses=T_drift,
-                             nav_noise=nav_noise_from(None, cfg))
+                             nav_noise=nav_noise_from(None))
     after = end_error(res.trajectory.matrices(), T_true)
     assert after[0] < 0.05 and after[1] < 1.0
     accepted = res.accepted_loops
@@ -183,7 +182,7 @@ def test_false_loop_is_rejected_and_true_loops_kept(loop):
     given = LoopResult(LoopCandidate(i, j, "given", 0.0, np.linalg.inv(kp[i]) @ kp[j]), wrong, 0.0, float("nan"),
                        True, "given", information=np.diag([3e3] * 3 + [5e3] * 3))
     res = optimise_keyframes(rec.frames.timestamps, T_drift, kf, clouds, cfg, nav_poses=T_drift,
-                             nav_noise=nav_noise_from(None, cfg), extra_loops=[given])
+                             nav_noise=nav_noise_from(None), extra_loops=[given])
     report = {lp["kind"]: [] for lp in res.loops}
     for lp in res.loops:
         report[lp["kind"]].append(lp)
@@ -197,7 +196,8 @@ def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     from tofmap.graph.run import graph_frames, optimise_run
     from tofmap.mapping.build import rebuild_map
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, register_recording
+    from tofmap.mapping.build import MapConfig
+    from tofmap.registration.pipeline import register_recording
 
     rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0))
     reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(map="voxel", mesh="tsdf")
@@ -241,9 +241,11 @@ def test_global_registration_recovers_a_loop_the_estimate_has_lost(loop):
 def test_globally_consistent_run_writes_a_complete_output(tmp_path):
     import json
 
-    from tofmap.graph.run import globally_consistent, write_loops
+    from tofmap.graph.run import write_loops
+    from tofmap.pipeline import globally_consistent
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+    from tofmap.mapping.build import MapConfig
+    from tofmap.registration.pipeline import register_recording, write_run
 
     rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0))
     reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(mesh="none")
@@ -351,12 +353,14 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
 
 @pytest.mark.slow
 def test_keyframes_kept_during_the_registration_are_those_picked_afterwards(tmp_path):
-    """``register_to_folder --global`` keeps the keyframes as the registration hands over
+    """``tofmap.register`` with the graph keeps the keyframes as the registration hands over
     its final poses (segments stitched) and maps once, after the graph: the same graph
     result as keyframes re-read afterwards, and a full map."""
-    from tofmap.graph.run import globally_consistent, keyframe_collector, optimise_run
+    from tofmap.graph.run import keyframe_collector, optimise_run
+    from tofmap.pipeline import globally_consistent
     from tofmap.registration.methods import RegistrationConfig
-    from tofmap.registration.pipeline import MapConfig, register_recording
+    from tofmap.mapping.build import MapConfig
+    from tofmap.registration.pipeline import register_recording
 
     rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=40, still_s=2.0))
     reg_cfg, map_cfg = RegistrationConfig(method=4, segment=15), MapConfig(mesh="none")

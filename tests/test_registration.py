@@ -21,7 +21,8 @@ from tofmap.registration.aligner import ROTATION_KEPT
 from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.registrar import register_frames
-from tofmap.registration.pipeline import MapConfig, register_recording
+from tofmap.mapping.build import MapConfig
+from tofmap.registration.pipeline import register_recording
 from tofmap.rigid import blend_se3
 from tofmap.sim import SimConfig, simulate
 from tofmap.sync import nav_poses_at

@@ -19,7 +19,8 @@ from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import EXACT_INFORMATION
 from tofmap.registration.icp import IcpConfig, icp
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import MapConfig, register_recording
+from tofmap.mapping.build import MapConfig
+from tofmap.registration.pipeline import register_recording
 from tofmap.rigid import tilt_angle
 from tofmap.sim import SimConfig, simulate
 from tofmap.trajectory import read_tum

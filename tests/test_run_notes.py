@@ -16,7 +16,8 @@ from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import open_recording
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.kiss import kiss_source
-from tofmap.registration.pipeline import MapConfig, register_recording, write_run
+from tofmap.mapping.build import MapConfig
+from tofmap.registration.pipeline import register_recording, write_run
 from tofmap.sim import simulate
 
 FRAMES = 24

@@ -140,10 +140,11 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     """--global and --estimate-time-offset together: the offset estimated, the registration
     and the pose graph at it (the graph takes the registration's navigation poses), both
     files written and listed, and the report shows the loop closures."""
-    from tofmap.graph.run import register_to_folder
+    from tofmap.config import RunConfig
+    from tofmap.pipeline import register
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.nav.priors import navigation_camera_poses
-    from tofmap.registration.pipeline import MapConfig
+    from tofmap.mapping.build import MapConfig
 
     rec = simulated_wiggle(tmp_path / "rec", -0.06, seed=28)
     out = tmp_path / "out"
@@ -164,15 +165,15 @@ def test_cli_register_global_with_estimated_offset_registers_and_optimises_at_it
     assert "loop candidates accepted" in page and f"{len(loops['keyframes'])} keyframes;" in page
     # the library path: the run the graph takes carries the navigation poses at the estimated offset
     recording, cfg = open_recording(rec), RegistrationConfig(method=4)
-    done = register_to_folder(recording, tmp_path / "lib", cfg, MapConfig(mesh="none"), estimate_time_offset=True,
-                              progress=False)
+    config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), estimate_time_offset=True)
+    done = register(recording, config, nav_folder=tmp_path / "lib")
     assert done.time_offset.offset_s == pytest.approx(est["offset_s"], abs=1e-9) and done.graph is None
-    assert done.run.nav.states is None  # written into the folder: the states are the files' now
+    assert done.registration.nav.states is None  # written into the folder: the states are the files' now
     from tofmap.nav.estimate import estimate_navigation
 
     nav = estimate_navigation(recording.navdata)
     expected, covered = navigation_camera_poses(recording, nav, est["offset_s"], cfg.max_sync_gap_s)
-    assert covered.any() and np.allclose(done.run.nav_poses[covered], expected[covered])
+    assert covered.any() and np.allclose(done.registration.nav_poses[covered], expected[covered])
 
 
 def test_cli_refuses_both_offset_options(tmp_path):

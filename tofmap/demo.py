@@ -1,5 +1,5 @@
 """``tofmap demo``: the whole pipeline on the bundled recording — read, navigation,
-registration (method 4), map and mesh, evaluation against the bundled ground truth
+registration (method 4, ``tofmap.register``), map and mesh, evaluation against the bundled ground truth
 and scene, and the HTML report."""
 from __future__ import annotations
 
@@ -12,13 +12,15 @@ import numpy as np
 import open3d as o3d
 
 from tofmap.atomic import atomic_write_text
+from tofmap.config import RunConfig
 from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.inspect.report import write_report
 from tofmap.read.info import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import MapConfig, format_run_summary, register_recording, write_run
+from tofmap.pipeline import register
+from tofmap.registration.pipeline import format_run_summary
 from tofmap.trajectory import Trajectory
 
 BUNDLED = Path(__file__).resolve().parents[1] / "data" / "demo"
@@ -49,10 +51,11 @@ def ground_truth_map(rec: Recording, voxel: float = MAP_VOXEL_M) -> o3d.geometry
     return merged.voxel_down_sample(voxel)
 
 
-def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> Iterator[str]:
+def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None,
+             command: str | None = None) -> Iterator[str]:
     """Run the demo into the folder ``out`` and yield the lines it prints, which name the
     folder ``shown_as`` (default ``out``: the CLI writes into a temporary folder that
-    becomes ``shown_as`` at the end)."""
+    becomes ``shown_as`` at the end); ``command``: the command line, for config.toml."""
     started = time.perf_counter()
     shown = out if shown_as is None else shown_as
     rec = open_recording(rec_path or BUNDLED)
@@ -65,9 +68,9 @@ def run_demo(rec_path: Path | None, out: Path, shown_as: Path | None = None) -> 
         yield "the recording has no frames: nothing to register"
         return
     method = 4 if rec.navdata is not None and rec.navdata.axes == "body" else 3
-    cfg, map_cfg = RegistrationConfig(method=method), MapConfig()
-    run = register_recording(rec, cfg, map_cfg)
-    yield from format_run_summary(write_run(out, run, rec, cfg, map_cfg, started), shown)
+    run = register(rec, RunConfig(registration=RegistrationConfig(method=method)), progress=True, nav_folder=out,
+                   started=started)
+    yield from format_run_summary(run.write(out, command), shown)
     if rec.ground_truth is not None:
         yield ""
         # the recording's ground truth, and its scene.ply (simulations) for the map's accuracy

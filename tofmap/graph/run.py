@@ -2,14 +2,11 @@
 ``register_recording`` returned (with the keyframes it kept, or the recording, whose
 frames are then re-read for the keyframes), ``tofmap.mapping.build.rebuild_map`` re-reads and re-prepares
 every frame and maps it at the corrected poses (the registration keeps only two
-segments of frames in memory).
-``register_to_folder`` is what ``tofmap register`` runs: the clock offset, the
-registration, the graph and the files, each stage as asked."""
+segments of frames in memory). ``tofmap.pipeline`` composes them into ``tofmap register``."""
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,15 +18,9 @@ from tofmap.errors import TofmapError
 from tofmap.graph.keyframes import KeyframeCollector, prepared_keyframes, select_keyframes
 from tofmap.graph.optimise import GraphConfig, GraphResult, nav_noise_from, optimise_keyframes
 from tofmap.graph.walls import wall_search_points
-from tofmap.mapping.build import rebuild_map, remap_worker
-from tofmap.nav.calibration import Calibration
-from tofmap.nav.config import NavConfig
 from tofmap.read.recording import Recording
-from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig, method_class
-from tofmap.registration.pipeline import MapConfig, RegistrationRun, navigation_kind, register_recording, write_run
-from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
-from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
+from tofmap.registration.pipeline import RegistrationRun
 
 LOOPS_FILE = "loops.json"
 
@@ -64,7 +55,7 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     # navigation edges need positions: a tilt-only prior has none
     nav = run.nav if run.nav is not None and "position" in run.nav.known and run.nav_poses is not None else None
     nav_poses, covered = (run.nav_poses, run.nav_covered) if nav is not None else (None, None)
-    noise = nav_noise_from(nav, cfg) if nav is not None else None
+    noise = nav_noise_from(nav) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
                                 tuple(rec.camera.fov_deg), tuple(rec.camera.range_m),
                                 wall_points=wall_points if vertical is True else None, progress=progress)
@@ -117,43 +108,6 @@ def keyframe_collector(cfg: GraphConfig | None = None) -> KeyframeCollector:
                              cfg.walls.block_px)
 
 
-def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: RegistrationConfig, map_cfg: MapConfig,
-                        cfg: GraphConfig | None = None, progress: bool = False,
-                        collected: KeyframeCollector | None = None,
-                        map_built: bool = True) -> tuple[RegistrationRun, GraphResult]:
-    """``run`` after the pose graph: corrected trajectory, the per-frame table with the
-    graph's columns (``graph_frames``), the map re-built at the corrected poses (kept
-    when the optimiser did not run: the poses did not change), timings and notes added.
-    ``collected``: the keyframes kept during the registration; ``map_built`` False: the
-    registration left the map empty (``register_recording(build_map=False)``), so it is
-    built here in any case (timing "mapping" instead of "re-mapping")."""
-    t0 = time.perf_counter()
-    before = run.trajectory.matrices()
-    # the map is built in any case: its worker starts now, its start-up overlapping the graph
-    worker = remap_worker(rec, reg_cfg) if not map_built else None
-    try:
-        result = optimise_run(rec, run, cfg, reg_cfg, progress, collected)
-    except BaseException:
-        if worker is not None:
-            worker.close()
-        raise
-    timings = {**run.timings_s, "pose_graph": time.perf_counter() - t0}
-    accepted = result.accepted_loops
-    notes = run.notes + result.notes + [
-        f"pose graph: {len(result.keyframes)} keyframes, {len(accepted)} of {len(result.loops)} loop candidates "
-        f"accepted ({sum(not lp['verified'] for lp in result.loops)} rejected by verification, "
-        f"{sum(lp['verified'] and not lp['kept_by_optimiser'] for lp in result.loops)} by the optimiser)"]
-    vmap, mesher = run.voxel_map, run.mesher
-    if result.optimised or not map_built:
-        t1 = time.perf_counter()
-        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress, worker)
-        timings["re-mapping" if map_built else "mapping"] = time.perf_counter() - t1
-        notes += [n for n in map_notes if n not in notes]
-    new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,
-                  mesher=mesher, timings_s=timings, notes=notes)
-    return new, result
-
-
 def write_loops(path: str | Path, result: GraphResult) -> None:
     """The loop-closure report (one entry per candidate: keyframes, frames, kind,
     fitness, RMSE, verification, optimiser verdict, residual, correction) and the
@@ -162,52 +116,3 @@ def write_loops(path: str | Path, result: GraphResult) -> None:
            else {k: v for k, v in vars(result.nav_noise).items()},
            "timings_s": result.timings_s, "notes": result.notes, "walls": result.walls, "loops": result.loops}
     atomic_write_text(path, json.dumps(doc, indent=2, default=float) + "\n")
-
-
-@dataclass
-class RegisterOutput:
-    """What ``register_to_folder`` did: the summary it wrote (summary.json), the run
-    (after the graph, where it ran), the graph's result and the clock-offset estimate,
-    None where not asked for."""
-
-    summary: dict
-    run: RegistrationRun
-    graph: GraphResult | None
-    time_offset: TimeOffsetEstimate | None
-
-
-def register_to_folder(rec: Recording, out: str | Path, cfg: RegistrationConfig, map_cfg: MapConfig,
-                       nav_cfg: NavConfig | None = None, calibration: Calibration | None = None, *,
-                       estimate_time_offset: bool = False, global_graph: bool = False,
-                       graph_cfg: GraphConfig | None = None, started: float | None = None,
-                       progress: bool = True) -> RegisterOutput:
-    """``tofmap register``: with ``estimate_time_offset``, the camera − navdata clock
-    offset estimated first (``tofmap.sync_offset``, the registration's frame preparation)
-    and registered with where it is observable (else ``cfg``'s offset; the run's notes say
-    which); ``register_recording``; with ``global_graph``, the pose graph at that offset
-    (``globally_consistent``); then ``write_run`` into ``out`` with time_offset.json,
-    loops.json and (for part of a recording) selection.json where made, listed in summary.json. ``started``: ``time.perf_counter()``
-    at the start (default: now), for the run's wall time and frames/s."""
-    started = time.perf_counter() if started is None else started
-    navigation_kind(rec, cfg)  # a request the recording cannot serve fails before any work
-    est = None
-    if estimate_time_offset:
-        est = estimate_clock_offset(rec, registration=cfg, nav_config=nav_cfg, calibration=calibration, progress=progress)
-        if est.observable:
-            cfg = replace(cfg, time_offset_s=est.offset_s)
-    collected = keyframe_collector(graph_cfg) if global_graph else None
-    run = register_recording(rec, cfg, map_cfg, nav_cfg, calibration, progress=progress, nav_out=Path(out),
-                             keyframes=collected, build_map=not global_graph)  # the graph maps once, after
-    extra = {}
-    if rec.selection is not None:
-        run.notes.append("selection: " + describe_selection(rec.selection))
-        extra[SELECTION_FILE] = lambda path: write_selection(path, rec)
-    if est is not None:
-        run.notes.append(offset_note(est))
-        extra[TIME_OFFSET_FILE] = lambda path: write_time_offset(path, est)
-    graph = None
-    if global_graph:
-        run, graph = globally_consistent(rec, run, cfg, map_cfg, graph_cfg, progress, collected, map_built=False)
-        extra[LOOPS_FILE] = lambda path: write_loops(path, graph)
-    summary = write_run(Path(out), run, rec, cfg, map_cfg, started, extra)
-    return RegisterOutput(summary, run, graph, est)
