@@ -31,7 +31,7 @@ from tofmap.read.config import ReadConfig
 from tofmap.read.recording import FORMATS
 from tofmap.read.rosbag import ROLES
 from tofmap.read.text import read_toml
-from tofmap.registration.methods import BACKENDS, METHODS, RegistrationConfig
+from tofmap.registration.methods import BACKENDS, METHODS, RegistrationConfig, RegistrationMethod, methods_where
 from tofmap.mapping.build import MapConfig
 
 #: config.toml: the configuration a run used, in its folder
@@ -164,13 +164,19 @@ class Applies:
     needs: tuple[str, str]
 
 
+def _for_methods(keys: tuple[str, ...], test: Callable[[type[RegistrationMethod]], bool]) -> Applies:
+    """Settings that apply only to the methods (``METHODS``) the method classes' ``test``
+    picks."""
+    numbers = methods_where(test)
+    listed = " or ".join(map(str, numbers))
+    return Applies(keys, lambda c: c.registration.method in numbers,
+                   (f"registration.method = {listed}", f"{{option}} needs --method {listed}"))
+
+
 APPLIES = (
-    Applies(("registration.backend",), lambda c: c.registration.method in (3, 4),
-            ("registration.method = 3 or 4", "{option} needs --method 3 or 4")),
-    Applies(("registration.nav_weight",), lambda c: c.registration.method == 2,
-            ("registration.method = 2", "{option} needs --method 2")),
-    Applies(("registration.tilt_prior", "registration.nav_rotation", "registration.nav_gate_quantile"),
-            lambda c: c.registration.method == 4, ("registration.method = 4", "{option} needs --method 4")),
+    _for_methods(("registration.backend",), lambda method: method.kiss_prediction is not None),
+    *(_for_methods((f"registration.{option}",), lambda method, option=option: option in method.options)
+      for option in sorted({o for method in METHODS.values() for o in method.options})),
     Applies(("map.voxel_m", "map.min_voxel_count"), lambda c: c.map.map == "voxel",
             ('map.map = "voxel"', "{option} needs --map voxel")),
     Applies(("map.tsdf_voxel_m", "map.tsdf_trunc_m"), lambda c: "tsdf" in (c.map.map, c.map.mesh),

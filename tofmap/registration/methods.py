@@ -165,7 +165,9 @@ class RegistrationMethod:
     navigation's tilt (the world's z up); ``kiss_prediction``: KISS-ICP's motion
     prediction when the kiss-icp backend runs it (``"constant velocity"`` or
     ``"navigation"``; None: the backend does not serve it); ``own_map``: the method keeps
-    its own map (no local map, no segments, each pose final at once).
+    its own map (no local map, no segments, each pose final at once); ``options``: the
+    ``RegistrationConfig`` fields only this method uses (elsewhere setting them is an
+    error: ``tofmap.config``).
 
     Frame 0 is placed by ``first_pose``; frame k ≥ 1 by ``register``: ``guess`` (ICP's
     initial T_WC), ``prior_information`` (6 × 6 Λ of the guess, 1/rad², 1/m²; None),
@@ -180,6 +182,7 @@ class RegistrationMethod:
     keeps_vertical: bool = True
     kiss_prediction: str | None = None
     own_map: bool = False
+    options: tuple[str, ...] = ()
 
     def __init__(self, cfg: RegistrationConfig, nav_information: np.ndarray | None = None,
                  nav_noise: NavNoise | None = None):
@@ -262,6 +265,7 @@ class Weighted(RegistrationMethod):
     stitching applies W_ICP = 1 − W_n of its correction."""
 
     number, name = 2, "weighted"
+    options = ("nav_weight",)
     navigation = FULL_NAVIGATION
 
     @property
@@ -295,6 +299,7 @@ class NavigationThenIcp(RegistrationMethod):
     ``cfg.tilt_prior`` says (module docstring)."""
 
     number, name = 4, "navigation then ICP"
+    options = ("tilt_prior", "nav_rotation", "nav_gate_quantile")
     navigation = FULL_OR_TILT
     kiss_prediction = "navigation"
 
@@ -395,6 +400,11 @@ def method_class(number: int) -> type[RegistrationMethod]:
         return METHODS[number]
     except (KeyError, TypeError):
         raise ValueError(f"method must be one of {tuple(METHODS)}") from None
+
+
+def methods_where(test: Callable[[type[RegistrationMethod]], bool]) -> list[int]:
+    """The numbers of the methods (``METHODS``) for which ``test(method class)`` holds."""
+    return [number for number, method in METHODS.items() if test(method)]
 
 
 def method_list(numbers: Iterable[int]) -> str:
