@@ -177,7 +177,7 @@ def run_one(spec: dict) -> None:
         rec = _open(spec)
         traj, idx = camera_trajectory(rec)
         cfg, map_cfg = RegistrationConfig(), MapConfig(map=spec.get("map", "tsdf"))
-        tsdf = tsdf_for(rec, cfg, map_cfg) if map_cfg.map == "tsdf" else None
+        tsdf = tsdf_for(rec, cfg.frames, map_cfg) if map_cfg.map == "tsdf" else None
         vmap = VoxelMap(map_cfg.voxel_m)
         for i, T in zip(idx, traj.matrices()):
             p = prepare_frame(rec.frames[int(i)], cfg.frames)

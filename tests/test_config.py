@@ -71,6 +71,15 @@ def test_relative_paths_in_a_file_are_taken_from_its_folder(tmp_path):
     ('[registration]\nsegment = "100"\n', ["[registration] segment", "expected an integer"]),  # wrong type
     ("[registration]\nstitch = 1\n", ["[registration] stitch", "expected true or false"]),
     ("[registration]\nsegment = 1\n", ["[registration] segment", "out of range"]),
+    ('[map]\nmap = "voxel"\nvoxel_m = nan\n', ["[map] voxel_m", "nan is out of range"]),      # not finite
+    ("[registration]\nmethod = 2\nnav_weight = nan\n", ["[registration] nav_weight", "out of range"]),
+    ("[registration.frames]\nknn_radius_m = inf\n", ["[registration.frames] knn_radius_m", "out of range"]),
+    ("[navigation]\ngap_s = -1.0\n", ["[navigation] gap_s", "must be > 0"]),              # sizes and counts
+    ("[registration.frames]\nmax_pixels = 0\n", ["[registration.frames] max_pixels", "must be > 0"]),
+    ("[map]\ntsdf_voxel_m = 0.0\n", ["[map] tsdf_voxel_m", "must be > 0"]),
+    ("[registration.icp]\nmax_iterations = -5\n", ["[registration.icp] max_iterations", "must be > 0"]),
+    ("[registration.frames]\nmin_range_m = 5.0\n", ["[registration.frames] min_range_m", "below max_range_m"]),
+    ("[read]\nrate_hz = -10.0\n", ["[read] rate_hz", "must be > 0"]),
     ("estimate_time_offset = true\n[registration]\ntime_offset_s = 0.1\n",
      ["[registration] time_offset_s", "exclude each other"]),
 ])
@@ -137,3 +146,42 @@ def test_a_wrong_type_made_in_python_is_refused_naming_the_setting():
     with pytest.raises(TofmapError) as caught:
         RunConfig(registration=RegistrationConfig(segment="100"))
     assert caught.value.field == "registration.segment" and "expected an integer" in str(caught.value)
+
+
+def test_a_configuration_made_in_python_is_checked_whole():
+    with pytest.raises(TofmapError, match=r"\[read\] read .*expected a ReadConfig|read.*expected a ReadConfig"):
+        RunConfig(read={"max_frames": 20})
+    with pytest.raises(TofmapError, match="nav_weight.*out of range"):
+        RunConfig(registration=RegistrationConfig(method=2, nav_weight=float("nan")))
+
+
+def test_register_checks_a_configuration_changed_after_it_was_made():
+    import tofmap
+    from tofmap.read.recording import open_recording
+
+    config = RunConfig()
+    config.registration.nav_weight = 0.3  # method 4: does not apply
+    with pytest.raises(TofmapError, match="nav_weight.*needs registration.method = 2"):
+        tofmap.register(open_recording(DEMO), config)
+    with pytest.raises(TofmapError, match="takes a RunConfig"):
+        tofmap.register(open_recording(DEMO), {"read": {}})
+
+
+def test_register_records_how_the_recording_was_read_and_refuses_another_read(tmp_path):
+    import tofmap
+
+    rec = ReadConfig(start=3, max_frames=12).open(DEMO)
+    with pytest.raises(TofmapError, match=r"not how the recording was read"):
+        tofmap.register(rec, RunConfig(read=ReadConfig(max_frames=5)))
+    tofmap.register(rec, RunConfig(map=MapConfig(mesh="none", las="none"))).write(tmp_path / "py")
+    config = RunConfig.load(tmp_path / "py" / CONFIG_FILE)
+    assert (config.read.start, config.read.max_frames) == (3, 12)
+    register("-o", tmp_path / "again", "--config", tmp_path / "py" / CONFIG_FILE)
+    assert (tmp_path / "again" / "trajectory.tum").read_bytes() == (tmp_path / "py" / "trajectory.tum").read_bytes()
+
+
+def test_a_control_character_in_the_command_line_keeps_config_toml_valid(tmp_path):
+    RunConfig().write(tmp_path / CONFIG_FILE, command="tofmap register REC -o a\x01b\x7f")
+    text = (tmp_path / CONFIG_FILE).read_text()
+    assert "a\\x01b\\x7f" in text
+    assert RunConfig.load(tmp_path / CONFIG_FILE) == RunConfig()

@@ -208,10 +208,10 @@ def test_optimise_run_and_rebuild_map_on_a_registration(tmp_path):
     assert "optimisation" in res.timings_s
     table = graph_frames(run.frames, run.trajectory.matrices(), res)
     assert table["keyframe"].sum() == len(res.keyframes) and "loop_with" in table
-    vmap, mesher, _ = rebuild_map(rec, res.trajectory.matrices(), map_cfg, reg_cfg)
+    vmap, mesher, _ = rebuild_map(rec, res.trajectory.matrices(), map_cfg, reg_cfg.frames)
     assert len(vmap.to_open3d().points) > 1000 and mesher is not None
     # the rebuilt map of the unchanged poses is the registration's map
-    vmap0, _, _ = rebuild_map(rec, run.trajectory.matrices(), MapConfig(map="voxel", mesh="none"), reg_cfg)
+    vmap0, _, _ = rebuild_map(rec, run.trajectory.matrices(), MapConfig(map="voxel", mesh="none"), reg_cfg.frames)
     assert len(vmap0.to_open3d().points) == len(run.voxel_map.to_open3d().points)
     with pytest.raises(TofmapError, match="25 frames"):
         optimise_run(rec, type(run)(run.trajectory.interpolate(run.trajectory.t[:10]), run.frames, [], None,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -121,7 +122,7 @@ class RunConfig:
         header = [f"# tofmap {__version__}: the configuration of a `tofmap register` run "
                   "(tofmap register REC --config config.toml)"]
         if command is not None:
-            header.append("# command: " + command.replace("\r", "\\r").replace("\n", "\\n"))
+            header.append("# command: " + "".join(c if c.isprintable() else repr(c)[1:-1] for c in command))
         atomic_write_text(path, "\n".join(header) + "\n" + tomli_w.dumps(data))
 
 
@@ -139,16 +140,38 @@ CHOICES: dict[str, tuple] = {
     "map.mesh": ("tsdf", "poisson", "none"),
     "map.las": ("laz", "las", "none"),
 }
-#: numbers and their ranges: (lowest, highest, whether the lowest is excluded)
+#: settings that may be negative (every other number must be ≥ 0)
+SIGNED = frozenset({"registration.time_offset_s"})
+#: settings that must be > 0 (an integer ≥ 1): sizes, rates, windows and counts that a
+#: stage divides by or iterates over
+POSITIVE = frozenset({
+    "read.rate_hz", "read.max_frames", "read.stride",
+    "navigation.outlier_window", "navigation.gap_s", "navigation.firmware_window",
+    "registration.local_map_frames", "registration.local_map_spacing_s", "registration.local_map_voxel_m",
+    "registration.stitch_voxel_m", "registration.max_sync_gap_s",
+    "registration.frames.max_pixels", "registration.frames.max_range_m", "registration.frames.knn_radius_m",
+    "registration.frames.knn_window_px", "registration.frames.voxel_m", "registration.frames.source_points",
+    "registration.frames.normal_radius_m", "registration.frames.normal_max_nn",
+    "registration.icp.max_correspondence_m", "registration.icp.max_iterations",
+    "graph.keyframe_max_gap", "graph.icp_sigma_m", "graph.icp_max_correspondence_m", "graph.loop_chi2",
+    "graph.loops.near_m", "graph.loops.far_m", "graph.loops.overlap_points", "graph.loops.segment_voxel_m",
+    "graph.loops.icp_distances_m", "graph.loops.icp_iterations", "graph.loops.fpfh_voxel_m",
+    "graph.loops.fpfh_radius_m", "graph.loops.ransac_distance_m",
+    "graph.walls.block_px", "graph.walls.ransac_distance_m", "graph.walls.plane_distance_m",
+    "graph.walls.ransac_iterations", "graph.walls.structure_neighbours",
+    "map.voxel_m", "map.min_voxel_count", "map.tsdf_voxel_m", "map.tsdf_trunc_m",
+})
+#: numbers with bounds of their own: (lowest, highest, whether the lowest is excluded)
 RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "registration.nav_weight": (0.0, 1.0, False),
+    "registration.nav_gate_quantile": (0.0, 1.0, True),
     "registration.segment": (2, None, False),
-    "registration.frames.knn_k": (0, None, False),
-    "registration.frames.knn_radius_m": (0.0, None, True),
+    "registration.frames.min_confidence": (0.0, 1.0, False),
+    "registration.icp.min_fitness": (0.0, 1.0, False),
+    "graph.loops.min_fitness": (0.0, 1.0, False),
+    "graph.loops.min_overlap": (0.0, 1.0, False),
+    "graph.walls.min_fraction": (0.0, 1.0, False),
     "map.voxel_m": (0.001, None, False),
-    "read.start": (0, None, False),
-    "read.max_frames": (1, None, False),
-    "read.stride": (1, None, False),
 }
 
 
@@ -207,13 +230,18 @@ def check(cfg: RunConfig) -> None:
         if value not in choices:
             known = ", ".join(str(c) for c in choices if c is not None)
             raise TofmapError(f"no such choice {_shown(value)}; known: {known}", field=key)
-    for key, (low, high, low_open) in RANGES.items():
-        value = _get(cfg, key)
-        if value is None:
-            continue
-        if low is not None and (value <= low if low_open else value < low) or high is not None and value > high:
-            bounds = f"> {low}" if low_open else f"≥ {low}" if high is None else f"in [{low}, {high}]"
-            raise TofmapError(f"{_shown(value)} is out of range: must be {bounds}", field=key)
+    for key, value in _numbers(cfg):
+        low, high, low_open = RANGES.get(key, (None if key in SIGNED else 0, None, key in POSITIVE))
+        for v in value if isinstance(value, tuple) else (value,):
+            if not math.isfinite(v) or low is not None and (v <= low if low_open else v < low) \
+                    or high is not None and v > high:
+                bounds = "finite" if low is None else f"> {low}" if low_open and high is None else \
+                    f"≥ {low}" if high is None else f"in ({low}, {high}]" if low_open else f"in [{low}, {high}]"
+                raise TofmapError(f"{_shown(value)} is out of range: must be {bounds}", field=key)
+    frames = cfg.registration.frames
+    if frames.min_range_m >= frames.max_range_m:
+        raise TofmapError(f"{_shown(frames.min_range_m)} is out of range: must be below max_range_m "
+                          f"({_shown(frames.max_range_m)})", field="registration.frames.min_range_m")
     for key in cfg.read.topics:
         if key not in ROLES:
             raise TofmapError(f"no such role '{key}'; known roles: " + ", ".join(ROLES), field="read.topics")
@@ -224,6 +252,17 @@ def check(cfg: RunConfig) -> None:
         for key in rule.keys:
             for name, value, was in _differences(_get(cfg, key), _get(default, key), key):
                 raise NotApplicable(name, value, was, rule.needs)
+
+
+def _numbers(obj, prefix: str = ""):
+    """(dotted key, value) of every number (or tuple of numbers) set in the dataclass ``obj``."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _numbers(value, f"{prefix}{f.name}.")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) or \
+                isinstance(value, tuple) and value and all(isinstance(v, (int, float)) for v in value):
+            yield prefix + f.name, value
 
 
 @functools.cache
@@ -326,6 +365,9 @@ def _check_types(obj, prefix: str = "") -> None:
     for name, hint in typing.get_type_hints(type(obj)).items():
         value = getattr(obj, name)
         if dataclasses.is_dataclass(hint):
+            if not isinstance(value, hint):
+                raise TofmapError(f"expected a {hint.__name__}, got {_shown(value)} ({type(value).__name__})",
+                                  field=prefix + name)
             _check_types(value, f"{prefix}{name}.")
         else:
             _typed(_to_toml(value), hint, prefix + name)

@@ -9,7 +9,9 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from tofmap.config import CONFIG_FILE, RunConfig
+from tofmap.config import CONFIG_FILE, RunConfig, check
+from tofmap.errors import TofmapError
+from tofmap.read.config import ReadConfig
 from tofmap.graph.keyframes import KeyframeCollector
 from tofmap.graph.optimise import GraphConfig, GraphResult
 from tofmap.graph.run import LOOPS_FILE, graph_frames, keyframe_collector, optimise_run, write_loops
@@ -75,7 +77,16 @@ def register(recording: Recording, config: RunConfig | None = None, *, progress:
     its poses at the frame times are taken (the states are then not held); ``started``:
     ``time.perf_counter()`` at the start (default: now)."""
     started = time.perf_counter() if started is None else started
-    config = config or RunConfig()
+    config = RunConfig() if config is None else config
+    if not isinstance(config, RunConfig):
+        raise TofmapError(f"register takes a RunConfig, not a {type(config).__name__}")
+    check(config)  # again: its fields may have been changed since it was made
+    used = ReadConfig.of(recording)
+    if not config.read.same_as(used):
+        if not config.read.same_as(ReadConfig()):
+            raise TofmapError(f"the configuration's [read] ({config.read}) is not how the recording was read "
+                              f"({used}): open it with config.read.open(path)", path=recording.path)
+        config = replace(config, read=used)  # the run's config.toml says how it was read
     cfg, map_cfg, nav_cfg = config.registration, config.map, config.navigation
     navigation_kind(recording, cfg)  # a request the recording cannot serve fails before any work
     calibration = Calibration.load(config.calibration) if config.calibration is not None else None
@@ -117,7 +128,7 @@ def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: Registrat
     t0 = time.perf_counter()
     before = run.trajectory.matrices()
     # the map is built in any case: its worker starts now, its start-up overlapping the graph
-    worker = remap_worker(rec, reg_cfg) if not map_built else None
+    worker = remap_worker(rec, reg_cfg.frames) if not map_built else None
     try:
         result = optimise_run(rec, run, cfg, reg_cfg, progress, collected)
     except BaseException:
@@ -133,7 +144,7 @@ def globally_consistent(rec: Recording, run: RegistrationRun, reg_cfg: Registrat
     vmap, mesher = run.voxel_map, run.mesher
     if result.optimised or not map_built:
         t1 = time.perf_counter()
-        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg, progress, worker)
+        vmap, mesher, map_notes = rebuild_map(rec, result.trajectory.matrices(), map_cfg, reg_cfg.frames, progress, worker)
         timings["re-mapping" if map_built else "mapping"] = time.perf_counter() - t1
         notes += [n for n in map_notes if n not in notes]
     new = replace(run, trajectory=result.trajectory, frames=graph_frames(run.frames, before, result), voxel_map=vmap,

@@ -6,20 +6,16 @@ poses."""
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from tofmap.errors import TofmapError
 from tofmap.frames.prefetch import PreparedFrames
-from tofmap.frames.prepare import PreparedFrame, pixel_stride, prepare_frame
+from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, pixel_stride, prepare_frame
 from tofmap.mapping.mesh import TsdfMesher
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.read.recording import Recording
-
-if TYPE_CHECKING:  # its frame-preparation settings (``cfg.frames``) only
-    from tofmap.registration.methods import RegistrationConfig
 
 
 @dataclass
@@ -49,16 +45,16 @@ class MapConfig:
     las: str = "laz"
 
 
-def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> TsdfMesher | None:
-    """The TSDF that takes ``rec``'s prepared frames (thinned as ``cfg.frames`` thins
+def tsdf_for(rec: Recording, frame_cfg: FramePrepConfig, map_cfg: MapConfig) -> TsdfMesher | None:
+    """The TSDF that takes ``rec``'s prepared frames (thinned as ``frame_cfg`` thins
     them), with the layout's own intrinsics or the recording's camera, fusing the
     amplitude where it is the point map and the first frame has one; None for
     unorganised frames."""
     first = rec.frames[0]
     if not first.organised:
         return None
-    kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=cfg.frames.max_range_m,
-              stride=pixel_stride(first.shape, cfg.frames.max_pixels), amplitude=map_cfg.map == "tsdf" and first.amplitude is not None)
+    kw = dict(voxel_length=map_cfg.tsdf_voxel_m, sdf_trunc=map_cfg.tsdf_trunc_m, depth_max=frame_cfg.max_range_m,
+              stride=pixel_stride(first.shape, frame_cfg.max_pixels), amplitude=map_cfg.map == "tsdf" and first.amplitude is not None)
     if hasattr(rec.frames, "intrinsics"):  # depth-image layouts know their own
         intr = rec.frames.intrinsics()
         h, w = first.shape
@@ -66,7 +62,7 @@ def tsdf_for(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig) -> Tsd
     return TsdfMesher.for_camera(rec.camera, **kw)
 
 
-def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes: list[str]):
+def map_model(rec: Recording, frame_cfg: FramePrepConfig, map_cfg: MapConfig, notes: list[str]):
     """An empty point map (voxel map, or None when the map is the TSDF's surface) and
     TSDF mesher (or None) for ``rec``, and ``integrate(frames, poses)`` that adds prepared
     frames at their poses T_WC (with their amplitude) to both."""
@@ -76,7 +72,7 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
         raise TofmapError(f"unknown LAS output '{map_cfg.las}'; known: laz, las, none")
     mesher = None
     if map_cfg.mesh == "tsdf" or map_cfg.map == "tsdf":
-        mesher = tsdf_for(rec, cfg, map_cfg)
+        mesher = tsdf_for(rec, frame_cfg, map_cfg)
         if mesher is None:
             notes.append("unorganised frames: no TSDF (the map is a voxel map, no TSDF mesh)")
     vmap = VoxelMap(map_cfg.voxel_m) if mesher is None or map_cfg.map == "voxel" else None
@@ -96,13 +92,13 @@ def map_model(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, notes
 REMAP_IN_CALLER = 3
 
 
-def remap_worker(rec: Recording, reg_cfg: RegistrationConfig) -> PreparedFrames:
+def remap_worker(rec: Recording, frame_cfg: FramePrepConfig) -> PreparedFrames:
     """The frame-preparation worker of ``rebuild_map`` (its frames, without the
     registration's clouds), which may be started ahead so that its start-up overlaps other
     work: in a worker process, every frame but each REMAP_IN_CALLER-th (the caller
     prepares those); where it would be a thread (short recordings, frame sources that
     cannot be pickled), every frame, as the caller must then not read frames itself."""
-    frame_cfg = replace(reg_cfg.frames, clouds=False)
+    frame_cfg = replace(frame_cfg, clouds=False)
     n = 0 if rec.frames is None else len(rec.frames)
     worker = PreparedFrames(rec.frames, frame_cfg,
                             indices=[k for k in range(n) if k % REMAP_IN_CALLER != REMAP_IN_CALLER - 1])
@@ -112,20 +108,20 @@ def remap_worker(rec: Recording, reg_cfg: RegistrationConfig) -> PreparedFrames:
     return worker
 
 
-def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig, reg_cfg: RegistrationConfig,
+def rebuild_map(rec: Recording, poses: np.ndarray, map_cfg: MapConfig, frame_cfg: FramePrepConfig,
                 progress: bool = False, worker: PreparedFrames | None = None
                 ) -> tuple[VoxelMap, TsdfMesher | None, list[str]]:
-    """The voxel map and mesher of every frame of ``rec`` re-prepared (``reg_cfg.frames``)
+    """The voxel map and mesher of every frame of ``rec`` re-prepared (``frame_cfg``)
     and integrated at ``poses`` (N, 4, 4, T_WC), as the registration maps them (organised
     frames without the registration's clouds: the map uses the kept points only); and
-    notes. ``worker``: ``remap_worker(rec, reg_cfg)`` started earlier (closed here)."""
+    notes. ``worker``: ``remap_worker(rec, frame_cfg)`` started earlier (closed here)."""
     n = 0 if rec.frames is None else len(rec.frames)
-    with worker if worker is not None else remap_worker(rec, reg_cfg) as frames:
+    with worker if worker is not None else remap_worker(rec, frame_cfg) as frames:
         if n != len(poses):
             raise TofmapError(f"{len(poses)} poses for {n} frames", path=rec.path)
         notes: list[str] = []
-        vmap, mesher, integrate = map_model(rec, reg_cfg, map_cfg, notes)
-        frame_cfg = replace(reg_cfg.frames, clouds=False)
+        vmap, mesher, integrate = map_model(rec, frame_cfg, map_cfg, notes)
+        frame_cfg = replace(frame_cfg, clouds=False)
         from_worker, served = iter(frames), set(frames.order)
         for k in tqdm(range(n), desc="mapping", unit="frame", disable=not progress, mininterval=0.5):
             prepared = next(from_worker, None) if k in served else prepare_frame(rec.frames[k], frame_cfg)

@@ -22,6 +22,24 @@ class ReadConfig:
     max_frames: int | None = None
     stride: int = 1
 
+    @classmethod
+    def of(cls, recording) -> "ReadConfig":
+        """How ``recording`` (a ``Recording``) was read: its ``read_options`` and ``selection``."""
+        options, kept = recording.read_options, recording.selection or {}
+        return cls(format=options.get("format"), topics=dict(options.get("topics") or {}),
+                   lenient=bool(options.get("lenient", False)), navdata_profile=options.get("navdata_profile"),
+                   rate_hz=options.get("rate_hz"), start=kept.get("start", 0), max_frames=kept.get("max_frames"),
+                   stride=kept.get("stride", 1))
+
+    def same_as(self, other: "ReadConfig") -> bool:
+        """Whether both read a recording alike (a profile file compared by its absolute path)."""
+        def key(c: ReadConfig):
+            profile = c.navdata_profile
+            if profile is not None and Path(profile).is_file():
+                profile = str(Path(profile).resolve())
+            return (c.format, dict(c.topics), c.lenient, profile, c.rate_hz, c.start, c.max_frames, c.stride)
+        return key(self) == key(other)
+
     def open(self, path: str | Path, min_frames: int = 0):
         """The recording at ``path`` read with these options, cut to the selection (which
         must leave ``min_frames``)."""

@@ -200,7 +200,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
                                                 if method.navigation == NO_NAVIGATION else ""))
     timings["navigation"] = time.perf_counter() - t0
 
-    vmap, mesher, map_frames = map_model(rec, cfg, map_cfg, notes)
+    vmap, mesher, map_frames = map_model(rec, cfg.frames, map_cfg, notes)
 
     def integrate(frames: list[PreparedFrame], poses: np.ndarray) -> None:
         if build_map:
