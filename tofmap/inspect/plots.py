@@ -16,7 +16,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from tofmap.nav.plots import TRUTH_STYLE
-from tofmap.nav.plots import _save as save_png  # the same PNG writer (100 dpi, atomic) as the navigation's
+from tofmap.nav.plots import save_png  # the same PNG writer (100 dpi, atomic) as the navigation's
 
 FIGSIZE_VIEWS = (13.0, 6.0)          # inches: 1300 × 600 px
 FIGSIZE_FRAMES = (13.0, 8.0)         # 1300 × 800 px

@@ -34,7 +34,7 @@ SOURCE_LABELS = {"gyro": "gyro only", "accel_mag": "accel/mag only", "firmware":
 TRUTH_STYLE = {"color": "black", "linewidth": 1.2, "linestyle": "--", "label": "ground truth", "zorder": 4}
 
 
-def _save(fig: Figure, path: str | Path) -> Path:
+def save_png(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
     FigureCanvasAgg(fig)
     with atomic_path(path) as tmp:
@@ -77,7 +77,7 @@ def plot_filter_before_after(t, raw, filtered, label: str, path: str | Path, tit
     bottom.set_xlabel("time since start [s]")
     bottom.grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def _euler_deg(r: Rotation) -> np.ndarray:
@@ -134,7 +134,7 @@ def plot_attitude_vs_truth(t, sources: Mapping[str, Rotation], truth: Rotation, 
     axes[3].set_xlabel("time since start [s]")
     axes[3].grid(alpha=0.3)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_position_vs_truth(t, est_xyz, truth_xyz, path: str | Path, title: str | None = None,
@@ -168,4 +168,4 @@ def plot_position_vs_truth(t, est_xyz, truth_xyz, path: str | Path, title: str |
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)
