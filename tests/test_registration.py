@@ -166,13 +166,13 @@ def test_icp_gives_the_wide_stage_a_subset_only_before_a_narrow_one_and_with_a_p
 
     f, moved = _moved_frame(still_room)
     assert len(moved.points) == 2500
-    seen, real = [], icp_module.reg.registration_icp
+    seen, real = [], icp_module.o3d_registration.registration_icp
 
     def spy(source, *args):
         seen.append(len(source.points))
         return real(source, *args)
 
-    monkeypatch.setattr(icp_module.reg, "registration_icp", spy)
+    monkeypatch.setattr(icp_module.o3d_registration, "registration_icp", spy)
     res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=1000, **change),
               keep_prior_where_degenerate=keep)
     assert seen == sizes and res.accepted

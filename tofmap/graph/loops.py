@@ -22,7 +22,7 @@ from tofmap.graph.information import point_to_plane_information
 from tofmap.mapping.clouds import merged_at_poses
 from tofmap.registration.icp import Fit, IcpConfig, Open3dPointToPlane, Stage
 
-reg = o3d.pipelines.registration
+o3d_registration = o3d.pipelines.registration
 #: the verification's ICP: least squares (no robust kernel), open3d's own stopping rule
 VERIFICATION_ICP = IcpConfig(huber_m=0.0, converged_fitness=1e-6, converged_rmse_m=1e-6)
 
@@ -159,7 +159,7 @@ def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
 
 def _fpfh(cloud: o3d.geometry.PointCloud, cfg: LoopConfig):
     down = cloud.voxel_down_sample(cfg.fpfh_voxel_m)
-    feat = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=100))
+    feat = o3d_registration.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.fpfh_radius_m, max_nn=100))
     return down, feat
 
 
@@ -169,11 +169,11 @@ def global_registration(source: o3d.geometry.PointCloud, target: o3d.geometry.Po
     o3d.utility.random.seed(0)
     src, fs = _fpfh(source, cfg)
     tgt, ft = _fpfh(target, cfg)
-    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-                reg.CorrespondenceCheckerBasedOnDistance(cfg.ransac_distance_m)]
-    res = reg.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, True, cfg.ransac_distance_m, reg.TransformationEstimationPointToPoint(False), 3, checkers,
-        reg.RANSACConvergenceCriteria(100000, 0.999))
+    checkers = [o3d_registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                o3d_registration.CorrespondenceCheckerBasedOnDistance(cfg.ransac_distance_m)]
+    res = o3d_registration.registration_ransac_based_on_feature_matching(
+        src, tgt, fs, ft, True, cfg.ransac_distance_m, o3d_registration.TransformationEstimationPointToPoint(False), 3, checkers,
+        o3d_registration.RANSACConvergenceCriteria(100000, 0.999))
     return np.asarray(res.transformation)
 
 

@@ -40,7 +40,7 @@ from tofmap.registration.aligner import DEGENERATE_EIGEN
 from tofmap.rigid import twist
 from tofmap.trajectory import Trajectory
 
-reg = o3d.pipelines.registration
+o3d_registration = o3d.pipelines.registration
 
 
 @dataclass
@@ -141,19 +141,19 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     t0 = time.perf_counter()
     K = len(keyframes)
     kf_poses = poses[keyframes]
-    graph = reg.PoseGraph()
+    graph = o3d_registration.PoseGraph()
     for T in kf_poses:
-        graph.nodes.append(reg.PoseGraphNode(T))
+        graph.nodes.append(o3d_registration.PoseGraphNode(T))
     use_nav = nav_poses is not None and nav_noise is not None
     for a in range(K - 1):
         i, j = keyframes[a], keyframes[a + 1]
         T_ij = np.linalg.inv(poses[i]) @ poses[j]
         info = point_to_plane_information(clouds[a + 1], clouds[a], T_ij, cfg.icp_max_correspondence_m,
                                           cfg.icp_sigma_m, cfg.degenerate_eigen).information
-        graph.edges.append(reg.PoseGraphEdge(a + 1, a, T_ij, info + cfg.min_information * np.eye(6), uncertain=False))
+        graph.edges.append(o3d_registration.PoseGraphEdge(a + 1, a, T_ij, info + cfg.min_information * np.eye(6), uncertain=False))
         if use_nav and (nav_covered is None or (nav_covered[i] and nav_covered[j])):
             nav_ij = np.linalg.inv(nav_poses[i]) @ nav_poses[j]
-            graph.edges.append(reg.PoseGraphEdge(a + 1, a, nav_ij, nav_noise.information(nav_ij, t[j] - t[i]),
+            graph.edges.append(o3d_registration.PoseGraphEdge(a + 1, a, nav_ij, nav_noise.information(nav_ij, t[j] - t[i]),
                                                  uncertain=False))
     timings["odometry_edges"] = time.perf_counter() - t0
 
@@ -168,14 +168,14 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
         if r.accepted:
             c = r.candidate
             loop_info[(c.j, c.i)] = r.information
-            graph.edges.append(reg.PoseGraphEdge(c.j, c.i, r.T_ij, r.information, uncertain=True))
+            graph.edges.append(o3d_registration.PoseGraphEdge(c.j, c.i, r.T_ij, r.information, uncertain=True))
     timings["loop_closures"] = time.perf_counter() - t1
 
     t_walls = time.perf_counter()
     use_walls = wall_points is not None and cfg.walls.enabled
     walls_edges, walls, families = wall_edges(kf_poses, wall_points, cfg.walls) if use_walls else ([], [], 0)
     for w in walls_edges:
-        graph.edges.append(reg.PoseGraphEdge(w.j, w.i, w.T_ij, w.information, uncertain=True))
+        graph.edges.append(o3d_registration.PoseGraphEdge(w.j, w.i, w.T_ij, w.information, uncertain=True))
     timings["wall_edges"] = time.perf_counter() - t_walls
 
     t2 = time.perf_counter()
@@ -185,12 +185,12 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
     if optimised:
         # open3d's μ = preference · mean(Λ₅₅ over *all* edges), wall edges (Λ₅₅ = 0) included
         mean_info = float(np.mean([np.asarray(e.information)[5, 5] for e in graph.edges]))
-        option = reg.GlobalOptimizationOption(max_correspondence_distance=1.0,
+        option = o3d_registration.GlobalOptimizationOption(max_correspondence_distance=1.0,
                                               edge_prune_threshold=cfg.edge_prune_threshold,
                                               preference_loop_closure=cfg.loop_chi2 / mean_info, reference_node=0)
         with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
-                                    reg.GlobalOptimizationConvergenceCriteria(), option)
+            o3d_registration.global_optimization(graph, o3d_registration.GlobalOptimizationLevenbergMarquardt(),
+                                    o3d_registration.GlobalOptimizationConvergenceCriteria(), option)
         # open3d removes the pruned edges; a wall edge is the uncertain edge without translation
         # information (a loop given from outside that constrains rotation only would count too)
         is_wall = [e.uncertain and not np.asarray(e.information)[3:, 3:].any() for e in graph.edges]

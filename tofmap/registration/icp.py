@@ -32,7 +32,7 @@ from tofmap.registration.aligner import (DEGENERATE_EIGEN, EXACT_INFORMATION, Al
                                          normal_equations)
 from tofmap.rigid import from_twist_about, twist_about, twist_shift
 
-reg = o3d.pipelines.registration
+o3d_registration = o3d.pipelines.registration
 #: correspondences a fit needs at least (fewer: the prior, rejected)
 MIN_CORRESPONDENCES = 10
 
@@ -79,9 +79,9 @@ class IcpConfig:
     systematic_rotation_rad: float = 1.1e-3
     systematic_translation_m: float = 1.3e-3
 
-    def criteria(self, iterations: int) -> "reg.ICPConvergenceCriteria":
+    def criteria(self, iterations: int) -> "o3d_registration.ICPConvergenceCriteria":
         """open3d's stopping rule for a stage of at most ``iterations`` iterations."""
-        return reg.ICPConvergenceCriteria(self.converged_fitness, self.converged_rmse_m, iterations)
+        return o3d_registration.ICPConvergenceCriteria(self.converged_fitness, self.converged_rmse_m, iterations)
 
     def systematic(self) -> np.ndarray:
         """Σ_s (6 × 6; rad², m²) from the two σ."""
@@ -118,8 +118,8 @@ class Open3dPointToPlane:
 
     def __init__(self, cfg: IcpConfig):
         self.cfg = cfg
-        kernel = (reg.HuberLoss(cfg.huber_m),) if cfg.huber_m > 0 else ()
-        self.estimation = reg.TransformationEstimationPointToPlane(*kernel)
+        kernel = (o3d_registration.HuberLoss(cfg.huber_m),) if cfg.huber_m > 0 else ()
+        self.estimation = o3d_registration.TransformationEstimationPointToPlane(*kernel)
 
     def stages(self, n_source: int, keep_prior_where_degenerate: bool) -> list[Stage]:
         """The wide gate's stage, then (``cfg.refine_correspondence_m``) the narrow one's;
@@ -142,7 +142,7 @@ class Open3dPointToPlane:
         T = init
         for stage in stages:
             cloud = source if stage.every == 1 else source.uniform_down_sample(stage.every)
-            got = reg.registration_icp(cloud, target, stage.distance_m, T, self.estimation,
+            got = o3d_registration.registration_icp(cloud, target, stage.distance_m, T, self.estimation,
                                        self.cfg.criteria(stage.iterations))
             if result is None or len(got.correspondence_set) >= stage.min_correspondences:
                 result, registered = got, cloud

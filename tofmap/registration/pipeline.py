@@ -212,25 +212,25 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     if has_nav:
         still = None if nav.inputs.still is None else tuple(t + offset for t in nav.inputs.still)
         nav_noise = NavNoise.from_calibration(nav.inputs.calibration, still_s=still)
-    reg = Registrar(cfg, nav_T_WC, covered, integrate, nav_information, nav_noise)
+    registrar = Registrar(cfg, nav_T_WC, covered, integrate, nav_information, nav_noise)
     if len(rec.frames) > 1:
-        reg.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
+        registrar.set_frame_period(float(np.median(np.diff(rec.frames.timestamps))))
     t1 = time.perf_counter()
     removed: dict[str, int] = {}
-    desc = "KISS-ICP" if reg.method.own_map else f"registering (method {cfg.method})"
+    desc = "KISS-ICP" if registrar.method.own_map else f"registering (method {cfg.method})"
     for prepared in tqdm(prepared_frames, desc=desc,
                          unit="frame", disable=not progress, mininterval=0.5):
         for k, v in prepared.removed.items():
             removed[k] = removed.get(k, 0) + v
-        reg.add(prepared)
-    poses = reg.finish()
+        registrar.add(prepared)
+    poses = registrar.finish()
     timings[registration_timing(build_map)] = time.perf_counter() - t1
-    frames = pd.DataFrame(reg.rows)
+    frames = pd.DataFrame(registrar.rows)
     traj = Trajectory.from_matrices(rec.frames.timestamps, poses)
     notes.append(pose_sources_note(frames))
     notes.append("points removed: " + ", ".join(f"{k} {v}" for k, v in removed.items()))
-    notes += reg.method.notes(frames)
-    return RegistrationRun(traj, frames, reg.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered,
+    notes += registrar.method.notes(frames)
+    return RegistrationRun(traj, frames, registrar.stitches, nav, vmap, mesher, timings, notes, nav_T_WC, covered,
                            nav_files)
 
 

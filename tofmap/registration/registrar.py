@@ -159,10 +159,10 @@ class Registrar:
 def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
                     cfg: RegistrationConfig) -> tuple[np.ndarray, list[dict]]:
     """Poses (N, 4, 4) T_WC and one diagnostics row per frame, for frames in memory."""
-    reg = Registrar(cfg, nav_T_WC, covered, lambda frames, poses: None)
+    registrar = Registrar(cfg, nav_T_WC, covered, lambda frames, poses: None)
     frames = list(frames)
     if len(frames) > 1:
-        reg.set_frame_period(float(np.median(np.diff([f.t for f in frames]))))
+        registrar.set_frame_period(float(np.median(np.diff([f.t for f in frames]))))
     for f in frames:
-        reg.add(f)
-    return reg.finish(), reg.rows
+        registrar.add(f)
+    return registrar.finish(), registrar.rows
