@@ -11,6 +11,7 @@ import open3d as o3d
 import pandas as pd
 import pytest
 
+from planes import planes
 from poses import pose
 from tofmap.errors import TofmapError
 from tofmap.nav.priors import tilt_information
@@ -87,20 +88,7 @@ class Frame:
 
 def corner(step: float = 0.04) -> o3d.geometry.PointCloud:
     """Two walls and a floor meeting in a corner (world frame, with normals)."""
-    pts, nrm = [], []
-    g = np.arange(-1.5, 1.5, step)
-    u, v = (a.ravel() for a in np.meshgrid(g, g))
-    for axis, off, sign in ((0, 2.0, -1.0), (1, 1.5, -1.0), (2, -1.0, 1.0)):
-        p = np.zeros((u.size, 3))
-        others = [i for i in range(3) if i != axis]
-        p[:, axis], p[:, others[0]], p[:, others[1]] = off, u, v
-        n = np.zeros(3)
-        n[axis] = sign
-        pts.append(p)
-        nrm.append(np.tile(n, (len(p), 1)))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack(pts)))
-    cloud.normals = o3d.utility.Vector3dVector(np.vstack(nrm))
-    return cloud
+    return planes([(0, 2.0, (-1.5, 1.5), -1.0), (1, 1.5, (-1.5, 1.5), -1.0), (2, -1.0, (-1.5, 1.5), 1.0)], step)
 
 
 class ZeroVelocity(RegistrationMethod):
