@@ -185,3 +185,22 @@ def test_a_control_character_in_the_command_line_keeps_config_toml_valid(tmp_pat
     text = (tmp_path / CONFIG_FILE).read_text()
     assert "a\\x01b\\x7f" in text
     assert RunConfig.load(tmp_path / CONFIG_FILE) == RunConfig()
+
+
+def test_a_clash_between_the_file_and_an_option_names_both(tmp_path, capsys):
+    """A method-2 file run with --method 4: the file's nav_weight no longer applies, and the
+    message says that the option made it so; an option that the file's method does not use
+    names the file."""
+    method_2, method_3 = tmp_path / "m2.toml", tmp_path / "m3.toml"
+    method_2.write_text("[registration]\nmethod = 2\nnav_weight = 0.3\n")
+    method_3.write_text("[registration]\nmethod = 3\n")
+    for config, options, expected in [
+            (method_2, ["--method", "4"], f"{method_2}: [registration] nav_weight: 0.3 (default 0.5) does not "
+                                          "apply to this run: it needs registration.method = 2; --method on the "
+                                          "command line changed that"),
+            (method_3, ["--nav-weight", "0.4"], f"{method_3}: --nav-weight does not apply to this run, whose file "
+                                                "says otherwise: it needs registration.method = 2")]:
+        with pytest.raises(SystemExit) as caught:
+            register("-o", tmp_path / "out", "--config", config, *options)
+        err = capsys.readouterr().err
+        assert caught.value.code == 2 and err.startswith(f"tofmap: error: {expected}"), err

@@ -77,6 +77,7 @@ class RunConfig:
         if source is not None:
             _paths_from(data, source.parent)
         names = dict(option_names or {})
+        in_file = copy.deepcopy(data)
         for key, value in (overrides or {}).items():
             *tables, name = key.split(".")
             table = data
@@ -95,9 +96,19 @@ class RunConfig:
         try:
             return cls(**fields)
         except NotApplicable as exc:
-            if names.get(exc.field, "").startswith("-"):  # set by a command-line option
+            def by_option(key: str) -> bool:  # set by a command-line option
+                return names.get(key, "").startswith("-")
+
+            deciding = [names[k] for k in exc.on if by_option(k)]
+            if by_option(exc.field):
+                if source is not None and not deciding and any(_has(in_file, k) for k in exc.on):
+                    raise TofmapError(f"{names[exc.field]} does not apply to this run, whose file says otherwise: "
+                                      f"it needs {exc.needs[0]}", path=source) from None
                 raise TofmapError(exc.needs[1].format(option=names[exc.field])) from None
             shown, path = where(exc.field)
+            if deciding:  # the file's setting, made inapplicable by an option
+                raise TofmapError(f"{shown}: {exc.message}; {' and '.join(deciding)} on the command line changed "
+                                  f"that: remove it from the file or give it its default", path=path) from None
             raise TofmapError(f"{shown}: {exc.message}", path=path) from None
         except TofmapError as exc:
             shown, path = where(exc.field)
@@ -180,11 +191,12 @@ class Applies:
     """Settings (dotted keys; a table: each of its keys) that apply only where ``when``
     holds for the configuration: differing from their defaults elsewhere is an error,
     which says ``needs``: the condition in the file's terms, and the command line's message
-    ("{option}": the option that set it)."""
+    ("{option}": the option that set it); ``on``: the settings ``when`` reads."""
 
     keys: tuple[str, ...]
     when: Callable[[RunConfig], bool]
     needs: tuple[str, str]
+    on: tuple[str, ...]
 
 
 def _for_methods(keys: tuple[str, ...], test: Callable[[type[RegistrationMethod]], bool]) -> Applies:
@@ -193,7 +205,7 @@ def _for_methods(keys: tuple[str, ...], test: Callable[[type[RegistrationMethod]
     numbers = methods_where(test)
     listed = " or ".join(map(str, numbers))
     return Applies(keys, lambda c: c.registration.method in numbers,
-                   (f"registration.method = {listed}", f"{{option}} needs --method {listed}"))
+                   (f"registration.method = {listed}", f"{{option}} needs --method {listed}"), ("registration.method",))
 
 
 APPLIES = (
@@ -201,13 +213,14 @@ APPLIES = (
     *(_for_methods((f"registration.{option}",), lambda method, option=option: option in method.options)
       for option in sorted({o for method in METHODS.values() for o in method.options})),
     Applies(("map.voxel_m", "map.min_voxel_count"), lambda c: c.map.map == "voxel",
-            ('map.map = "voxel"', "{option} needs --map voxel")),
+            ('map.map = "voxel"', "{option} needs --map voxel"), ("map.map",)),
     Applies(("map.tsdf_voxel_m", "map.tsdf_trunc_m"), lambda c: "tsdf" in (c.map.map, c.map.mesh),
-            ('map.map or map.mesh = "tsdf"', "{option} needs --map tsdf or --mesh tsdf")),
-    Applies(("graph",), lambda c: c.global_graph, ("global_graph = true", "{option} needs --global")),
+            ('map.map or map.mesh = "tsdf"', "{option} needs --map tsdf or --mesh tsdf"), ("map.map", "map.mesh")),
+    Applies(("graph",), lambda c: c.global_graph, ("global_graph = true", "{option} needs --global"),
+            ("global_graph",)),
     Applies(("registration.time_offset_s",), lambda c: not c.estimate_time_offset,
             ("estimate_time_offset = false: the two exclude each other",
-             "--estimate-time-offset and --time-offset exclude each other")),
+             "--estimate-time-offset and --time-offset exclude each other"), ("estimate_time_offset",)),
 )
 
 
@@ -215,8 +228,8 @@ class NotApplicable(TofmapError):
     """A setting that differs from its default where it does not apply; ``needs`` as
     ``Applies.needs``."""
 
-    def __init__(self, key: str, value, default, needs: tuple[str, str]):
-        self.needs = needs
+    def __init__(self, key: str, value, default, needs: tuple[str, str], on: tuple[str, ...] = ()):
+        self.needs, self.on = needs, on
         super().__init__(f"{_shown(value)} (default {_shown(default)}) does not apply to this run: it needs "
                          f"{needs[0]}", field=key)
 
@@ -251,7 +264,7 @@ def check(cfg: RunConfig) -> None:
             continue
         for key in rule.keys:
             for name, value, was in _differences(_get(cfg, key), _get(default, key), key):
-                raise NotApplicable(name, value, was, rule.needs)
+                raise NotApplicable(name, value, was, rule.needs, rule.on)
 
 
 def _numbers(obj, prefix: str = ""):
@@ -281,6 +294,15 @@ def _differences(value, default, key: str):
             yield from _differences(getattr(value, f.name), getattr(default, f.name), f"{key}.{f.name}")
     elif value != default:
         yield key, value, default
+
+
+def _has(table: dict, key: str) -> bool:
+    """Whether the nested ``table`` (as TOML reads a file) sets the dotted ``key``."""
+    for name in key.split("."):
+        if not isinstance(table, dict) or name not in table:
+            return False
+        table = table[name]
+    return True
 
 
 def _get(obj, key: str):
