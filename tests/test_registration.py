@@ -18,7 +18,7 @@ from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_
 from tofmap.nav.priors import navigation_camera_poses
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
-from tofmap.registration.icp import IcpConfig, icp
+from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.registrar import register_frames
 from tofmap.mapping.build import MapConfig
@@ -133,7 +133,7 @@ def test_icp_recovers_a_known_motion(still_room):
     target = o3d.geometry.PointCloud(f.cloud)
     truth = pose([0.01, -0.02, 0.05], [0.04, -0.03, 0.02])  # 3° and 5 cm
     moved = o3d.geometry.PointCloud(f.source).transform(np.linalg.inv(truth))
-    res = icp(moved, target, np.eye(4), IcpConfig(), keep_prior_where_degenerate=False)
+    res = Open3dPointToPlane(IcpConfig()).align(moved, target, np.eye(4), keep_prior_where_degenerate=False)
     dt, dr = rel_error(truth, res.T)
     assert res.accepted and dt < 0.01 and dr < 0.5
 
@@ -148,8 +148,8 @@ def _moved_frame(still_room):
 def test_icp_wide_stage_on_a_subset_ends_where_all_points_do(still_room, coarse_points):
     f, moved = _moved_frame(still_room)
     assert len(moved.points) > 2 * coarse_points  # the wide stage sees a subset
-    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=coarse_points))
-    every = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=0))
+    res = Open3dPointToPlane(IcpConfig(coarse_source_points=coarse_points)).align(moved, f.cloud, np.eye(4))
+    every = Open3dPointToPlane(IcpConfig(coarse_source_points=0)).align(moved, f.cloud, np.eye(4))
     dt, dr = rel_error(every.T, res.T)  # the narrow stage, on all points, ends where it ends from a full wide stage
     assert res.accepted and res.T[1, 3] > 0.005 and dt < 1e-3 and dr < 0.05
     assert abs(res.fitness - every.fitness) < 0.01
@@ -173,18 +173,17 @@ def test_icp_gives_the_wide_stage_a_subset_only_before_a_narrow_one_and_with_a_p
         return real(source, *args)
 
     monkeypatch.setattr(icp_module.o3d_registration, "registration_icp", spy)
-    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=1000, **change),
-              keep_prior_where_degenerate=keep)
+    res = Open3dPointToPlane(IcpConfig(coarse_source_points=1000, **change)).align(moved, f.cloud, np.eye(4), keep_prior_where_degenerate=keep)
     assert seen == sizes and res.accepted
 
 
 def test_icp_whose_narrow_stage_finds_nothing_keeps_the_subsets_result(still_room):
     f, moved = _moved_frame(still_room)
     n = len(moved.points)
-    res = icp(moved, f.cloud, np.eye(4), IcpConfig(coarse_source_points=100, refine_correspondence_m=1e-9))
+    res = Open3dPointToPlane(IcpConfig(coarse_source_points=100, refine_correspondence_m=1e-9)).align(moved, f.cloud, np.eye(4))
     # the same as one stage on the subset: fitness, normal equations and centre all from its points
     subset = moved.uniform_down_sample(-(-n // 100))
-    alone = icp(subset, f.cloud, np.eye(4), IcpConfig(refine_correspondence_m=0.0))
+    alone = Open3dPointToPlane(IcpConfig(refine_correspondence_m=0.0)).align(subset, f.cloud, np.eye(4))
     assert res.accepted and res.T[1, 3] > 0.005
     np.testing.assert_allclose(res.T, alone.T, atol=1e-9)
     assert res.fitness == alone.fitness
@@ -210,13 +209,13 @@ def test_icp_keeps_the_prior_along_a_corridor():
     target = corridor()
     source = o3d.geometry.PointCloud(target).transform(pose([0, 0, 0], [-0.2, 0.05, 0.0]))  # truth: +0.2, −0.05
     prior = pose([0, 0, 0], [0.3, 0.0, 0.0])  # the navigation says 0.3 m along the corridor
-    res = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=True)
+    res = Open3dPointToPlane(IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=True)
     assert res.accepted and res.degenerate >= 1
     along = res.degenerate_directions[:, 3:]
     assert np.abs(along[:, 0]).max() > 0.9  # the unconstrained direction is the corridor's axis
     assert res.T[0, 3] == pytest.approx(0.3, abs=1e-6)  # kept from the prior
     assert res.T[1, 3] == pytest.approx(-0.05, abs=0.01)  # across the corridor ICP decides
-    plain = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=False)
+    plain = Open3dPointToPlane(IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=False)
     assert plain.degenerate >= 1  # flagged either way
 
 
@@ -333,7 +332,7 @@ def test_an_exact_prior_rotation_gives_the_best_translation_for_that_rotation():
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
         (src_pts - truth[:3, 3]) @ truth[:3, :3]))             # so that truth maps source onto target
     prior = pose([0.0, 0.0, 0.025], [0.0, 0.0, 0.0])           # a rotation 0.3° off the truth
-    res = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=True, prior_information=ROTATION_KEPT)
+    res = Open3dPointToPlane(IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=True, prior_information=ROTATION_KEPT)
     np.testing.assert_allclose(res.T[:3, :3], prior[:3, :3], atol=1e-9)
     # brute force: with the rotation fixed, minimise Σ (n·(R p + t − q))² over t at ICP's correspondences
     tree = o3d.geometry.KDTreeFlann(target)
@@ -349,7 +348,7 @@ def test_an_exact_prior_rotation_gives_the_best_translation_for_that_rotation():
 def test_icp_with_nothing_to_register_against_returns_the_prior():
     empty = o3d.geometry.PointCloud()
     some = corridor(length=1.0)
-    res = icp(some, empty, pose([0, 0, 0.1], [1, 2, 3]), IcpConfig())
+    res = Open3dPointToPlane(IcpConfig()).align(some, empty, pose([0, 0, 0.1], [1, 2, 3]))
     assert not res.accepted and np.allclose(res.T, pose([0, 0, 0.1], [1, 2, 3]))
 
 

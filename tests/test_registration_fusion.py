@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tofmap.registration.aligner import EXACT_INFORMATION
-from tofmap.registration.icp import IcpConfig, icp
+from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
 from planes import planes
 from poses import pose
 
@@ -35,8 +35,8 @@ TRUTH = pose([0.004, -0.003, 0.02], [0.04, -0.03, 0.02])
 def test_zero_prior_information_leaves_icps_result(box):
     source = moved_by(box, TRUTH)
     prior = pose([0, 0, 0.0], [0.0, 0.0, 0.0])
-    plain = icp(source, box, prior, IcpConfig(), keep_prior_where_degenerate=True)
-    zero = icp(source, box, prior, IcpConfig(), keep_prior_where_degenerate=True, prior_information=np.zeros((6, 6)))
+    plain = Open3dPointToPlane(IcpConfig()).align(source, box, prior, keep_prior_where_degenerate=True)
+    zero = Open3dPointToPlane(IcpConfig()).align(source, box, prior, keep_prior_where_degenerate=True, prior_information=np.zeros((6, 6)))
     assert plain.accepted and plain.degenerate == 0
     np.testing.assert_allclose(zero.T, plain.T, atol=1e-9)
     d = np.linalg.inv(TRUTH) @ plain.T
@@ -49,7 +49,7 @@ def test_exact_prior_components_are_kept(box):
     source = moved_by(box, TRUTH)
     prior = pose([0, 0, 0.0], TRUTH[:3, 3])                   # the true position, rotation 1.2° off
     info = np.diag([0.0] * 3 + [EXACT_INFORMATION] * 3)
-    res = icp(source, box, prior, IcpConfig(), prior_information=info)
+    res = Open3dPointToPlane(IcpConfig()).align(source, box, prior, prior_information=info)
     np.testing.assert_allclose(res.T[:3, 3], prior[:3, 3], atol=1e-6)
     err = Rotation.from_matrix(TRUTH[:3, :3].T @ res.T[:3, :3]).magnitude()
     assert err < np.radians(0.05)
@@ -66,7 +66,7 @@ def test_the_weights_follow_the_information(box):
 
     def x_of(prior_sigma_m):
         info = np.diag(exact_rot + [1.0 / prior_sigma_m ** 2] * 3)
-        return icp(source, box, prior, IcpConfig(), prior_information=info, systematic=systematic).T[0, 3]
+        return Open3dPointToPlane(IcpConfig()).align(source, box, prior, prior_information=info, systematic=systematic).T[0, 3]
 
     x_true, x_prior = TRUTH[0, 3], prior[0, 3]
     assert x_of(1e-4) == pytest.approx(x_prior, abs=5e-4)
@@ -85,11 +85,11 @@ def test_weak_directions_keep_the_prior():
     source = o3d.geometry.PointCloud(target).transform(pose([0, 0, 0], [-0.2, 0.05, 0.0]))  # truth: +0.2, −0.05
     prior = pose([0, 0, 0], [0.3, 0.0, 0.0])                 # the navigation: 0.3 m along the corridor
     info = np.diag([1.0 / 0.1 ** 2] * 3 + [1.0 / 0.5 ** 2] * 3)  # weak: σ 0.1 rad, 0.5 m
-    res = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=True, prior_information=info)
+    res = Open3dPointToPlane(IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=True, prior_information=info)
     assert res.accepted and res.degenerate >= 1
     assert res.T[0, 3] == pytest.approx(0.3, abs=1e-3)       # ICP says nothing along the axis: the prior's
     assert res.T[1, 3] == pytest.approx(-0.05, abs=0.01)     # across it ICP's
-    free = icp(source, target, prior, IcpConfig(), keep_prior_where_degenerate=False, prior_information=info)
+    free = Open3dPointToPlane(IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=False, prior_information=info)
     assert abs(free.T[0, 3] - 0.3) > abs(res.T[0, 3] - 0.3)  # without the handling ICP's noise moves it
 
 
@@ -163,7 +163,7 @@ def test_the_innovation_gate_rejects_a_confident_icp_far_beyond_the_navigation()
 
     def gate(shift):
         target = o3d.geometry.PointCloud(room).translate(shift)    # the map wrong by ``shift``
-        res = icp(source, target, TRUTH, IcpConfig(), prior_information=info, systematic=systematic)
+        res = Open3dPointToPlane(IcpConfig()).align(source, target, TRUTH, prior_information=info, systematic=systematic)
         assert res.accepted and res.degenerate == 0
         d2, dof, limit = innovation_gate(res, TRUTH, info[3:, 3:], info[3:, 3:], 0.999)
         return res, d2, dof, limit

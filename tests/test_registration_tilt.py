@@ -17,7 +17,7 @@ from tofmap.nav.tilt import estimate_tilt, up_rotation
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import EXACT_INFORMATION
-from tofmap.registration.icp import IcpConfig, icp
+from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.mapping.build import MapConfig
 from tofmap.registration.pipeline import register_recording
@@ -121,19 +121,19 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
     prior = np.eye(4)
     prior[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.0]).as_matrix()  # tilt and yaw 0: tilt off by 1.4°
     cfg = IcpConfig()
-    plain = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False)
-    zero = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=np.zeros((6, 6)))
+    plain = Open3dPointToPlane(cfg).align(moved, target, prior, keep_prior_where_degenerate=False)
+    zero = Open3dPointToPlane(cfg).align(moved, target, prior, keep_prior_where_degenerate=False, prior_information=np.zeros((6, 6)))
     np.testing.assert_allclose(zero.T, plain.T, atol=1e-9)
     info = np.zeros((6, 6))
     info[0, 0] = info[1, 1] = EXACT_INFORMATION
-    kept = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=info)
+    kept = Open3dPointToPlane(cfg).align(moved, target, prior, keep_prior_where_degenerate=False, prior_information=info)
     R_kept = Rotation.from_matrix(kept.T[:3, :3])
     assert tilt_deg(R_kept, Rotation.identity()) < 1e-3  # the prior's tilt
     yaw_true = Rotation.from_matrix(truth[:3, :3]).as_euler("ZYX")[0]
     assert R_kept.as_euler("ZYX")[0] == pytest.approx(yaw_true, abs=np.radians(0.3))
     tilt_plain = tilt_deg(Rotation.from_matrix(plain.T[:3, :3]), Rotation.identity())
     info[0, 0] = info[1, 1] = 1e9  # comparable with ICP's own information here
-    mid = icp(moved, target, prior, cfg, keep_prior_where_degenerate=False, prior_information=info)
+    mid = Open3dPointToPlane(cfg).align(moved, target, prior, keep_prior_where_degenerate=False, prior_information=info)
     tilt_mid = tilt_deg(Rotation.from_matrix(mid.T[:3, :3]), Rotation.identity())
     assert 1e-3 < tilt_mid < tilt_plain
 

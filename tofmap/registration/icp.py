@@ -242,13 +242,6 @@ class Open3dPointToPlane:
                          _unscale(h_icp, to_a), c)
 
 
-def icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, prior: np.ndarray,
-        cfg: IcpConfig, keep_prior_where_degenerate: bool = True, prior_information: np.ndarray | None = None,
-        systematic: np.ndarray | None = None) -> Alignment:
-    """``Open3dPointToPlane(cfg).align`` as a function (``prior``: its ``init``)."""
-    return Open3dPointToPlane(cfg).align(source, target, prior, prior_information=prior_information,
-                                         systematic=systematic, keep_prior_where_degenerate=keep_prior_where_degenerate)
-
 def _unscale(h_a: np.ndarray, to_a: np.ndarray) -> np.ndarray:
     """Information over (ω·L, v) as information over (ω, v)."""
     return h_a * (1.0 / to_a)[:, None] * (1.0 / to_a)[None, :]
