@@ -33,11 +33,11 @@ class ReadConfig:
 
     def same_as(self, other: "ReadConfig") -> bool:
         """Whether both read a recording alike (a profile file compared by its absolute path)."""
+        from tofmap.read.recording import read_options
+
         def key(c: ReadConfig):
-            profile = c.navdata_profile
-            if profile is not None and Path(profile).is_file():
-                profile = str(Path(profile).resolve())
-            return (c.format, dict(c.topics), c.lenient, profile, c.rate_hz, c.start, c.max_frames, c.stride)
+            return (read_options(c.format, c.lenient, c.rate_hz, c.navdata_profile, c.topics),
+                    c.start, c.max_frames, c.stride)
         return key(self) == key(other)
 
     def open(self, path: str | Path, min_frames: int = 0):
