@@ -26,7 +26,7 @@ that time and peak RSS are per run. Per recording:
   3 and 4 again with ICP's source subsample drawn from other seeds (``SEED_SPREAD``):
   TUM's ATE target lies within the ±1–2 mm that draw makes, so its verdict (the
   default run's) is printed with the spread;
-* KISS-ICP alone (``tofmap.registration.kiss.kiss_register`` on the raw frames: KISS-ICP
+* KISS-ICP alone (``tofmap.registration.kiss.kiss_odometry`` on the raw frames: KISS-ICP
   does its own range crop and voxelisation), no navigation;
 * open3d frame-to-frame point-to-plane ICP: ``tofmap.frames.prepare`` (same
   preprocessing as the methods), each frame registered to the previous one from the
@@ -88,7 +88,7 @@ REUSE = False  # --reuse: evaluate the cells an earlier run left in --work inste
 def _write_summary(out: Path, rec, kind: str, times: np.ndarray, poses: np.ndarray, started: float,
                    extra: dict | None = None) -> dict:
     from tofmap.atomic import atomic_write_text
-    from tofmap.registration.pipeline import peak_rss_mb
+    from tofmap.run_files import peak_rss_mb
     from tofmap.trajectory import Trajectory, write_tum
 
     out.mkdir(parents=True, exist_ok=True)
@@ -160,11 +160,11 @@ def run_one(spec: dict) -> None:
         config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), global_graph=bool(spec.get("graph")))
         register(rec, config, nav_folder=out, started=started).write(out)
     elif kind == "kiss":
-        from tofmap.registration.kiss import kiss_register
+        from tofmap.registration.kiss import kiss_odometry
 
         rec = _open(spec)
         lo, hi = RegistrationConfig().frames.min_range_m, RegistrationConfig().frames.max_range_m
-        poses = kiss_register(rec.frames, max_range=hi, min_range=lo)
+        poses = kiss_odometry(rec.frames, max_range=hi, min_range=lo)
         _write_summary(out, rec, "kiss-icp", rec.frames.timestamps, poses, started)
     elif kind == "gtmap":
         from tofmap.demo import camera_trajectory

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tofmap.read.info import format_summary, summarise
+from tofmap.inspect.recording import format_summary, summarise
 from tofmap.read.recording import open_recording
 
 rec_path = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).resolve().parents[1] / "data" / "demo"

@@ -204,3 +204,19 @@ def test_a_clash_between_the_file_and_an_option_names_both(tmp_path, capsys):
             register("-o", tmp_path / "out", "--config", config, *options)
         err = capsys.readouterr().err
         assert caught.value.code == 2 and err.startswith(f"tofmap: error: {expected}"), err
+
+
+def test_a_switch_the_file_turns_on_the_command_line_turns_off(tmp_path, capsys):
+    """Every switch comes in a pair: --no-global over a file's global_graph = true, and an
+    error naming the side of the pair given."""
+    path = tmp_path / "run.toml"
+    path.write_text("global_graph = true\n[registration]\nstitch = false\n")
+    register("-o", tmp_path / "out", "--config", path, "--no-global", "--stitch", "--max-frames", "12",
+             "--mesh", "none", "--las", "none")
+    used = RunConfig.load(tmp_path / "out" / CONFIG_FILE)
+    assert not used.global_graph and used.registration.stitch
+    assert "loops.json" not in json.loads((tmp_path / "out" / "summary.json").read_text())["files"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as caught:
+        register("-o", tmp_path / "bad", "--no-walls")
+    assert caught.value.code == 2 and "--no-walls needs --global" in capsys.readouterr().err

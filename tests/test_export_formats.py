@@ -166,7 +166,8 @@ def amplitude_run(tmp_path_factory):
     from tofmap.read.recording import open_recording
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.mapping.build import MapConfig
-    from tofmap.registration.pipeline import register_recording, write_run
+    from tofmap.registration.pipeline import register_recording
+    from tofmap.run_files import write_run
     from tofmap.sim import simulate
 
     root = tmp_path_factory.mktemp("amp")

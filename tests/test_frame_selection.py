@@ -17,7 +17,7 @@ from tofmap.errors import TofmapError
 from tofmap.read.frames import SelectedFrames
 from tofmap.read.frames_npz import NpzFrames, write_frame_index, write_npz_frame
 from tofmap.read.frames_stack import NpyStackFrames, write_npy_stack
-from tofmap.read.info import format_summary, summarise
+from tofmap.inspect.recording import format_summary, summarise
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
 from tofmap.read.selection import NAVDATA_MARGIN_S, FrameSelection, select_recording

@@ -245,7 +245,8 @@ def test_globally_consistent_run_writes_a_complete_output(tmp_path):
     from tofmap.pipeline import globally_consistent
     from tofmap.registration.methods import RegistrationConfig
     from tofmap.mapping.build import MapConfig
-    from tofmap.registration.pipeline import register_recording, write_run
+    from tofmap.registration.pipeline import register_recording
+    from tofmap.run_files import write_run
 
     rec = open_recording(simulate("workspace", tmp_path / "ws", seed=2, frames=25, still_s=2.0))
     reg_cfg, map_cfg = RegistrationConfig(method=1), MapConfig(mesh="none")

@@ -14,7 +14,7 @@ from tofmap.cli import main
 from tofmap.errors import TofmapError
 from tofmap.read.frames_cloud import CloudFrames, parse_cloud_name
 from tofmap.read.frames_npz import write_frame_index
-from tofmap.read.info import format_summary, summarise
+from tofmap.inspect.recording import format_summary, summarise
 from tofmap.read.recording import open_recording
 
 BUNNY = SHARED / "bunny"

@@ -413,7 +413,7 @@ def test_peak_memory_of_a_child_process_is_its_own():
     """summary.json's peak_rss_mb in a process started by a bigger one (the benchmark's
     cells): ru_maxrss would report the parent's peak; the reported figure must not."""
     ballast = np.ones(int(1.5e8))                  # 1.2 GB in this process
-    code = "import tofmap.registration.pipeline as p; print(p.peak_rss_mb())"
+    code = "import tofmap.run_files as p; print(p.peak_rss_mb())"
     child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                                  cwd=Path(__file__).resolve().parents[1]).stdout)
     assert ballast.sum() > 0 and 10 < child < 900
@@ -443,7 +443,8 @@ def test_a_run_given_its_folder_writes_the_navigation_early_and_holds_no_states(
     times are taken — the same bytes write_run writes from the states, nav_states.csv
     formatted a block of rows at a time — and the run holds neither states nor navdata."""
     import tofmap.nav.outputs as outputs
-    from tofmap.registration.pipeline import write_navigation_files, write_run
+    from tofmap.registration.pipeline import write_navigation_files
+    from tofmap.run_files import write_run
 
     cfg, map_cfg = RegistrationConfig(method=4), MapConfig(mesh="none")
     held = register_recording(flight, cfg, map_cfg, progress=False)

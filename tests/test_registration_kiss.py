@@ -21,7 +21,7 @@ from tofmap.frames.prepare import FramePrepConfig, prepare_frame  # noqa: E402
 from tofmap.nav.estimate import estimate_navigation  # noqa: E402
 from tofmap.nav.priors import navigation_camera_poses  # noqa: E402
 from tofmap.read.recording import open_recording  # noqa: E402
-from tofmap.registration.kiss import kiss_config, kiss_register  # noqa: E402
+from tofmap.registration.kiss import kiss_config, kiss_odometry  # noqa: E402
 from tofmap.sim import simulate  # noqa: E402
 from tofmap.trajectory import Trajectory  # noqa: E402
 
@@ -52,7 +52,7 @@ def test_config_scaled_to_tof_range():
 
 
 def test_kiss_alone_tracks_raw_frames(rec):
-    poses = kiss_register(rec.frames)
+    poses = kiss_odometry(rec.frames)
     assert poses.shape == (len(rec.frames), 4, 4)
     assert np.isfinite(poses).all()
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
@@ -67,7 +67,7 @@ def test_kiss_with_navigation_prior_on_prepared_frames(rec):
     N, covered = navigation_camera_poses(rec, nav, rec.camera_offset_s, 0.05)
     assert covered.all()
     prepared = [prepare_frame(f, FramePrepConfig()) for f in rec.frames]
-    poses = kiss_register(prepared, priors=N)
+    poses = kiss_odometry(prepared, priors=N)
     assert poses.shape == (len(prepared), 4, 4)
     assert np.isfinite(poses).all()
     np.testing.assert_allclose(poses[0], N[0], atol=1e-9)  # starts at the navigation's first pose
@@ -78,7 +78,7 @@ def test_kiss_with_navigation_prior_on_prepared_frames(rec):
 
 def test_priors_shape_checked(rec):
     with pytest.raises(ValueError):
-        kiss_register([np.zeros((10, 3))], priors=np.eye(4))
+        kiss_odometry([np.zeros((10, 3))], priors=np.eye(4))
 
 
 def test_backend_prepares_each_frame_once_and_maps_at_kiss_poses(rec, monkeypatch):
@@ -95,6 +95,6 @@ def test_backend_prepares_each_frame_once_and_maps_at_kiss_poses(rec, monkeypatc
     assert sorted(calls) == list(range(len(rec.frames)))  # one preparation per frame
     nav = estimate_navigation(rec.navdata, None, None)
     N, _ = navigation_camera_poses(rec, nav, rec.camera_offset_s, 0.05)
-    expected = kiss_register([real(f, FramePrepConfig()) for f in rec.frames], priors=N)
+    expected = kiss_odometry([real(f, FramePrepConfig()) for f in rec.frames], priors=N)
     np.testing.assert_allclose(run.trajectory.matrices(), expected, atol=1e-9)
     assert len(run.voxel_map) > 1000

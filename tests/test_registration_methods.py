@@ -17,7 +17,7 @@ from tofmap.errors import TofmapError
 from tofmap.nav.priors import tilt_information
 from tofmap.registration.methods import (FULL_NAVIGATION, FULL_OR_TILT, GATED_SOURCE, METHODS, NO_NAVIGATION, FrameStep,
                                          RegistrationConfig, RegistrationMethod, method_class)
-from tofmap.registration.pipeline import navigation_kind
+from tofmap.registration.pipeline import navigation_available
 from tofmap.registration.registrar import Registrar, register_frames
 
 #: (navigation, every_frame, stitches, keeps_vertical, kiss_prediction) each method stands for
@@ -35,7 +35,7 @@ def answers_protocol(m: RegistrationMethod) -> None:
         assert isinstance(getattr(m, flag), bool), flag
     assert m.kiss_prediction in (None, "constant velocity", "navigation")
     assert 0.0 <= m.stitch_weight <= 1.0
-    for call in ("first_pose", "register", "guess", "prior_information", "align", "fuse", "notes"):
+    for call in ("first_pose", "register_frame", "guess", "prior_information", "align", "fuse", "notes"):
         assert callable(getattr(m, call)), call
 
 
@@ -112,12 +112,12 @@ def test_a_new_method_is_one_class_and_one_table_entry(monkeypatch):
         register_frames(frames, None, None, RegistrationConfig(method=5))
     no_nav = SimpleNamespace(navdata=None, path="rec")
     with pytest.raises(TofmapError, match="unknown method 5"):
-        navigation_kind(no_nav, RegistrationConfig(method=5))
+        navigation_available(no_nav, RegistrationConfig(method=5))
 
     monkeypatch.setitem(METHODS, 5, ZeroVelocity)
-    assert navigation_kind(no_nav, RegistrationConfig(method=5)) == (False, False)
+    assert navigation_available(no_nav, RegistrationConfig(method=5)) == (False, False)
     with pytest.raises(TofmapError, match="kiss-icp backend serves methods 3 and 4, not method 5"):
-        navigation_kind(no_nav, RegistrationConfig(method=5, backend="kiss-icp"))
+        navigation_available(no_nav, RegistrationConfig(method=5, backend="kiss-icp"))
     reg = Registrar(RegistrationConfig(method=5), None, None, lambda f, p: None)
     assert isinstance(reg.method, ZeroVelocity)
     answers_protocol(reg.method)

@@ -139,7 +139,7 @@ def test_icp_fuses_a_prior_by_its_information(room_frame):
 
 
 def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position():
-    from tofmap.registration.methods import _towards
+    from tofmap.registration.methods import towards_prior
     from tofmap.registration.registrar import Registrar
 
     guess = np.eye(4)
@@ -148,7 +148,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
     prior = np.eye(4)
     prior[:3, :3] = Rotation.from_euler("ZYX", [-1.0, -0.02, 0.03]).as_matrix()  # other yaw, other tilt
     info = tilt_information(np.array([0.05]))[0]
-    out = _towards(guess, prior, info)
+    out = towards_prior(guess, prior, info)
     R_out = Rotation.from_matrix(out[:3, :3])
     assert tilt_deg(R_out, Rotation.from_matrix(prior[:3, :3])) < 1e-5
     assert R_out.as_euler("ZYX")[0] == pytest.approx(0.5, abs=0.01)  # the guess's yaw (to ~tilt²)
@@ -161,7 +161,7 @@ def test_the_initial_guess_takes_the_priors_tilt_and_keeps_its_yaw_and_position(
 
 
 def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
-    from tofmap.registration.methods import _towards
+    from tofmap.registration.methods import towards_prior
 
     guess = np.eye(4)
     guess[:3, :3] = Rotation.from_euler("ZYX", [0.5, 0.05, -0.04]).as_matrix()
@@ -170,9 +170,9 @@ def test_the_guess_moves_to_the_priors_tilt_by_a_fraction():
     prior[:3, :3] = Rotation.from_euler("ZYX", [-1.0, -0.02, 0.03]).as_matrix()
     info = tilt_information(np.array([0.05]))[0]
     apart = tilt_angle(guess[:3, :3], prior[:3, :3])
-    np.testing.assert_allclose(_towards(guess, prior, info, 0.0), guess, atol=1e-12)
-    np.testing.assert_allclose(_towards(guess, prior, info, 1.0), _towards(guess, prior, info), atol=1e-12)
-    half = _towards(guess, prior, info, 0.5)
+    np.testing.assert_allclose(towards_prior(guess, prior, info, 0.0), guess, atol=1e-12)
+    np.testing.assert_allclose(towards_prior(guess, prior, info, 1.0), towards_prior(guess, prior, info), atol=1e-12)
+    half = towards_prior(guess, prior, info, 0.5)
     assert tilt_angle(half[:3, :3], prior[:3, :3]) == pytest.approx(apart / 2, rel=1e-6)
     assert tilt_angle(half[:3, :3], guess[:3, :3]) == pytest.approx(apart / 2, rel=1e-6)
     assert Rotation.from_matrix(half[:3, :3]).as_euler("ZYX")[0] == pytest.approx(0.5, abs=0.01)  # yaw kept

@@ -12,12 +12,13 @@ import pandas as pd
 import pytest
 
 from tofmap.cli import main
-from tofmap.read.info import format_summary, summarise
+from tofmap.inspect.recording import format_summary, summarise
 from tofmap.read.recording import open_recording
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.kiss import kiss_source
 from tofmap.mapping.build import MapConfig
-from tofmap.registration.pipeline import register_recording, write_run
+from tofmap.registration.pipeline import register_recording
+from tofmap.run_files import write_run
 from tofmap.sim import simulate
 
 FRAMES = 24

@@ -29,6 +29,7 @@ try:
     from tofmap.errors import TofmapError
     from tofmap.read.recording import FORMATS
     from tofmap.scan2d.read import FORMATS as SCAN_FORMATS
+    from tofmap.config import CHOICES
     from tofmap.sim.record import SCENARIOS
 except (KeyboardInterrupt, ImportError) as exc:  # Ctrl-C while the libraries load (~2 s); open3d
     if not _interrupted(exc):                      # turns it into an ImportError of its own
@@ -73,8 +74,8 @@ def _recording_options(select: bool):
             click.option("--topics", default=None, callback=_parse_topics, metavar="ROLE=TOPIC,…",
                          help="ROS bag topics by role: frames, camera_info, navdata, imu, ground_truth (default: "
                               "found by message type; docs/recording.md)."),
-            click.option("--lenient", is_flag=True,
-                         help="Skip and count malformed navdata lines instead of stopping at the first."),
+            click.option("--lenient/--strict", default=False, show_default=True,
+                         help="Skip and count malformed navdata lines, or stop at the first."),
             click.option("--navdata-profile", "navdata_profile", default=None, metavar="NAME|FILE",
                          help="Column profile of the navdata log: psdrone, ardrone-rostopic, tofmap, or a TOML "
                               "profile file (default: detected from its header; docs/recording.md)."),
@@ -109,7 +110,7 @@ def cli():
 @click.option("--json", "as_json", is_flag=True, help="Print machine-readable JSON.")
 def info(rec: Path, reading: ReadConfig, as_json: bool):
     """Print what recording REC holds: streams, units, rates, frames, problems found."""
-    from tofmap.read.info import format_summary, summarise
+    from tofmap.inspect.recording import format_summary, summarise
 
     summary = summarise(reading.open(rec))
     click.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
@@ -135,7 +136,7 @@ def nav(rec: Path, out: Path, method: str, calibration_path: Path | None, states
     from tofmap.nav.calibration import Calibration
     from tofmap.nav.config import NavConfig
     from tofmap.nav.estimate import estimate_navigation
-    from tofmap.nav.outputs import format_navigation_summary, write_navigation
+    from tofmap.nav_run import format_navigation_summary, write_navigation
     from tofmap.read.recording import recording_folder
     from tofmap.read.selection import SELECTION_FILE, write_selection
     from tofmap.runfolder import refuse_inputs, run_folder
@@ -183,42 +184,43 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @click.option("-o", "--out", type=REC, required=True, help="Output folder for the model.")
 @click.option("--method", type=click.IntRange(1, 4), default=4, show_default=True,
               help="1 navigation only, 2 weighted navigation + ICP, 3 ICP only, 4 navigation then ICP.")
-@click.option("--backend", type=click.Choice(["open3d", "kiss-icp"]), default="open3d", show_default=True,
+@click.option("--backend", type=click.Choice(CHOICES["registration.backend"]), default="open3d", show_default=True,
               help="ICP engine for methods 3 and 4: tofmap's point-to-plane ICP with degeneracy handling "
                    "(open3d), or KISS-ICP's odometry (fed the navigation's motion as its prediction in method 4).")
 @click.option("--nav-weight", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Method 2: weight W_n of the navigation (W_ICP = 1 − W_n).")
 @click.option("--segment", type=click.IntRange(min=2), default=100, show_default=True,
               help="Frames per segment; consecutive segments are aligned by ICP.")
-@click.option("--no-stitch", is_flag=True, help="Do not align segments to each other.")
+@click.option("--stitch/--no-stitch", default=True, show_default=True,
+              help="Align consecutive segments to each other.")
 @click.option("--time-offset", type=float, default=None,
               help="Camera clock − navdata clock, s (default: the recording's known offset).")
-@click.option("--estimate-time-offset", is_flag=True,
+@click.option("--estimate-time-offset/--known-time-offset", default=False, show_default=True,
               help="Estimate the camera − navdata clock offset first (as `tofmap sync`) and register with it; "
                    "when it is not observable the known offset is used.")
-@click.option("--global", "global_graph", is_flag=True,
+@click.option("--global/--no-global", "global_graph", default=False, show_default=True,
               help="After registration, optimise a pose graph of keyframes with navigation, ICP, loop-closure "
                    "and wall-direction edges, and map at the corrected poses (docs/posegraph.md); also writes "
                    "loops.json. Off by default: it makes TUM's hand-held desk sequence worse, and costs 13-50 %% "
                    "more time.")
-@click.option("--no-walls", is_flag=True,
-              help="With --global: no wall-direction edges (walls seen again, or parallel or perpendicular to "
+@click.option("--walls/--no-walls", default=True, show_default=True,
+              help="With --global: wall-direction edges (walls seen again, or parallel or perpendicular to "
                    "one seen before, fix the heading). For buildings whose walls are neither.")
 @_knn_options
-@click.option("--map", "map_kind", type=click.Choice(["tsdf", "voxel"]), default="tsdf", show_default=True,
+@click.option("--map", "map_kind", type=click.Choice(CHOICES["map.map"]), default="tsdf", show_default=True,
               help="Point map: the surface of a TSDF fused from the organised frames, or voxel means "
                    "(unorganised frames always give voxel means).")
 @click.option("--voxel", type=click.FloatRange(min=0.001), default=0.02, show_default=True,
               help="Voxel size of a voxel map, m.")
-@click.option("--tilt-prior", type=click.Choice(["fuse", "keep", "guess"]), default="fuse", show_default=True,
+@click.option("--tilt-prior", type=click.Choice(CHOICES["registration.tilt_prior"]), default="fuse", show_default=True,
               help="Method 4 with only an accelerometer: fuse its tilt with ICP by information, keep it "
                    "exactly, or use it for ICP's initial guess only.")
-@click.option("--mesh", type=click.Choice(["tsdf", "poisson", "none"]), default="tsdf", show_default=True,
+@click.option("--mesh", type=click.Choice(CHOICES["map.mesh"]), default="tsdf", show_default=True,
               help="tsdf: fused from the organised frames; poisson: from the map's points.")
-@click.option("--las", "las_format", type=click.Choice(["laz", "las", "none"]), default="laz", show_default=True,
+@click.option("--las", "las_format", type=click.Choice(CHOICES["map.las"]), default="laz", show_default=True,
               help="The map also for surveying tools, the ToF amplitude as intensity: map.laz (compressed), "
                    "map.las, or neither.")
-@click.option("--nav-method", type=click.Choice(["complementary", "ekf"]), default="complementary",
+@click.option("--nav-method", type=click.Choice(CHOICES["navigation.method"]), default="complementary",
               show_default=True, help="Navigation fusion for methods 1, 2 and 4.")
 @click.option("--config", "config_path", type=REC, default=None, metavar="FILE",
               help="A configuration file (TOML; a run's own config.toml reproduces it); options given here "
@@ -233,7 +235,7 @@ def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **
     from tofmap import pipeline
     from tofmap.config import RunConfig
     from tofmap.read.recording import recording_folder
-    from tofmap.registration.pipeline import format_run_summary
+    from tofmap.run_files import format_run_summary
     from tofmap.runfolder import refuse_inputs, run_folder
 
     started = time.perf_counter()
@@ -241,7 +243,7 @@ def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **
     given = {name: key for name, key in REGISTER_OPTIONS.items()
              if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
     overrides = {key: _config_value(name, ctx.params[name]) for name, key in given.items()}
-    names = {key: OPTION_NAMES.get(name, "--" + name.replace("_", "-")) for name, key in given.items()}
+    names = {key: _option_flag(ctx, name) for name, key in given.items()}
     config = RunConfig.load(config_path, overrides, names) if config_path is not None else \
         RunConfig.from_dict({}, overrides, option_names=names)
     reading = config.read
@@ -263,9 +265,9 @@ def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **
 #: register's options → the configuration's dotted keys (docs/runs.md, "The configuration of a run")
 REGISTER_OPTIONS = {
     "method": "registration.method", "backend": "registration.backend", "nav_weight": "registration.nav_weight",
-    "segment": "registration.segment", "no_stitch": "registration.stitch", "time_offset": "registration.time_offset_s",
+    "segment": "registration.segment", "stitch": "registration.stitch", "time_offset": "registration.time_offset_s",
     "estimate_time_offset": "estimate_time_offset", "global_graph": "global_graph",
-    "no_walls": "graph.walls.enabled", "knn_k": "registration.frames.knn_k",
+    "walls": "graph.walls.enabled", "knn_k": "registration.frames.knn_k",
     "knn_radius": "registration.frames.knn_radius_m", "map_kind": "map.map", "voxel": "map.voxel_m",
     "tilt_prior": "registration.tilt_prior", "mesh": "map.mesh", "las_format": "map.las",
     "nav_method": "navigation.method", "calibration_path": "calibration",
@@ -273,16 +275,17 @@ REGISTER_OPTIONS = {
     "navdata_profile": "read.navdata_profile", "start": "read.start", "max_frames": "read.max_frames",
     "stride": "read.stride", "rate_hz": "read.rate_hz",
 }
-#: the options whose parameter name is not the option's
-OPTION_NAMES = {"global_graph": "--global", "map_kind": "--map", "las_format": "--las",
-                "calibration_path": "--calibration", "fmt": "--format", "rate_hz": "--rate"}
+
+
+def _option_flag(ctx: click.Context, name: str) -> str:
+    """The flag the user gave for the parameter ``name`` (of a pair, the side given)."""
+    param = next(p for p in ctx.command.params if p.name == name)
+    flags = param.secondary_opts if param.secondary_opts and ctx.params[name] is False else param.opts
+    return max(flags, key=len)
 
 
 def _config_value(name: str, value):
-    """An option's value as the configuration holds it (the negative flags as their
-    setting, paths as strings)."""
-    if name in ("no_stitch", "no_walls"):
-        return not value
+    """An option's value as the configuration holds it (paths as strings)."""
     return str(value) if isinstance(value, Path) else value
 
 

@@ -31,7 +31,7 @@ from tofmap.nav.config import NavConfig
 from tofmap.read.config import ReadConfig
 from tofmap.read.recording import FORMATS
 from tofmap.read.rosbag import ROLES
-from tofmap.read.text import read_toml
+from tofmap.text import read_toml
 from tofmap.registration.methods import BACKENDS, METHODS, RegistrationConfig, RegistrationMethod, methods_where
 from tofmap.mapping.build import MapConfig
 

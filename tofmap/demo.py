@@ -16,11 +16,11 @@ from tofmap.config import RunConfig
 from tofmap.evaluation.run import evaluate_against_recording, format_evaluation
 from tofmap.export import write_point_cloud
 from tofmap.inspect.report import write_report
-from tofmap.read.info import format_summary, summarise
+from tofmap.inspect.recording import format_summary, summarise
 from tofmap.read.recording import Recording, open_recording
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.pipeline import register
-from tofmap.registration.pipeline import format_run_summary
+from tofmap.run_files import format_run_summary
 from tofmap.trajectory import Trajectory
 
 BUNDLED = Path(__file__).resolve().parents[1] / "data" / "demo"

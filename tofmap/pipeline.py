@@ -20,7 +20,8 @@ from tofmap.nav.calibration import Calibration
 from tofmap.read.recording import Recording
 from tofmap.read.selection import SELECTION_FILE, describe_selection, write_selection
 from tofmap.registration.methods import RegistrationConfig
-from tofmap.registration.pipeline import RegistrationRun, navigation_kind, register_recording, write_run
+from tofmap.registration.pipeline import RegistrationRun, navigation_available, register_recording
+from tofmap.run_files import write_run
 from tofmap.sync_offset import TIME_OFFSET_FILE, TimeOffsetEstimate, offset_note, write_time_offset
 from tofmap.sync_offset import estimate_time_offset as estimate_clock_offset
 
@@ -88,7 +89,7 @@ def register(recording: Recording, config: RunConfig | None = None, *, progress:
                               f"({used}): open it with config.read.open(path)", path=recording.path)
         config = replace(config, read=used)  # the run's config.toml says how it was read
     cfg, map_cfg, nav_cfg = config.registration, config.map, config.navigation
-    navigation_kind(recording, cfg)  # a request the recording cannot serve fails before any work
+    navigation_available(recording, cfg)  # a request the recording cannot serve fails before any work
     calibration = Calibration.load(config.calibration) if config.calibration is not None else None
     estimate = None
     if config.estimate_time_offset:

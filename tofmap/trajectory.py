@@ -51,7 +51,7 @@ class Trajectory:
 
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM trajectory (``t tx ty tz qx qy qz qw``, '#' comments; UTF-8 text)."""
-    from tofmap.read.text import read_text
+    from tofmap.text import read_text
 
     path = Path(path)
     rows = []

@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 from tofmap.errors import TofmapError
 from tofmap.evaluation.run import ALIGNMENT_NAMES, body_to_camera
 from tofmap.evaluation.trajectory import align_trajectory, associate, ate_alignment
-from tofmap.read.text import read_text
+from tofmap.text import read_text
 from tofmap.runfolder import run_fingerprint
 from tofmap.trajectory import Trajectory, read_tum
 
@@ -129,7 +129,7 @@ class Evaluation:
 
 def _read_json(path: Path) -> dict:
     """The JSON document at ``path``; TofmapError naming the line where it is not JSON
-    (cut short, garbage) or that it is not text (``tofmap.read.text.read_text``)."""
+    (cut short, garbage) or that it is not text (``tofmap.text.read_text``)."""
     text = read_text(path)
     try:
         return json.loads(text)
@@ -344,7 +344,7 @@ class Run:
     def plot_filter(self, path=None) -> PlotFile | None:
         """The recording's firmware roll before and after the navigation's filters
         (6 s in the middle); None without a recording or a firmware attitude."""
-        from tofmap.nav.outputs import plot_firmware_filter
+        from tofmap.nav_run import plot_firmware_filter
 
         rec = self.recording
         if rec is None or rec.navdata is None or "roll" not in rec.navdata.table:

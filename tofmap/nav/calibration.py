@@ -113,7 +113,7 @@ class Calibration:
         """Read calib.toml; an unknown key (with the closest known one), a missing
         one, or a value of the wrong type or not finite is a TofmapError naming it."""
         from tofmap.read.schema import check_calibration_toml
-        from tofmap.read.text import read_toml
+        from tofmap.text import read_toml
 
         path = Path(path)
         data = read_toml(path)

@@ -33,7 +33,7 @@ from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource
 from tofmap.read.frames_npz import INDEX_NAME, read_frame_index
 from tofmap.read.report import ReadReport
-from tofmap.read.text import check_regular_file
+from tofmap.text import check_regular_file
 
 SUFFIXES = (".ply", ".pcd")
 

@@ -35,7 +35,7 @@ from tofmap.read.frames_mat73 import Mat73RoyaleFrames, is_mat73
 from tofmap.read.royale_depthdata import (CELL_VARIABLE, COUNT_VARIABLE, FRAME_FIELDS, TIMES_VARIABLE,
                                           DepthDataFrames, cell_name, check_depthdata, check_same_shape,
                                           check_size_fields, matlab_class_name, stamp_seconds)
-from tofmap.read.text import check_regular_file
+from tofmap.text import check_regular_file
 
 XYZ_NAMES = ("X", "Y", "Z")
 CONFIDENCE_NAMES = ("confidence", "depthConfidence")

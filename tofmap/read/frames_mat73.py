@@ -23,7 +23,7 @@ from tofmap.errors import TofmapError
 from tofmap.read.royale_depthdata import (CELL_VARIABLE, COUNT_VARIABLE, FRAME_FIELDS, TIMES_VARIABLE,
                                           DepthDataFrames, cell_name, check_depthdata, check_same_shape,
                                           check_size_fields, stamp_seconds)
-from tofmap.read.text import check_regular_file
+from tofmap.text import check_regular_file
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 #: where HDF5 looks for its superblock: byte 0, then 512, 1024, 2048 … (MATLAB's is at 512)

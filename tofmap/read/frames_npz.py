@@ -24,7 +24,7 @@ from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
 from tofmap.read.paths import inside
 from tofmap.read.pinhole import pixel_rays
-from tofmap.read.text import check_regular_file, read_text
+from tofmap.text import check_regular_file, read_text
 
 INDEX_NAME = "frames.txt"
 #: the arrays a frame file may hold

@@ -13,7 +13,7 @@ from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
 from tofmap.read.frames import Frame, FrameSource, clean_xyz, normalise_confidence
 from tofmap.read.frames_npz import parse_timestamp
-from tofmap.read.text import check_regular_file, read_text
+from tofmap.text import check_regular_file, read_text
 
 INDEX_NAME = "frames.txt"
 XYZ_NAME = "frames.npy"

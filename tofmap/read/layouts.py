@@ -13,7 +13,7 @@ from tofmap.read.navdata_profile import LOG_SUFFIXES, NOT_LOGS, Profile, is_navd
 from tofmap.read.navdata_text import NavData
 from tofmap.read.registry import Clue, Layout, Registry
 from tofmap.read.report import ReadReport
-from tofmap.read.text import read_text
+from tofmap.text import read_text
 from tofmap.trajectory import Trajectory
 
 if TYPE_CHECKING:

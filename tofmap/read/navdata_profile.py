@@ -30,7 +30,7 @@ from tofmap.read.navdata_text import (STREAM, TEXT_UNIT, Column, NavData, check_
                                       parse_body, parse_header, read_navdata_text)
 from tofmap.read.report import ReadReport
 from tofmap.read.schema import FINITE, TEXT, Rule, check_table
-from tofmap.read.text import check_regular_file, read_bytes, read_toml, text_bytes
+from tofmap.text import check_regular_file, read_bytes, read_toml, text_bytes
 from tofmap.units import UNITS, si_scale, wrap_angle
 
 TOFMAP = "tofmap"

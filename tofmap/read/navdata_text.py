@@ -18,7 +18,7 @@ import pandas as pd
 from tofmap.atomic import atomic_path
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.read.text import read_bytes, text_bytes
+from tofmap.text import read_bytes, text_bytes
 from tofmap.units import TEXT_UNIT, known_units, si_scale
 
 STREAM = "navdata"
@@ -285,9 +285,11 @@ def format_header(names: list[str], units: dict[str, str]) -> str:
     return ":".join(f"{n}[{units[n]}]" if units.get(n) else n for n in names)
 
 
-def write_navdata_text(path: str | Path, table: pd.DataFrame, file_units: dict[str, str]) -> None:
+def write_navdata_text(path: str | Path, table: pd.DataFrame, file_units: dict[str, str],
+                       float_format: str = "%.7g") -> None:
     """Write an SI table as colon-delimited navdata, converting each column to
-    ``file_units[col]`` (a unit spelling of tofmap.units; '' for dimensionless).
+    ``file_units[col]`` (a unit spelling of tofmap.units; '' for dimensionless) and
+    writing it with ``float_format`` ("%.17g": every float64 exactly), NaN as ``nan``.
     The ``t`` column is written first, with microsecond precision. Atomic."""
     names = ["t"] + [c for c in table.columns if c != "t"]
     units = {n: file_units.get(n, "") for n in names}
@@ -307,4 +309,5 @@ def write_navdata_text(path: str | Path, table: pd.DataFrame, file_units: dict[s
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="\n") as fh:
             fh.write(header + "\n")
-            body.to_csv(fh, sep=":", header=False, index=False, lineterminator="\n", float_format="%.7g")
+            body.to_csv(fh, sep=":", header=False, index=False, lineterminator="\n", float_format=float_format,
+                        na_rep="nan")

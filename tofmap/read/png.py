@@ -13,7 +13,7 @@ import numpy as np
 from PIL import Image
 
 from tofmap.errors import TofmapError
-from tofmap.read.text import read_bytes
+from tofmap.text import read_bytes
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -16,7 +16,7 @@ from tofmap.read.navdata_text import NavData
 from tofmap.read.paths import inside
 from tofmap.read.report import ReadReport
 from tofmap.read.schema import check_recording_toml
-from tofmap.read.text import read_toml
+from tofmap.text import read_toml
 from tofmap.trajectory import Trajectory, read_tum
 
 FORMATS = RECORDING_LAYOUTS.names

@@ -20,7 +20,7 @@ from tofmap.read.navdata_text import Column, NavData, check_time, check_values
 from tofmap.read.pinhole import pixel_rays
 from tofmap.read.png import read_png
 from tofmap.read.report import ReadReport
-from tofmap.read.text import read_text
+from tofmap.text import read_text
 from tofmap.trajectory import Trajectory, read_tum
 
 DEPTH_INDEX = "depth.txt"

@@ -114,7 +114,7 @@ class KissOdometry:
         return self.origin @ np.array(self.odom.last_pose, dtype=np.float64)
 
 
-def kiss_register(frames: Iterable, priors: np.ndarray | None = None, voxel_size: float | None = None,
+def kiss_odometry(frames: Iterable, priors: np.ndarray | None = None, voxel_size: float | None = None,
                   max_range: float = 4.0, min_range: float = 0.1, progress: bool = False,
                   max_points_per_voxel: int = 20) -> np.ndarray:
     """Camera poses T_WC (N, 4, 4) of ``frames`` (``PreparedFrame``s, ``Frame``s or
@@ -155,7 +155,7 @@ class KissIcp(RegistrationMethod):
     def first_pose(self, frame, nav: np.ndarray | None, covered: bool) -> tuple[np.ndarray, str]:
         return self.odometry.add(frame), kiss_source(self.priors, self.covered, 0)
 
-    def register(self, step: FrameStep, align) -> tuple[np.ndarray, str, None]:
+    def register_frame(self, step: FrameStep, align) -> tuple[np.ndarray, str, None]:
         return self.odometry.add(step.frame), kiss_source(self.priors, self.covered, step.k), None
 
     def notes(self, frames) -> list[str]:

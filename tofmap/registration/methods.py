@@ -209,7 +209,7 @@ class RegistrationMethod:
         use = nav is not None and covered
         return (nav[0].copy() if use else np.eye(4)), ("nav" if use else "origin")
 
-    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+    def register_frame(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
         """Frame k's T_WC, frames.csv source and the alignment (None: no ICP). A method
         using the navigation registers a frame without its relative motion by ICP alone."""
         if self.navigation != NO_NAVIGATION and step.nav_motion is None:
@@ -255,7 +255,7 @@ class Navigation(RegistrationMethod):
     every_frame = True
     stitches = False
 
-    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+    def register_frame(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
         return step.nav.copy(), "nav", None
 
 
@@ -286,7 +286,7 @@ class IcpOnly(RegistrationMethod):
     keeps_vertical = False
     kiss_prediction = "constant velocity"
 
-    def register(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+    def register_frame(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
         return icp_alone(step, align)
 
 
@@ -295,7 +295,7 @@ class NavigationThenIcp(RegistrationMethod):
     by their information (``NavNoise.information``; the rotation kept with
     ``cfg.nav_rotation``), behind an innovation gate; with a partial prior
     (``nav_information``: (N, 6, 6), e.g. an accelerometer's tilt) ICP starts from the
-    constant-velocity guess moved toward the prior (``_towards``) and is fused with it as
+    constant-velocity guess moved toward the prior (``towards_prior``) and is fused with it as
     ``cfg.tilt_prior`` says (module docstring)."""
 
     number, name = 4, "navigation then ICP"
@@ -325,7 +325,7 @@ class NavigationThenIcp(RegistrationMethod):
         if self.nav_information is None:
             return step.previous @ step.nav_motion
         info = self.nav_information[step.k]
-        return _towards(step.constant_velocity, step.nav, info, self._guess_fraction(info))
+        return towards_prior(step.constant_velocity, step.nav, info, self._guess_fraction(info))
 
     def prior_information(self, step: FrameStep) -> np.ndarray:
         if self.nav_information is not None:
@@ -453,7 +453,7 @@ def _range_projector(info: np.ndarray) -> np.ndarray:
     return v @ v.T
 
 
-def _towards(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: float = 1.0) -> np.ndarray:
+def towards_prior(guess: np.ndarray, prior: np.ndarray, info: np.ndarray, fraction: float = 1.0) -> np.ndarray:
     """``guess`` (T_WC) moved to ``prior`` in the components ``info`` informs. Rotation:
     all three informed — the prior's; two (a tilt: all but the rotation about one world
     axis n) — the smallest world rotation that makes the guess see n where the prior

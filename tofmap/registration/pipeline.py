@@ -1,28 +1,24 @@
-"""``tofmap register``: navigation → sync → frame preparation → registration in
-stitched segments → voxel map and mesh → files. Memory stays bounded by two segments
-of frames and the mapped volume, whatever the recording's length."""
+"""The registration of a recording: navigation → sync → frame preparation →
+registration in stitched segments → voxel map and mesh, as a ``RegistrationRun``
+(written by ``tofmap.run_files``). Memory stays bounded by two segments of frames and
+the mapped volume, whatever the recording's length."""
 from __future__ import annotations
 
-import datetime
-import json
-import resource
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Protocol
 
 import numpy as np
 import open3d as o3d
 import pandas as pd
 from tqdm import tqdm
 
-from tofmap.atomic import atomic_path, atomic_write_text
 from tofmap.errors import TofmapError
-from tofmap.export import las_intensity, write_las, write_meshes, write_point_cloud
-from tofmap.frames.prefetch import PreparedFrames, vm_hwm_mb, worker_peak_rss_mb
+from tofmap.frames.prefetch import PreparedFrames
 from tofmap.frames.prepare import PreparedFrame
 from tofmap.mapping.build import MapConfig, map_model
-from tofmap.mapping.mesh import TsdfMesher, poisson_mesh
+from tofmap.mapping.mesh import TsdfMesher
 from tofmap.mapping.voxel_map import VoxelMap
 from tofmap.nav.calibration import Calibration
 from tofmap.nav.config import NavConfig
@@ -36,10 +32,15 @@ from tofmap.registration.methods import (BACKENDS, FULL_NAVIGATION, FULL_OR_TILT
                                          RegistrationConfig, RegistrationMethod, method_class, method_list)
 from tofmap.registration.registrar import Registrar
 from tofmap.sync import Coverage, format_runs, index_runs
-from tofmap.trajectory import Trajectory, write_kitti, write_tum
+from tofmap.trajectory import Trajectory, write_tum
 
-if TYPE_CHECKING:
-    from tofmap.graph.keyframes import KeyframeCollector
+
+class FrameObserver(Protocol):
+    """Given each segment's frames with their final poses as they are mapped (the pose
+    graph's keyframe collector, ``tofmap.graph.keyframes``)."""
+
+    def add(self, frames: list[PreparedFrame], poses: np.ndarray) -> None:
+        """``frames`` at ``poses`` ((N, 4, 4) T_WC, world ← camera, m)."""
 
 
 @dataclass
@@ -74,15 +75,6 @@ class RegistrationRun:
         return vmap.to_open3d(), vmap.amplitudes()
 
 
-def peak_rss_mb() -> float:
-    """Peak resident memory so far (MB): this process's (Linux's VmHWM, which starts
-    afresh at exec — ``ru_maxrss`` would carry over the parent's peak into a child
-    process) plus the largest of its closed frame-preparation workers'
-    (``PreparedFrames``): an upper bound of the two together."""
-    own = vm_hwm_mb() or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return own + worker_peak_rss_mb()
-
-
 def write_navigation_files(out: Path, nav: NavResult) -> list[str]:
     """``nav_trajectory.tum`` (world ← body, navdata clock) and ``nav_states.csv`` into
     ``out``; returns their names."""
@@ -100,12 +92,7 @@ def registration_timing(build_map: bool) -> str:
     return "registration_and_mapping" if build_map else "registration"
 
 
-def registration_seconds(timings: dict[str, float]) -> float:
-    """The registration pass's time (s) from a run's timings, with or without the map."""
-    return timings.get("registration_and_mapping", timings.get("registration", float("nan")))
-
-
-def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool]:
+def navigation_available(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool]:
     """(a full navigation: gyroscope and accelerometer in body axes, an accelerometer
     only) of ``rec``; raises TofmapError where ``cfg``'s method or backend cannot run
     on it."""
@@ -138,28 +125,28 @@ def navigation_kind(rec: Recording, cfg: RegistrationConfig) -> tuple[bool, bool
 def register_recording(rec: Recording, cfg: RegistrationConfig | None = None, map_cfg: MapConfig | None = None,
                        nav_cfg: NavConfig | None = None, calibration: Calibration | None = None,
                        progress: bool = True, nav_out: Path | None = None,
-                       keyframes: KeyframeCollector | None = None, build_map: bool = True) -> RegistrationRun:
+                       keyframes: FrameObserver | None = None, build_map: bool = True) -> RegistrationRun:
     """Register every frame of ``rec`` by ``cfg.method`` (``tofmap.registration.methods``)
     and ``cfg.backend`` and build the map. ``nav_out``:
     the folder the navigation's files go into as soon as its poses at the frame times are
     taken (``write_navigation_files``; the run then holds no navigation states); the
     navdata is released then too (``Recording.release_navdata``). ``keyframes``: given
-    each frame with its final pose as it is mapped (``tofmap.graph.keyframes``).
+    each frame with its final pose as it is mapped (a ``FrameObserver``).
     ``build_map`` False leaves the map empty, for a caller that maps the frames at other
     poses afterwards (the pose graph: ``tofmap.graph.run``)."""
     cfg = cfg or RegistrationConfig()
     map_cfg = map_cfg or MapConfig()
     if rec.frames is None or len(rec.frames) == 0:
         raise TofmapError("the recording has no ToF frames to register", path=rec.path)
-    kind = navigation_kind(rec, cfg)  # a request the recording cannot serve fails before the worker starts
+    kind = navigation_available(rec, cfg)  # a request the recording cannot serve fails before the worker starts
     with PreparedFrames(rec.frames, cfg.frames) as prepared:  # preparing while the navigation runs
-        return _register(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared, kind, keyframes,
+        return _register_prepared(rec, cfg, map_cfg, nav_cfg, calibration, progress, nav_out, prepared, kind, keyframes,
                          build_map)
 
 
-def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_cfg: NavConfig | None,
+def _register_prepared(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_cfg: NavConfig | None,
               calibration: Calibration | None, progress: bool, nav_out: Path | None,
-              prepared_frames: PreparedFrames, kind: tuple[bool, bool], keyframes: KeyframeCollector | None = None,
+              prepared_frames: PreparedFrames, kind: tuple[bool, bool], keyframes: FrameObserver | None = None,
               build_map: bool = True) -> RegistrationRun:
     notes: list[str] = []
     timings: dict[str, float] = {}
@@ -167,7 +154,7 @@ def _register(rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig, nav_c
     nav_T_WC = covered = None
     t0 = time.perf_counter()
     offset = rec.camera_offset_s if cfg.time_offset_s is None else cfg.time_offset_s
-    has_nav, accel_only = kind  # navigation_kind's
+    has_nav, accel_only = kind  # navigation_available's
     method = method_class(cfg.method)
     nav_information = None
     if method.navigation == FULL_OR_TILT and accel_only:
@@ -253,96 +240,3 @@ def pose_sources_note(frames: pd.DataFrame) -> str:
     by_source = frames.groupby("source", sort=False)["frame"]
     return "frame poses (frames.csv source): " + "; ".join(
         f"{source} {len(idx)} ({format_runs(index_runs(idx.to_numpy()))})" for source, idx in by_source)
-
-
-def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: RegistrationConfig, map_cfg: MapConfig,
-              started: float, extra_files: dict[str, Callable[[Path], None]] | None = None) -> dict:
-    """Write the model, the trajectory, the per-frame table and the summary into ``out``;
-    ``extra_files``: name → a function writing that file (given its path), listed too."""
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    if run.mesher is not None and run.mesher.frames_without_depth:
-        run.notes.append(f"{run.mesher.frames_without_depth} frames without depth within "
-                         f"{run.mesher.depth_max:g} m added nothing to the TSDF")
-    cloud, amplitude = run.map_points(map_cfg.min_voxel_count)
-    write_point_cloud(out / "map.ply", cloud)
-    write_point_cloud(out / "map.pcd", cloud)
-    written = ["map.ply", "map.pcd"]
-    if map_cfg.las != "none":
-        write_las(out / f"map.{map_cfg.las}", np.asarray(cloud.points), las_intensity(amplitude, len(cloud.points)),
-                  day=recording_day(run.trajectory))
-        written.append(f"map.{map_cfg.las}")
-        if amplitude is None:
-            run.notes.append(f"map.{map_cfg.las}: intensity 0 (the frames have no amplitude)")
-        elif run.voxel_map is None and run.mesher.frames_without_amplitude:
-            run.notes.append(f"map.{map_cfg.las}: {run.mesher.frames_without_amplitude} frames had no amplitude "
-                             "(their surfaces' intensity is the other frames' mean)")
-    mesh = None
-    if run.mesher is not None and map_cfg.mesh == "tsdf":
-        mesh = run.mesher.mesh()
-    elif map_cfg.mesh == "poisson" and len(cloud.points) >= 100:
-        mesh = poisson_mesh(cloud)
-    if mesh is not None:
-        if len(mesh.triangles):
-            write_meshes([out / f"mesh.{ext}" for ext in ("ply", "obj", "glb")], mesh)
-            written += ["mesh.ply", "mesh.obj", "mesh.glb"]
-        else:
-            run.notes.append(f"the {map_cfg.mesh} mesh is empty")
-    write_tum(out / "trajectory.tum", run.trajectory,
-              comment=f"tofmap register method {cfg.method}: camera poses, world <- camera, camera clock")
-    write_kitti(out / "trajectory.kitti", run.trajectory)
-    with atomic_path(out / "frames.csv") as tmp:
-        run.frames.assign(t=run.frames["t"].map("{:.6f}".format)).to_csv(tmp, index=False, float_format="%.6g")
-    written += ["trajectory.tum", "trajectory.kitti", "frames.csv"]
-    if run.nav_files:  # written into ``out`` during the run
-        written += run.nav_files
-    elif run.nav is not None and "position" in run.nav.known:
-        written += write_navigation_files(out, run.nav)
-    for name, write in (extra_files or {}).items():
-        write(out / name)
-        written.append(name)
-    run.timings_s["export"] = time.perf_counter() - t0
-    total = time.perf_counter() - started
-    fr = run.frames
-    summary = {
-        "recording": str(Path(rec.path).resolve()), "read_options": rec.read_options,
-        "method": cfg.method, "frames": int(len(fr)),
-        "frames_per_second": round(len(fr) / total, 2) if total > 0 else None,
-        "registration_frames_per_second": round(len(fr) / registration_seconds(run.timings_s), 2),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
-        "wall_time_s": round(total, 2), "timings_s": {k: round(v, 3) for k, v in run.timings_s.items()},
-        "map_points": len(cloud.points), "map": "tsdf" if run.voxel_map is None else "voxel",
-        "map_voxel_m": map_cfg.tsdf_voxel_m if run.voxel_map is None else map_cfg.voxel_m,
-        "sources": fr["source"].value_counts().to_dict(),
-        "icp_rejected": int((fr["icp_accepted"] == False).sum()),  # noqa: E712 (None = no ICP)
-        "frames_with_degenerate_directions": int((fr["degenerate_directions"] > 0).sum()),
-        "segments": int(fr["segment"].max()) + 1, "stitches": run.stitches,
-        "path_length_m": round(run.trajectory.path_length(), 3),
-        "config": asdict(cfg), "map_config": asdict(map_cfg), "files": written, "notes": run.notes,
-    }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
-    return summary
-
-
-def recording_day(trajectory: Trajectory) -> datetime.date:
-    """The UTC date of a trajectory's first time (s, Unix epoch): the creation date a
-    run's LAS file carries, so that reruns give the same bytes."""
-    try:
-        return datetime.datetime.fromtimestamp(float(trajectory.t[0]), datetime.timezone.utc).date()
-    except (OverflowError, OSError, ValueError):  # times that are no Unix time
-        return datetime.date(1970, 1, 1)
-
-
-def format_run_summary(s: dict, out: Path) -> list[str]:
-    """Lines for people at the end of ``tofmap register``."""
-    lines = [f"registered {s['frames']} frames by method {s['method']} in {s['wall_time_s']:.1f} s "
-             f"({s['frames_per_second']:.1f} frames/s end to end, peak memory {s['peak_rss_mb']:.0f} MB)",
-             f"  ICP rejected: {s['icp_rejected']}; frames with a direction kept from navigation: "
-             f"{s['frames_with_degenerate_directions']}",
-             f"  {s['segments']} segments; stitches accepted: {sum(st['accepted'] for st in s['stitches'])}"
-             f"/{len(s['stitches'])}",
-             f"  camera path {s['path_length_m']:.2f} m; map {s['map_points']} points "
-             f"({s['map']} map, {s['map_voxel_m'] * 100:.0f} cm voxels)"]
-    lines += [f"  note: {n}" for n in s["notes"]]
-    lines.append(f"wrote {out}/: " + ", ".join(s["files"]) + ", summary.json")
-    return lines

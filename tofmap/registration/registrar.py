@@ -49,18 +49,18 @@ class Registrar:
         prior (method 4 only); None: a full navigation solution (methods 1, 2, 4).
         ``nav_noise``: the full navigation's noise model (method 4's fusion), usually
         from its still calibration (``NavNoise.from_calibration``); None: its defaults."""
-        kind = method_class(cfg.method)
-        if nav_information is not None and kind.navigation != FULL_OR_TILT:
+        method_type = method_class(cfg.method)
+        if nav_information is not None and method_type.navigation != FULL_OR_TILT:
             raise ValueError(f"a partial navigation prior serves "
                              f"{method_list(n for n, m in METHODS.items() if m.navigation == FULL_OR_TILT)} only")
         if cfg.tilt_prior not in ("fuse", "keep", "guess"):
             raise ValueError(f"tilt_prior must be fuse, keep or guess, not {cfg.tilt_prior!r}")
         self.cfg = cfg
-        self.uses_nav = kind.navigation != NO_NAVIGATION
+        self.uses_nav = method_type.navigation != NO_NAVIGATION
         if self.uses_nav and nav_T_WC is None:
-            raise ValueError(f"method {kind.number} needs navigation poses")
-        if kind.every_frame and covered is not None and not np.all(covered):
-            raise ValueError(f"method {kind.number} ({kind.name}) needs the navigation to cover every frame")
+            raise ValueError(f"method {method_type.number} needs navigation poses")
+        if method_type.every_frame and covered is not None and not np.all(covered):
+            raise ValueError(f"method {method_type.number} ({method_type.name}) needs the navigation to cover every frame")
         self.method = registration_method(cfg, nav_T_WC, covered, nav_information, nav_noise)
         self.aligner = aligner or Open3dPointToPlane(cfg.icp)
         self.keyframe_every = 1                 # set by ``set_frame_period``
@@ -76,14 +76,14 @@ class Registrar:
     def add(self, frame: PreparedFrame) -> None:
         k = len(self.poses)
         if self.method.own_map:  # one segment; each pose final at once
-            T, row = self._register(k, frame)
+            T, row = self._register_frame(k, frame)
             self.poses.append(T)
             self.rows.append(row)
             self.on_final([frame], T[None])
             return
         if k and k % self.cfg.segment == 0:
             self._close_segment()
-        T, row = self._register(k, frame)
+        T, row = self._register_frame(k, frame)
         row["segment"] = k // self.cfg.segment
         self.poses.append(T)
         self.rows.append(row)
@@ -136,7 +136,7 @@ class Registrar:
                 self.poses[i] = corr @ self.poses[i]
             self.local.correct(corr, first)
 
-    def _register(self, k: int, frame: PreparedFrame) -> tuple[np.ndarray, dict]:
+    def _register_frame(self, k: int, frame: PreparedFrame) -> tuple[np.ndarray, dict]:
         nav, covered = self.nav, self.covered
         cov = bool(covered[k]) if covered is not None else False
         if k == 0:
@@ -148,7 +148,7 @@ class Registrar:
             k, frame, prev, prev @ (np.linalg.inv(self.poses[-2]) @ prev) if k >= 2 else prev.copy(),
             nav[k] if nav is not None else None, np.linalg.inv(nav[k - 1]) @ nav[k] if nav_ok else None,
             cov, frame.t - self.rows[-1]["t"])
-        T, source, res = self.method.register(step, self._align_to_map(frame))
+        T, source, res = self.method.register_frame(step, self._align_to_map(frame))
         return T, frame_row(k, frame, source, res, cov)
 
     def _align_to_map(self, frame: PreparedFrame):

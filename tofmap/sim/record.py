@@ -15,7 +15,8 @@ from tofmap.export import write_mesh
 from tofmap.read.frames_npz import write_frame_index, write_npz_frame
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.runfolder import run_folder
-from tofmap.sim import scenes, sensors
+import tofmap.sim.scenes as scenes
+import tofmap.sim.sensors as sensors
 from tofmap.sim.camera import ToFCamera
 from tofmap.sim.config import SimConfig
 from tofmap.sim.motion import Motion, build_motion

@@ -24,6 +24,8 @@ _UNIT_T = np.asarray(_UNIT.triangles)
 HALLWAY_LENGTH_M = 60.0
 HALLWAY_HALF_WIDTH_M = 1.1
 CEILING_M = 2.7
+ROOM_HALF_X_M = 3.0
+ROOM_HALF_Y_M = 2.5
 
 
 @dataclass
@@ -42,14 +44,16 @@ class Scene:
 
 
 @dataclass
-class _Builder:
+class Builder:
+    """A scene as axis-aligned boxes (world frame, m), each with a reflectivity."""
+
     boxes: list[tuple[np.ndarray, np.ndarray, float]] = field(default_factory=list)
 
     def box(self, lo, hi, reflectivity: float) -> None:
         lo, hi = np.minimum(lo, hi).astype(float), np.maximum(lo, hi).astype(float)
         self.boxes.append((lo, hi, reflectivity))
 
-    def place(self, other: "_Builder", quarter_turns: int, offset) -> None:
+    def place(self, other: "Builder", quarter_turns: int, offset) -> None:
         """Add ``other``'s boxes turned by quarter_turns × 90° about z, then shifted by ``offset``."""
         c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
         rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
@@ -67,7 +71,7 @@ class _Builder:
         return Scene(name, mesh, np.repeat(per_box, len(_UNIT_T)))
 
 
-def _chair(b: _Builder, x: float, y: float, back: str) -> None:
+def _chair(b: Builder, x: float, y: float, back: str) -> None:
     """A chair centred at (x, y): seat 0.45 m square at 0.47 m, legs, backrest on side
     ``back`` ('+x', '-x', '+y', '-y')."""
     h, s, leg = 0.47, 0.225, 0.02
@@ -85,12 +89,14 @@ def _chair(b: _Builder, x: float, y: float, back: str) -> None:
 def room(door_open: bool = False) -> Scene:
     """The furnished room (workspace and flight scenarios); with ``door_open`` the door in
     its −x wall is an opening (y ∈ [−1.6, −0.7] m, 2.1 m high) instead of a closed panel."""
-    return _room(door_open).build("room")
+    return room_boxes(door_open).build("room")
 
 
-def _room(door_open: bool) -> _Builder:
-    b = _Builder()
-    X, Y, H, t = 3.0, 2.5, CEILING_M, 0.1
+def room_boxes(door_open: bool = False) -> Builder:
+    """The furnished room's boxes: floor, ceiling and walls outside its interior
+    (|x| ≤ ``ROOM_HALF_X_M``, |y| ≤ ``ROOM_HALF_Y_M``, 0 ≤ z ≤ ``CEILING_M``), the furniture inside."""
+    b = Builder()
+    X, Y, H, t = ROOM_HALF_X_M, ROOM_HALF_Y_M, CEILING_M, 0.1
     b.box((-X - t, -Y - t, -t), (X + t, Y + t, 0), 0.45)           # floor
     b.box((-X - t, -Y - t, H), (X + t, Y + t, H + t), 0.8)         # ceiling
     if door_open:                                                  # walls
@@ -131,7 +137,7 @@ def _room(door_open: bool) -> _Builder:
     return b
 
 
-def _hallway_wall(b: _Builder, side: float, doors: list[float], windows: list[float],
+def _hallway_wall(b: Builder, side: float, doors: list[float], windows: list[float],
                   length: float = HALLWAY_LENGTH_M) -> None:
     """A wall along x at y = side·1.1 (side ±1), 0.35 m thick, with door recesses
     (0.9 × 2.1 m, 0.25 m deep) and window holes (1.2 m wide, 0.9–2.0 m) at the given
@@ -161,7 +167,7 @@ DARK_TILE_REFLECTIVITY = 0.002   # amplitude ≤ 2 even head-on at 1 m: below th
 
 def hallway() -> Scene:
     """The 60 m corridor (hallway scenario)."""
-    b = _Builder()
+    b = Builder()
     L, W, H, t = HALLWAY_LENGTH_M, HALLWAY_HALF_WIDTH_M + 0.5, CEILING_M, 0.1
     b.box((-t, -W, -t), (L + t, W, 0), 0.45)                       # floor
     b.box((-t, -W, H), (L + t, W, H + t), 0.8)                     # ceiling
@@ -184,8 +190,8 @@ def suite() -> Scene:
     the room's −x wall is its near wall where the room is, a 0.35 m wall beyond it — and
     turned +90° so that it runs along world y outside the room: local (x, y) ↦ world
     (−4.2 − y, x − 7)."""
-    b = _room(door_open=True)
-    c = _Builder()
+    b = room_boxes(door_open=True)
+    c = Builder()
     L, W, H, t = SUITE_CORRIDOR_M, HALLWAY_HALF_WIDTH_M, CEILING_M, 0.1
     c.box((-t, -W, -t), (L + t, W + 0.35, 0), 0.45)                 # floor
     c.box((-t, -W, H), (L + t, W + 0.35, H + t), 0.8)               # ceiling

@@ -10,7 +10,7 @@ import numpy as np
 
 from tofmap.errors import TofmapError
 from tofmap.read.report import ReadReport
-from tofmap.read.text import decode_text, read_bytes
+from tofmap.text import decode_text, read_bytes
 from tofmap.scan2d.scan import Scan
 
 
@@ -51,7 +51,7 @@ class ScanLog:
 
 def read_log_text(path: Path) -> str:
     """A scan log's text, plain or gzip (``.gz``): UTF-8, byte-order mark dropped
-    (tofmap.read.text)."""
+    (tofmap.text)."""
     data = read_bytes(path)
     if path.suffix == ".gz":
         try:
