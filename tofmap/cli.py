@@ -402,21 +402,27 @@ def calibrate(rec: Path, out: Path, still: str | None, holds: tuple[str, ...], r
 
 
 @cli.command()
-@click.argument("scenario", type=click.Choice(SCENARIOS))
-@click.argument("out", type=REC)
+@click.argument("scenario", type=click.Choice((*SCENARIOS, "replay")), metavar="SCENARIO|replay")
+@click.argument("out", type=REC, metavar="OUT|SOURCE")
+@click.argument("replay_out", type=REC, required=False, metavar="[OUT]")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same recording).")
 @click.option("--frames", type=click.IntRange(min=1), default=None,
-              help="Stop after this many camera frames (default: the whole scenario).")
-@click.option("--still", "still_s", type=click.FloatRange(min=0), default=30.0, show_default=True,
-              help="Length of the still period at the start, seconds.")
+              help="Stop after this many camera frames (default: the whole scenario or flight).")
+@click.option("--still", "still_s", type=click.FloatRange(min=0), default=None,
+              help="Length of the still period at the start, seconds (scenarios; default 30).")
 @click.option("--no-amplitude", is_flag=True, help="Leave the amplitude images out (smaller recordings).")
 @click.option("--navdata-layout", type=click.Choice(["tofmap", "psdrone"]), default="tofmap", show_default=True,
               help="navdata.txt as tofmap's name[unit] layout, or as the study's ps_drone logger writes it "
-                   "(raw counts and its quirks, 197 Hz).")
+                   "(raw counts and its quirks, 197 Hz; scenarios).")
+@click.option("--scene", type=click.Choice(["room"]), default="room", show_default=True,
+              help="replay: the scene the flight is ray-cast in: the furnished room, centred on the flight, "
+                   "scaled up where the flight does not fit (docs/simulation.md).")
 @_overwrite_option
-def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: float, no_amplitude: bool,
-             navdata_layout: str, overwrite: bool):
-    """Write a synthetic recording of SCENARIO to OUT, with exact ground truth."""
+def simulate(scenario: str, out: Path, replay_out: Path | None, seed: int, frames: int | None,
+             still_s: float | None, no_amplitude: bool, navdata_layout: str, scene: str, overwrite: bool):
+    """Write a synthetic recording of SCENARIO to OUT, with exact ground truth; or, as
+    `simulate replay SOURCE OUT`, a hybrid of the real recording SOURCE (navdata and
+    ground truth): its navdata unchanged, ToF frames ray-cast at its ground-truth poses."""
     from dataclasses import replace
 
     from tofmap.sim import SimConfig, simulate as run
@@ -424,8 +430,26 @@ def simulate(scenario: str, out: Path, seed: int, frames: int | None, still_s: f
     config = SimConfig()
     if no_amplitude:
         config = replace(config, camera=replace(config.camera, write_amplitude=False))
-    path = run(scenario, out, seed=seed, frames=frames, still_s=still_s, progress=True, config=config,
-               overwrite=overwrite, navdata_layout=navdata_layout)
+    ctx = click.get_current_context()
+    given = {name for name in ("still_s", "navdata_layout", "scene")
+             if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
+    if scenario == "replay":
+        from tofmap.sim.replay import replay
+
+        if replay_out is None:
+            raise click.UsageError("replay takes SOURCE and OUT: tofmap simulate replay SOURCE OUT")
+        if given & {"still_s", "navdata_layout"}:
+            raise click.UsageError("--still and --navdata-layout are for scenarios: a replay keeps the source's "
+                                   "navdata as they are")
+        path = replay(out, replay_out, seed=seed, config=config, frames=frames, progress=True, overwrite=overwrite)
+        click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
+        return
+    if replay_out is not None:
+        raise click.UsageError(f"got an extra argument {str(replay_out)!r}: a scenario takes OUT only")
+    if "scene" in given:
+        raise click.UsageError("--scene is for replay: each scenario has its own scene")
+    path = run(scenario, out, seed=seed, frames=frames, still_s=30.0 if still_s is None else still_s, progress=True,
+               config=config, overwrite=overwrite, navdata_layout=navdata_layout)
     click.echo(f"wrote {path}  (recording.toml, navdata.txt, frames/, groundtruth.tum, scene.ply)")
 
 

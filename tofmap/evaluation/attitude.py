@@ -4,7 +4,8 @@ An estimate R_WB and a ground truth R_GM (motion-capture world G, marker M) diff
 two constant rotations: R_GM ≈ A · R_WB · B, with A = R_GW (world alignment) and
 B = R_BM (marker on the body). B is found first from relative rotations (hand–eye:
 the rotation axes of body-frame motions, Kabsch), then A as the mean of the residual.
-Errors are the ZYX Euler angles of R_GMᵀ · A·R_WB·B, in degrees.
+Errors are the ZYX Euler angles of (R_GM·Bᵀ)ᵀ · A·R_WB, in degrees: in the body's axes, so
+roll and pitch are the body's whichever way the marker sits on it.
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ def align(est: Rotation, gt: Rotation, with_body_offset: bool = True) -> tuple[R
 
 
 def attitude_error(est: Rotation, gt: Rotation, a: Rotation, b: Rotation) -> AttitudeError:
-    """Euler (ZYX) error of the aligned estimate, degrees, per axis."""
-    e = (gt.inv() * (a * est * b)).as_euler("ZYX", degrees=True)
+    """Euler (ZYX) error of the aligned estimate, degrees, per body axis: the true body
+    attitude is gt · b⁻¹ (R_GB), the estimate's a · est, and the error (R_GB)ᵀ · a · est."""
+    e = ((gt * b.inv()).inv() * (a * est)).as_euler("ZYX", degrees=True)
     return AttitudeError(mean=e.mean(axis=0), std=e.std(axis=0), rmse=np.sqrt((e ** 2).mean(axis=0)), samples=len(e))

@@ -59,6 +59,9 @@ RANGE_M = Rule("two numbers [near, far] in metres with 0 <= near < far",
 FOV_DEG = Rule("two numbers [horizontal, vertical] in degrees, each in (0, 180)",
                lambda v: _numbers(v, (2,)) and all(0 < x < 180 for x in v))
 DISTORTION = Rule("4 or 5 finite numbers [k1, k2, p1, p2, k3]", lambda v: _numbers(v, (4, 5)))
+INTERVALS = Rule("a list of [start, end] pairs of finite numbers",
+                 lambda v: isinstance(v, list) and all(_numbers(p, (2,)) and p[0] <= p[1] for p in v))
+INDICES = Rule("a list of integers >= 0", lambda v: isinstance(v, list) and all(_is_int(x) and x >= 0 for x in v))
 RIGID = Rule("a 4×4 rigid transform (orthonormal rotation with determinant +1, last row 0 0 0 1)", _rigid)
 
 #: recording.toml: section -> key -> rule. Every section and key is optional.
@@ -75,6 +78,11 @@ RECORDING_SCHEMA: dict[str, dict[str, Rule]] = {
                    "frames": INTEGER, "t0": FINITE, "scene": TEXT, "frame_time": TEXT, "camera_offset_s": FINITE,
                    "camera_jitter_s": NON_NEGATIVE, "navdata_jitter_s": NON_NEGATIVE, "events_t": TABLE,
                    "outliers": TABLE, "injected": TABLE, "config": TABLE},
+    # how a hybrid was made of a real recording (tofmap.sim.replay)
+    "replay": {"source": TEXT, "source_format": TEXT, "seed": INTEGER, "navdata": TEXT, "T_body_marker": RIGID,
+               "mocap_to_scene_m": VECTOR3, "scene": TEXT, "scene_scale": POSITIVE, "furniture_removed": INTEGER,
+               "frame_time": TEXT, "frames": INTEGER, "mocap_dropouts_s": INTERVALS,
+               "frames_in_mocap_dropouts": INDICES, "camera": TABLE},
 }
 
 
