@@ -14,7 +14,8 @@ from tofmap.nav import attitude as att
 from tofmap.nav.config import NavConfig
 from tofmap.nav.filters import iir_lowpass, moving_average, single_pole
 from tofmap.nav.inputs import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
-                               odometry_accel_world)
+                               hard_iron_note, odometry_accel_world)
+from tofmap.nav.yaw_steps import FIRMWARE, MAGNETOMETER, find_yaw_steps, remove_steps, step_correction, step_notes
 
 #: AR.Drone control states in which it sits on the ground (default, init, landed);
 #: its firmware attitude jumps when it leaves or enters them
@@ -28,7 +29,8 @@ def firmware_attitude(firmware: np.ndarray, state: np.ndarray | None, reference:
     """The firmware's roll/pitch/yaw as rotations, moving-averaged over ``window``
     samples (yaw through sin/cos, so the wrap does not smear), with the AR.Drone's jump
     where it leaves or enters the landed states removed: after each such transition
-    the firmware is re-aligned so that its offset to ``reference`` carries on."""
+    the firmware is re-aligned so that its offset to ``reference`` carries on. (Yaw
+    steps at any time: ``tofmap.nav.yaw_steps``, removed before.)"""
     roll = moving_average(firmware[:, 0], window)
     pitch = moving_average(firmware[:, 1], window)
     yaw = np.arctan2(moving_average(np.sin(firmware[:, 2]), window), moving_average(np.cos(firmware[:, 2]), window))
@@ -53,25 +55,64 @@ def firmware_attitude(firmware: np.ndarray, state: np.ndarray | None, reference:
     return Rotation.from_quat(quats)
 
 
+def gyro_yaw(inp: NavInputs) -> np.ndarray:
+    """(N,) rad: the yaw of the integrated gyro per gap-free stretch (from the
+    accelerometer's tilt and yaw 0 at its start; NaN outside the stretches)."""
+    out = np.full(len(inp.t), np.nan)
+    for seg in inp.segments:
+        f = inp.accel[seg][:max(2, min(seg.stop - seg.start, int(0.5 * inp.rate_hz)))]
+        roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f.mean(axis=0, keepdims=True)))
+        r = att.integrate_gyro(inp.t[seg], inp.gyro[seg], Rotation.from_euler("ZYX", [0.0, pitch0, roll0]))
+        out[seg] = r.as_euler("ZYX")[:, 0]
+    return out
+
+
+def heading_steps(inp: NavInputs, hard_iron: np.ndarray | None, ref: np.ndarray) -> list:
+    """Steps of the magnetometer heading (levelled by the accelerometer's tilt, less
+    ``hard_iron``) against the gyro yaw ``ref`` (``tofmap.nav.yaw_steps``)."""
+    roll, pitch = att.tilt_from_accel(inp.accel)
+    heading = att.heading_from_mag(inp.mag - (0.0 if hard_iron is None else hard_iron), roll, pitch)
+    return find_yaw_steps(inp.t, heading, ref, inp.segments, inp.rate_hz, MAGNETOMETER)
+
+
 def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
     """Attitude by complementary filtering on SO(3) (``tofmap.nav.attitude``), fused
-    with the firmware estimate; velocity and position by ``velocity_position``."""
+    with the firmware estimate; velocity and position by ``velocity_position``. Steps
+    of the firmware yaw and the magnetometer heading against the gyro are removed
+    first (``tofmap.nav.yaw_steps``; listed in ``inp.yaw_steps`` and the notes)."""
     n = len(inp.t)
+    firmware, steps = inp.firmware, []
+    ref = gyro_yaw(inp) if inp.firmware is not None or inp.mag is not None else None
+    if firmware is not None:
+        steps = find_yaw_steps(inp.t, firmware[:, 2], ref, inp.segments, inp.rate_hz, FIRMWARE)
+        if steps:
+            firmware = firmware.copy()
+            firmware[:, 2] = remove_steps(firmware[:, 2], steps)
     q = {k: np.full((n, 4), np.nan) for k in ("gyro", "accel_mag", "imu")}
     x = cfg.complementary_x
-    hard_iron = None
-    if inp.mag is not None and not (inp.calibration is not None and inp.calibration.mag_hard_iron is not None):
-        hard_iron = hard_iron_from_turns(inp)
+    hard_iron, mag_corr_all = None, None
+    if inp.mag is not None:
+        fit = not (inp.calibration is not None and inp.calibration.mag_hard_iron is not None)
+        hard_iron = hard_iron_from_turns(inp, note=False) if fit else None
+        mag_steps = heading_steps(inp, hard_iron, ref)
+        if mag_steps and fit:  # the fit re-done with the heading's steps as stretch boundaries, the steps re-measured
+            hard_iron = hard_iron_from_turns(inp, cuts=[s.index for s in mag_steps], note=False)
+            mag_steps = heading_steps(inp, hard_iron, ref)
+        if fit:
+            inp.notes.append(hard_iron_note(hard_iron))
+        if mag_steps:
+            steps += mag_steps
+            mag_corr_all = step_correction(n, mag_steps)
     yaw0 = None
-    if inp.firmware is not None and np.isfinite(inp.firmware[:, 2]).any():
-        yaw0 = float(inp.firmware[np.isfinite(inp.firmware[:, 2])][0, 2])
+    if firmware is not None and np.isfinite(firmware[:, 2]).any():
+        yaw0 = float(firmware[np.isfinite(firmware[:, 2])][0, 2])
     yaw_offset = None  # magnetic heading → world yaw, fixed for the whole recording
     prev_end: Rotation | None = None
     yaw_fw_offset = 0.0
     for seg in inp.segments:
         ts, f, w = inp.t[seg], inp.accel[seg], inp.gyro[seg]
         head = slice(0, max(2, min(len(ts), int(0.5 * inp.rate_hz))))
-        fw = inp.firmware[seg] if inp.firmware is not None else None
+        fw = firmware[seg] if firmware is not None else None
         m = None if inp.mag is None else inp.mag[seg] - (0.0 if hard_iron is None else hard_iron)
         if prev_end is None:
             roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[head].mean(axis=0, keepdims=True)))
@@ -83,6 +124,8 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
             # ... and heading restarts from the absolute references, which saw the gap's turning
             if m is not None and yaw_offset is not None:
                 heading = att.heading_from_mag(m[head], np.full(len(m[head]), roll0), np.full(len(m[head]), pitch0))
+                if mag_corr_all is not None:
+                    heading -= mag_corr_all[seg][head]
                 start_yaw = float(np.angle(np.mean(np.exp(1j * (heading + yaw_offset)))))
             elif fw is not None:
                 start_yaw = float(fw[0, 2]) + yaw_fw_offset
@@ -93,14 +136,22 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
         if inp.odometry is not None and cfg.velocity_aided_tilt:
             f = f - r_gyro.inv().apply(odometry_accel_world(inp, r_gyro, seg))
         yaw_fallback = fw[:, 2] if fw is not None else r_gyro.as_euler("ZYX")[:, 0]
+        mag_corr = None if mag_corr_all is None else mag_corr_all[seg]  # the heading's steps (rad)
         if m is not None and yaw_offset is None:
             eul = att.attitude_from_accel_mag(f[head], None).as_euler("ZYX")
             heading = att.heading_from_mag(m[head], eul[:, 2], eul[:, 1])
+            if mag_corr is not None:
+                heading = heading - mag_corr[head]
             ref_yaw = r_gyro.as_euler("ZYX")[head, 0]  # the world yaw: first firmware yaw, else 0
             if yaw0 is None:
                 ref_yaw = heading  # without firmware, world yaw zero is magnetic north
             yaw_offset = float(np.angle(np.mean(np.exp(1j * (ref_yaw - heading)))))
-        r_meas = att.attitude_from_accel_mag(f, m, yaw_offset or 0.0, yaw_fallback=yaw_fallback)
+        if mag_corr is None:
+            r_meas = att.attitude_from_accel_mag(f, m, yaw_offset or 0.0, yaw_fallback=yaw_fallback)
+        else:  # the same, from the step-free heading
+            roll_f, pitch_f = att.tilt_from_accel(f)
+            yaw_meas = att.heading_from_mag(m, roll_f, pitch_f) - mag_corr + (yaw_offset or 0.0)
+            r_meas = att.attitude_from_accel_mag(f, None, yaw_fallback=yaw_meas)
         trust = att.accel_trust(f, cfg.accel_trust_width_g)
         r_imu = att.complementary(r_gyro, r_meas, x, cfg.zero_phase, trust)
         q["gyro"][seg], q["accel_mag"][seg], q["imu"][seg] = r_gyro.as_quat(), r_meas.as_quat(), r_imu.as_quat()
@@ -108,9 +159,11 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
         if fw is not None:  # the firmware's yaw against ours at the end, for a restart after a gap
             yaw_fw_offset = float(np.angle(np.exp(1j * (r_imu[-1].as_euler("ZYX")[0] - fw[-1, 2]))))
     q["fused"] = q.pop("imu")
-    if inp.firmware is not None:  # over the whole recording, so that its jumps are removed once
+    inp.yaw_steps = sorted(steps, key=lambda s: (s.source, s.index))
+    inp.notes += step_notes(inp.yaw_steps)
+    if firmware is not None:  # over the whole recording, so that its jumps are removed once
         r_imu = Rotation.from_quat(_fill(q["fused"]))
-        r_fw = firmware_attitude(inp.firmware, inp.state, r_imu, cfg.firmware_window)
+        r_fw = firmware_attitude(firmware, inp.state, r_imu, cfg.firmware_window)
         q["firmware"] = r_fw.as_quat()
         if cfg.w_tilt < 1.0 or cfg.w_yaw < 1.0:
             q["fused"] = att.blend_tilt_yaw(r_fw, r_imu, cfg.w_tilt, cfg.w_yaw).as_quat()

@@ -18,9 +18,10 @@ midpoint). Measurements, each averaged over the interval:
   differentiated odometry (``NavConfig.velocity_aided_tilt``); noise σ² = white/m +
   ``accel_model_std``² / trust², trust = ``accel_trust`` (skipped at trust 0);
 - heading: tilt-compensated magnetometer heading (levelled by the current R̂; hard
-  iron from ``hard_iron_from_turns``, offset to the world yaw fixed at the start) and
-  the firmware yaw (the complementary pipeline's jump-free ``firmware_attitude``;
-  generous noise), each where present;
+  iron from ``hard_iron_from_turns``, offset to the world yaw fixed at the start; the
+  steps the complementary pipeline found in it removed) and the firmware yaw (the
+  complementary pipeline's step- and jump-free ``firmware_attitude``; generous noise),
+  each where present;
 - odometry: (R̂ᵀ v)_xy = body vx, vy; altitude: p_z = altitude − first altitude;
 - zero velocity over the still period.
 
@@ -45,6 +46,7 @@ from tofmap.nav.config import NavConfig
 from tofmap.nav.complementary import complementary_estimate
 from tofmap.nav.inputs import (CARRY_ATTITUDE_GAP_S, GRAVITY_W, NavInputs, NavResult, hard_iron_from_turns,
                                odometry_accel_world)
+from tofmap.nav.yaw_steps import MAGNETOMETER, step_correction, step_notes
 from tofmap.rigid import skew, so3_exp, so3_log
 from tofmap.units import STANDARD_GRAVITY
 
@@ -158,9 +160,11 @@ class _Segment:
 class _Filter:
     """The ESKF over the whole recording, one segment at a time."""
 
-    def __init__(self, inp: NavInputs, cfg: NavConfig, ek: EkfConfig, firmware_yaw: np.ndarray | None):
+    def __init__(self, inp: NavInputs, cfg: NavConfig, ek: EkfConfig, firmware_yaw: np.ndarray | None,
+                 mag_steps: np.ndarray | None = None, mag_cuts=()):
         self.inp, self.cfg, self.ek = inp, cfg, ek
         self.fw_yaw = firmware_yaw
+        self.mag_steps = mag_steps  # (N,) rad to subtract from the magnetometer heading, or None
         self.noise = _noise(inp, ek)
         calibrated = inp.calibration is not None
         self.bg0_std = ek.init_gyro_bias_std[0 if calibrated else 1]
@@ -178,7 +182,7 @@ class _Filter:
         self.mag_offset: float | None = None   # world yaw − magnetic heading (rad), whole recording
         self.hard_iron = np.zeros(3)
         if inp.mag is not None and (inp.calibration is None or inp.calibration.mag_hard_iron is None):
-            fit = hard_iron_from_turns(inp)
+            fit = hard_iron_from_turns(inp, cuts=mag_cuts)
             if fit is not None:
                 self.hard_iron = fit
 
@@ -190,6 +194,7 @@ class _Filter:
         head = slice(0, max(2, min(n, int(0.5 * inp.rate_hz))))
         gap = ts[0] - self.t_end if self.t_end is not None else math.inf
         mag = inp.mag[seg] - self.hard_iron if inp.mag is not None else None
+        mag_steps = self.mag_steps[seg] if self.mag_steps is not None else np.zeros(n)
         fw_yaw = self.fw_yaw[seg] if self.fw_yaw is not None else None
         # tilt: carried over a short gap, else from gravity; yaw: from the absolute
         # references (which saw any turning in the gap), else carried
@@ -200,6 +205,7 @@ class _Filter:
         yaw_var = self.yaw_var
         if mag is not None:
             heading = att.heading_from_mag(mag[head], np.full(len(mag[head]), roll0), np.full(len(mag[head]), pitch0))
+            heading = heading - mag_steps[head]
             if self.mag_offset is None:  # world yaw zero: the first firmware yaw, else magnetic north
                 self.mag_offset = self.yaw if self.fw_yaw is not None else 0.0
                 self.mag_offset -= float(np.angle(np.mean(np.exp(1j * heading))))
@@ -304,7 +310,7 @@ class _Filter:
                 m = mag[win].mean(axis=0)
                 if np.isfinite(m).all():  # tilt-compensated: R̂·m_B is the field turned by ψ̂ − ψ
                     mw = R @ m
-                    z = yaw - math.atan2(mw[1], mw[0]) + self.mag_offset
+                    z = yaw - math.atan2(mw[1], mw[0]) + self.mag_offset - float(mag_steps[win].mean())
                     update(h_yaw, np.array([_wrap(z - yaw)]), np.array([(ek.mag_heading_std_deg * DEG) ** 2]), True)
             if fw_yaw is not None:
                 zy = fw_yaw[win]
@@ -383,9 +389,14 @@ def ekf_estimate(inp: NavInputs, cfg: NavConfig, ekf: EkfConfig | None = None) -
     smooth = cfg.zero_phase if ek.smooth is None else ek.smooth
     n = len(inp.t)
     quat, vel, pos = np.full((n, 4), np.nan), np.zeros((n, 3)), np.zeros((n, 3))
-    single = complementary_estimate(replace(inp, notes=[]), cfg).sources
+    inner = replace(inp, notes=[], yaw_steps=[])
+    single = complementary_estimate(inner, cfg).sources
+    inp.yaw_steps = inner.yaw_steps
+    inp.notes += step_notes(inp.yaw_steps)
     fw_yaw = single["firmware"].as_euler("ZYX")[:, 0] if "firmware" in single else None
-    filt = _Filter(inp, cfg, ek, fw_yaw)
+    mag_steps = [s for s in inp.yaw_steps if s.source == MAGNETOMETER]
+    filt = _Filter(inp, cfg, ek, fw_yaw, step_correction(n, mag_steps) if mag_steps else None,
+                   [s.index for s in mag_steps])
     for seg in inp.segments:
         r, vel[seg], pos[seg] = _outputs(filt.run(seg), smooth)
         quat[seg] = Rotation.from_matrix(r).as_quat()

@@ -47,6 +47,8 @@ class NavInputs:
     calibration: Calibration | None
     outliers: dict[str, dict[str, int]]
     notes: list[str] = field(default_factory=list)
+    #: steps removed from the firmware yaw / magnetometer heading (``tofmap.nav.yaw_steps.YawStep``)
+    yaw_steps: list = field(default_factory=list)
 
 
 @dataclass
@@ -168,19 +170,28 @@ def odometry_accel_world(inp: NavInputs, rot: Rotation, seg: slice) -> np.ndarra
     return aw
 
 
-def hard_iron_from_turns(inp: NavInputs) -> np.ndarray | None:
+def hard_iron_from_turns(inp: NavInputs, cuts=(), note: bool = True) -> np.ndarray | None:
     """Hard-iron offset (T) fitted over every gap-free stretch against its gyro
-    attitude (good over such times, up to a yaw offset per stretch); noted either way."""
-    mags, atts = [], []
+    attitude (good over such times, up to a yaw offset per stretch), the stretches also
+    split at the sample indices ``cuts`` (steps of the magnetometer heading); noted
+    (``note``) either way."""
+    pieces = []
     for seg in inp.segments:
+        bounds = [seg.start, *sorted(c for c in cuts if seg.start < c < seg.stop), seg.stop]
+        pieces += [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= 2]
+    mags, atts = [], []
+    for seg in pieces:
         f = inp.accel[seg]
         roll0, pitch0 = (a[0] for a in att.tilt_from_accel(f[:50].mean(axis=0, keepdims=True)))
         atts.append(att.integrate_gyro(inp.t[seg], inp.gyro[seg], Rotation.from_euler("ZYX", [0.0, pitch0, roll0])))
         mags.append(inp.mag[seg])
     offset = fit_hard_iron(mags, atts)
-    if offset is None:
-        inp.notes.append("heading range too small to estimate the magnetometer's hard-iron offset")
-    else:
-        inp.notes.append(f"magnetometer hard-iron offset estimated from the turns: "
-                         f"{np.round(offset[:2] * 1e6, 2).tolist()} µT (x, y)")
+    if note:
+        inp.notes.append(hard_iron_note(offset))
     return offset
+
+
+def hard_iron_note(offset: np.ndarray | None) -> str:
+    if offset is None:
+        return "heading range too small to estimate the magnetometer's hard-iron offset"
+    return f"magnetometer hard-iron offset estimated from the turns: {np.round(offset[:2] * 1e6, 2).tolist()} µT (x, y)"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import asdict
 from pathlib import Path
@@ -40,6 +41,8 @@ def summarise_navigation(result: NavResult, rec: Recording, cfg: NavConfig) -> d
         "estimated_path_length_m": float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()),
         "final_position_m": xyz[-1].tolist(),
         "notes": result.notes,
+        "yaw_steps_removed": [{"source": s.source, "t_s": round(s.t, 3), "size_deg": round(math.degrees(s.size), 2)}
+                              for s in inp.yaw_steps],
     }
     if rec.ground_truth is not None:
         summary["accuracy"] = evaluate_navigation(t, result.sources, xyz, rec.ground_truth,
