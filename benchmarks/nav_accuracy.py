@@ -1,6 +1,7 @@
 """Navigation accuracy against ground truth: attitude per source, velocity and position.
 
     python benchmarks/nav_accuracy.py [REC ...] [--markdown] [--plots DIR] [--seed N] [--sim-dir DIR]
+                                      [--yaw-step DEG@SECONDS|DEG@takeoff]
 
 Default set: the simulated ``workspace``, ``flight`` and ``yaw-holds`` recordings
 (simulated into a temporary folder in this run, fixed seeds, printed) and the real
@@ -16,14 +17,19 @@ Per recording:
   of the ground-truth path length) for the complementary and the EKF estimate;
 * for recordings with hold events (``yaw-holds``): mean and std of the attitude error
   over the holds only, against the study's target (|mean| < 1°, std < 0.5° per axis);
-* whether the fused estimate beats every single source on every axis (RMSE).
+* whether the fused estimate beats every single source on every axis (RMSE);
+* with ``--yaw-step DEG@SECONDS`` (seconds after the first navdata sample, or
+  ``DEG@takeoff``: the simulation's take-off event, else the first non-zero ultrasonic
+  altitude, else 1 s after the still period's start): that step added to the firmware
+  yaw of each recording in memory, and the fused / EKF yaw RMSE with it against the
+  same recording without it (target: within 0.5°), with the steps the pipeline reports.
 
-Alignment (printed per recording): ground truth ≈ A · estimate · B. A (world) and B
-(body ↔ marker, identity for simulated recordings) are fitted once per recording on
-the fused complementary estimate (``tofmap.evaluation.attitude.align``) and applied
-unchanged to every source and to the EKF. Positions: estimate rotated by A and
-translated to match the ground truth at the first common sample. Only times both
-cover are compared. Real (motion-capture) ground truth: the reader drops samples that
+Alignment (printed per recording and source): ground truth ≈ A · estimate · B, A
+(world) and B (body ↔ marker, identity for simulated recordings) fitted **on each
+source on its own** (``tofmap.evaluation.attitude.align``), so one source's error does
+not leak into another's figures. Velocity and position use the A of their estimate
+(fused complementary, EKF). Positions: estimate rotated by A and translated to match
+the ground truth at the first common sample. Only times both cover are compared. Real (motion-capture) ground truth: the reader drops samples that
 exactly repeat the previous pose (marker dropouts held by the exporter; counted in the
 recording's findings).
 """
@@ -36,20 +42,23 @@ import sys
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from tofmap.errors import TofmapError
 from tofmap.evaluation.attitude import AttitudeError, align, attitude_error
 from tofmap.evaluation.navigation import overlap, position_error
 from tofmap.nav.config import NavConfig
 from tofmap.nav.estimate import estimate_navigation
 from tofmap.nav.inputs import NavResult
 from tofmap.nav.filters import iir_lowpass, moving_average
+from tofmap.read.navdata_text import NavData
 from tofmap.read.recording import Recording, open_recording
 from tofmap.trajectory import Trajectory
+from tofmap.units import wrap_angle
 
 REPO = Path(__file__).resolve().parent.parent
 REAL_FLIGHT = REPO / ".." / "shared" / "data" / "ardrone2" / "getExpData7_24_8.mat"
@@ -87,8 +96,7 @@ class Result:
     kind: str                                  # "simulated" or "real"
     span: tuple[float, float]
     samples: int
-    a: Rotation
-    b: Rotation
+    align: dict[str, tuple[Rotation, Rotation]]   # source → (A, B), each fitted on that source
     with_body_offset: bool
     has_mag: bool
     attitude: dict[str, AttitudeError] = field(default_factory=dict)
@@ -99,6 +107,23 @@ class Result:
     notes: list[str] = field(default_factory=list)
     gt_dropped: int = 0
     seconds: float = 0.0
+    yaw_step: "StepCheck | None" = None
+
+
+@dataclass
+class StepCheck:
+    """An injected firmware-yaw step and its effect: yaw RMSE (deg) without and with it."""
+
+    deg: float
+    at_s: float
+    where: str
+    rmse_without: dict[str, float]
+    rmse_with: dict[str, float]
+    reported: list[str]
+
+
+#: the issue's target: fused yaw RMSE with an injected step within this of the step-free run (deg)
+STEP_TARGET_DEG = 0.5
 
 
 # ---------------------------------------------------------------- ekf availability
@@ -151,7 +176,59 @@ def motion_error(res: NavResult, idx: np.ndarray, gt: Trajectory, g: Trajectory,
                   pos_rmse=pos["position_rmse_m"], final=pos["position_final_error_m"], path=pos["path_length_m"])
 
 
-def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
+def parse_yaw_step(text: str) -> tuple[float, float | None]:
+    """"DEG@SECONDS" or "DEG@takeoff" → (deg, seconds or None for the take-off)."""
+    deg, sep, when = text.partition("@")
+    try:
+        value = float(deg)
+        at = None if when.strip().lower() == "takeoff" else float(when)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG@SECONDS or DEG@takeoff, e.g. 140@takeoff, got '{text}'")
+    if not sep or not math.isfinite(value) or (at is not None and not (math.isfinite(at) and at >= 0)):
+        raise argparse.ArgumentTypeError(f"expected DEG@SECONDS (seconds ≥ 0) or DEG@takeoff, got '{text}'")
+    return value, at
+
+
+def takeoff_time(rec: Recording) -> tuple[float, str]:
+    """Seconds after the first navdata sample where the drone takes off, and how it was found."""
+    table = rec.navdata.table
+    t = table["t"].to_numpy()
+    events = rec.meta.get("simulation", {}).get("events_t", {})
+    if "takeoff" in events:
+        return float(events["takeoff"] - t[0]), "take-off (the simulation's event)"
+    if "altitude" in table and (table["altitude"] > 0).any() and table["altitude"].iloc[0] <= 0:
+        return float(t[int(np.argmax(table["altitude"].to_numpy() > 0))] - t[0]), \
+            "take-off (first non-zero ultrasonic altitude)"
+    from tofmap.nav.calibration import detect_still
+    try:
+        start = detect_still(table, rec.navdata.rate_hz())[0] - t[0]
+    except TofmapError:
+        start = 0.0
+    return float(start + 1.0), "no take-off: 1 s after the still period's start"
+
+
+def with_yaw_step(rec: Recording, deg: float, at_s: float) -> NavData:
+    """The recording's navdata with ``deg`` added to the firmware yaw from ``at_s`` (s after the first sample) on."""
+    table = rec.navdata.table.copy()
+    if "yaw" not in table or not table["yaw"].notna().any():
+        raise SystemExit(f"{rec.path}: --yaw-step needs a firmware yaw column; this recording has none")
+    t = table["t"].to_numpy()
+    after = t >= t[0] + at_s
+    table.loc[after, "yaw"] = wrap_angle(table.loc[after, "yaw"].to_numpy() + math.radians(deg))
+    return replace(rec.navdata, table=table)
+
+
+def yaw_rmse(res: NavResult, gt: Trajectory, simulated: bool) -> float:
+    """Yaw RMSE (deg) of the result's attitude against ``gt``, aligned on itself."""
+    t = res.states["t"].to_numpy()
+    idx = np.flatnonzero(overlap(t, gt))
+    g = gt.interpolate(t[idx])
+    r = res.rotations()[idx]
+    return float(attitude_error(r, g.rotations, *align(r, g.rotations, with_body_offset=not simulated)).rmse[0])
+
+
+def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None,
+             yaw_step: tuple[float, float | None] | None = None) -> Result:
     t_start = time.perf_counter()
     rec = open_recording(path)
     if rec.navdata is None:
@@ -162,23 +239,38 @@ def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
     kind = "simulated" if simulated else "real"
     gt = rec.ground_truth
     dropped = rec.report.count("optitrack", "poses repeating the previous one exactly (marker dropout held), dropped")
-    res = estimate_navigation(rec.navdata, NavConfig())
+    nav = rec.navdata
+    check = None
+    if yaw_step is not None:
+        deg, at = yaw_step
+        if at is None:
+            at, where = takeoff_time(rec)
+        else:
+            where = f"{at:g} s after the first sample"
+        nav = with_yaw_step(rec, deg, at)
+        methods = ["complementary"] + (["ekf"] if ekf_ok else [])
+        without = {m: yaw_rmse(estimate_navigation(rec.navdata, NavConfig(method=m)), gt, simulated) for m in methods}
+        check = StepCheck(deg, at, where, without, {}, [])
+    res = estimate_navigation(nav, NavConfig())
     t = res.states["t"].to_numpy()
     idx = np.flatnonzero(overlap(t, gt))
     if len(idx) < 10:
         raise SystemExit(f"{path}: estimate and ground truth share fewer than 10 samples")
     g = gt.interpolate(t[idx])
-    a, b = align(res.sources["fused"][idx], g.rotations, with_body_offset=not simulated)
-    out = Result(name, kind, (float(t[idx[0]]), float(t[idx[-1]])), len(idx), a, b, not simulated,
-                 res.inputs.mag is not None, gt_dropped=dropped)
+    out = Result(name, kind, (float(t[idx[0]]), float(t[idx[-1]])), len(idx), {}, not simulated,
+                 res.inputs.mag is not None, gt_dropped=dropped, yaw_step=check)
     out.notes += [f"complementary: {n}" for n in res.notes]
     rots = {k: res.sources[k][idx] for k in SOURCES if k in res.sources}
     missing = [k for k in SOURCES if k not in res.sources]
     if missing:
         out.notes.append(f"sources absent from this recording: {', '.join(missing)}")
     for k, r in rots.items():
-        out.attitude[k] = attitude_error(r, g.rotations, a, b)
-    out.motion["fused"] = motion_error(res, idx, gt, g, a)
+        out.align[k] = align(r, g.rotations, with_body_offset=not simulated)
+        out.attitude[k] = attitude_error(r, g.rotations, *out.align[k])
+    out.motion["fused"] = motion_error(res, idx, gt, g, out.align["fused"][0])
+    if check is not None:
+        check.rmse_with["complementary"] = float(out.attitude["fused"].rmse[0])
+        check.reported = [n for n in res.notes if "step" in n]
 
     ekf_res = None
     ekf_idx = None
@@ -187,21 +279,18 @@ def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
         out.ekf_status = "not available"
     else:
         try:
-            ekf_res = estimate_navigation(rec.navdata, NavConfig(method="ekf"))
+            ekf_res = estimate_navigation(nav, NavConfig(method="ekf"))
             te = ekf_res.states["t"].to_numpy()
             ekf_idx = np.flatnonzero(overlap(te, gt))
             ekf_g = g if np.array_equal(te[ekf_idx], t[idx]) else gt.interpolate(te[ekf_idx])
             r_ekf = ekf_res.rotations()[ekf_idx]
-            out.attitude["ekf"] = attitude_error(r_ekf, ekf_g.rotations, a, b)
-            out.motion["ekf"] = motion_error(ekf_res, ekf_idx, gt, ekf_g, a)
+            out.align["ekf"] = align(r_ekf, ekf_g.rotations, with_body_offset=not simulated)
+            out.attitude["ekf"] = attitude_error(r_ekf, ekf_g.rotations, *out.align["ekf"])
+            out.motion["ekf"] = motion_error(ekf_res, ekf_idx, gt, ekf_g, out.align["ekf"][0])
             out.notes += [n if n.startswith("EKF") else f"ekf: {n}" for n in ekf_res.notes
                           if f"complementary: {n}" not in out.notes]
-            a_own, _ = align(r_ekf, ekf_g.rotations, with_body_offset=False) if simulated else \
-                align(r_ekf, ekf_g.rotations, with_body_offset=True)
-            diff = math.degrees((a_own * a.inv()).magnitude())
-            if diff > 0.5:
-                out.notes.append(f"EKF's own best world alignment differs from the fused one by {diff:.2f}° "
-                                 "(the EKF column uses the fused A, B as stated)")
+            if check is not None:
+                check.rmse_with["ekf"] = float(out.attitude["ekf"].rmse[0])
             out.ekf_status = "ok"
         except Exception as exc:  # the EKF is work in progress: report, do not abort the benchmark
             out.ekf_status = f"failed ({type(exc).__name__}: {exc})"
@@ -218,14 +307,15 @@ def evaluate(path: Path, name: str, ekf_ok: bool, plots: Path | None) -> Result:
         sel = np.flatnonzero(in_hold)
         gh = g.rotations[sel]
         for k, r in rots.items():
-            out.holds[k] = attitude_error(r[sel], gh, a, b)
+            out.holds[k] = attitude_error(r[sel], gh, *out.align[k])
         if "ekf" in out.attitude and ekf_g is not None:
             te = ekf_res.states["t"].to_numpy()[ekf_idx]
             sel_e = np.flatnonzero(np.any([(te >= h0) & (te <= h1) for h0, h1 in holds], axis=0))
-            out.holds["ekf"] = attitude_error(ekf_res.rotations()[ekf_idx][sel_e], ekf_g.rotations[sel_e], a, b)
+            out.holds["ekf"] = attitude_error(ekf_res.rotations()[ekf_idx][sel_e], ekf_g.rotations[sel_e],
+                                              *out.align["ekf"])
 
     if plots is not None:
-        make_plots(plots, name, rec, res, idx, g, a, b, ekf_res, ekf_idx, ekf_g)
+        make_plots(plots, name, rec, res, idx, g, out.align, ekf_res, ekf_idx, ekf_g)
     out.seconds = time.perf_counter() - t_start
     return out
 
@@ -236,7 +326,7 @@ def file_label(name: str) -> str:
 
 
 def make_plots(folder: Path, name: str, rec: Recording, res: NavResult, idx: np.ndarray, g: Trajectory,
-               a: Rotation, b: Rotation, ekf_res: NavResult | None, ekf_idx, ekf_g) -> list[Path]:
+               aligns: dict[str, tuple[Rotation, Rotation]], ekf_res: NavResult | None, ekf_idx, ekf_g) -> list[Path]:
     from tofmap.nav import plots
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -261,18 +351,20 @@ def make_plots(folder: Path, name: str, rec: Recording, res: NavResult, idx: np.
     sources = {k: res.sources[k][sub] for k in SOURCES if k in res.sources}
     if ekf_res is not None and ekf_g is not None and np.array_equal(ekf_res.states["t"].to_numpy()[ekf_idx], t[idx]):
         sources["ekf"] = ekf_res.rotations()[ekf_idx][gsub]
+    sources = {k: aligns[k][0] * r * aligns[k][1] for k, r in sources.items()}  # each on its own alignment
     written.append(plots.plot_attitude_vs_truth(
-        t[sub], sources, g.rotations[gsub], folder / f"{stem}_attitude.png", align=(a, b),
-        title=f"{name}: attitude vs ground truth (aligned: truth ≈ A·est·B)"))
+        t[sub], sources, g.rotations[gsub], folder / f"{stem}_attitude.png",
+        title=f"{name}: attitude vs ground truth (each source aligned on its own: truth ≈ A·est·B)"))
+    a = aligns["fused"][0]
     p = res.states[["x", "y", "z"]].to_numpy()[idx]
     p_est = a.apply(p - p[0]) + g.positions[0]
     extra = {}
     if ekf_res is not None and ekf_g is not None and np.array_equal(ekf_res.states["t"].to_numpy()[ekf_idx], t[idx]):
         pe = ekf_res.states[["x", "y", "z"]].to_numpy()[ekf_idx]
-        extra["EKF"] = (a.apply(pe - pe[0]) + g.positions[0])[gsub]
+        extra["EKF"] = (aligns["ekf"][0].apply(pe - pe[0]) + g.positions[0])[gsub]
     written.append(plots.plot_position_vs_truth(
         t[sub], p_est[gsub], g.positions[gsub], folder / f"{stem}_position.png",
-        title=f"{name}: position vs ground truth (estimate rotated by A, matched at the first sample)",
+        title=f"{name}: position vs ground truth (estimate rotated by its A, matched at the first sample)",
         label="fused (complementary)", estimates=extra))
     return written
 
@@ -376,17 +468,31 @@ def md_table(head: list[str], rows: list[list[str]]) -> str:
     return "\n".join(out)
 
 
+def euler3(r: Rotation) -> str:
+    e = r.as_euler("ZYX", degrees=True)
+    return f"({e[0]:.2f}, {e[1]:.2f}, {e[2]:.2f})°"
+
+
 def describe(r: Result) -> list[str]:
-    ea = r.a.as_euler("ZYX", degrees=True)
-    eb = r.b.as_euler("ZYX", degrees=True)
     lines = [f"[{r.name}] {r.kind}; compared {r.samples} samples over {r.span[1] - r.span[0]:.1f} s "
              f"(times both cover); evaluated in {r.seconds:.1f} s"]
-    lines.append(f"  alignment: truth ≈ A·est·B fitted on the fused estimate, with_body_offset={r.with_body_offset}; "
-                 f"A (yaw, pitch, roll) = ({ea[0]:.2f}, {ea[1]:.2f}, {ea[2]:.2f})°"
-                 + (f", B = ({eb[0]:.2f}, {eb[1]:.2f}, {eb[2]:.2f})°" if r.with_body_offset else ", B = identity")
-                 + "; the same A, B for every source (and the EKF column)")
-    lines.append("  position: estimate rotated by A and translated to match the ground truth at the first common "
-                 "sample" + ("" if r.kind == "simulated" else " (marker ↔ body lever arm not modelled)"))
+    lines.append(f"  alignment: truth ≈ A·est·B fitted on each source on its own, with_body_offset={r.with_body_offset}; "
+                 "A (yaw, pitch, roll)" + (", B" if r.with_body_offset else " (B = identity)") + ":")
+    for k in (*SOURCES, "ekf"):
+        if k in r.align:
+            a, b = r.align[k]
+            lines.append(f"    {SOURCE_NAMES[k]:15s} A = {euler3(a)}" + (f", B = {euler3(b)}" if r.with_body_offset else ""))
+    lines.append("  position: estimate rotated by its own A and translated to match the ground truth at the first "
+                 "common sample" + ("" if r.kind == "simulated" else " (marker ↔ body lever arm not modelled)"))
+    if r.yaw_step is not None:
+        c = r.yaw_step
+        lines.append(f"  injected firmware-yaw step {c.deg:+g}° at t = {c.at_s:.2f} s ({c.where}); yaw RMSE without → with:")
+        for m, label in (("complementary", "fused (compl.)"), ("ekf", "EKF")):
+            if m in c.rmse_with:
+                d = c.rmse_with[m] - c.rmse_without[m]
+                lines.append(f"    {label:15s} {c.rmse_without[m]:.3f}° → {c.rmse_with[m]:.3f}° (Δ {d:+.3f}°; target "
+                             f"|Δ| ≤ {STEP_TARGET_DEG}°: " + ("MET" if abs(d) <= STEP_TARGET_DEG else "NOT met") + ")")
+        lines.append("    reported: " + ("; ".join(c.reported) if c.reported else "no step"))
     if r.gt_dropped:
         lines.append(f"  ground truth: {r.gt_dropped} samples repeating the previous pose (tracking dropouts) dropped")
     if not r.has_mag:
@@ -444,6 +550,9 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"one seed for all simulated recordings (default per scenario: {SIM_SEEDS})")
     ap.add_argument("--sim-dir", type=Path, metavar="DIR",
                     help="simulate into (or reuse from) DIR instead of a temporary folder")
+    ap.add_argument("--yaw-step", type=parse_yaw_step, metavar="DEG@SECONDS",
+                    help="add DEG to the firmware yaw from SECONDS after the first navdata sample on ('takeoff': "
+                         "at the take-off) in memory, and compare the yaw RMSE with the step-free run")
     args = ap.parse_args(argv)
     t_all = time.perf_counter()
     ekf_ok, ekf_msg = ekf_status()
@@ -455,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
             todo = default_set(args.sim_dir or Path(tmp), args.seed)
         results = []
         for name, path in todo:
-            results.append(evaluate(path, name, ekf_ok, args.plots))
+            results.append(evaluate(path, name, ekf_ok, args.plots, args.yaw_step))
             if args.plots:
                 print(f"plots for {name} → {args.plots}/{file_label(name)}_*.png", flush=True)
     print()
