@@ -2,18 +2,25 @@
 (``register --global``) against KISS-ICP and a plain open3d frame-to-frame ICP, all in
 one run.
 
-    python benchmarks/registration.py [REC ...] [--quick] [--markdown] [--work DIR]
+    python benchmarks/registration.py [REC ...] [--quick] [--markdown] [--work DIR] [--only ROW]
 
-Default set (simulated into a temporary folder in this run, seeds fixed and printed):
+Default set (simulated or replayed into a temporary folder in this run, seeds fixed and printed):
 ``workspace`` (555 frames), ``hallway`` (900), ``flight`` (390), ``door-loop`` (605: out
 of the room through its door into a corridor and back; method 4 with and without the
-graph only); the real TUM RGB-D
+graph only); ``hybrid s1`` and ``hybrid s2``, the real AR.Drone flight
+``../shared/data/ardrone2/getExpData7_24_8.mat`` (relative to the repository, or
+``--hybrid-source``; skipped with a reason if absent) replayed by
+``tofmap.sim.replay.replay`` with camera-noise seeds 1 and 2 (its navdata unchanged, ToF
+frames ray-cast at its motion-capture poses; 146 frames, ``--quick``: 30); the bundled
+demo recording ``data/demo`` (80 frames, read as ``tofmap register data/demo`` reads it,
+also under ``--quick``); the real TUM RGB-D
 frames ``../shared/data/tum_fr1_xyz_a`` (relative to the repository; skipped with a
 reason if absent) at native 640 × 480 and resampled to 224 × 171; and a memory test:
 method 4 (the default) on a 300- and a 3,000-frame workspace recording that end alike
 — 30 s of the turn, after a 30 s and a 570 s still period (``--quick``: 60 and 200
 frames, 8 s of the turn after 4 s and 32 s). Recordings named on the command line (any
-layout with a ground truth) replace the default set.
+layout with a ground truth) replace the default set; ``--only ROW`` (repeatable) keeps
+only those rows of it (a row's name or its first word(s): ``hybrid``, ``tum``, ``memory``).
 
 Every cell is one subprocess (``python benchmarks/registration.py _run SPEC``), so
 that time and peak RSS are per run. Per recording:
@@ -47,7 +54,13 @@ CPU time given to other guests, from /proc/stat: how much of a low frames/s is a
 host's); the graph stage's share of the wall time (pose graph + the map built at the corrected poses:
 ``--global`` maps once, after the graph); peak RSS (MB) of the
 run's process. After the table: the issue-4 targets, the issue-7
-(pose graph) targets, and method 4 against method 4 + graph per recording.
+(pose graph) targets, the issue-24 targets (``issue24_targets``: on every row method 4's
+ATE ≤ the best of methods 1 and 3 — method 3 where there is no method 1, TUM, whose
+difference within the seed spread of methods 3 and 4 counts as a tie; ≤ 0.7 × that on
+the simulations workspace, hallway, flight and the hybrid rows; the hybrid rows' ATE
+< 3 cm and drift < 1 %; the demo's ATE < 2 cm; TUM's method 4 within 3 % of method 3
+or better; method 4 + graph ≤ method 4 wherever both ran), and method 4 against
+method 4 + graph per recording.
 
 Clocks: every run is evaluated with the recording's *known* camera offset
 (``[clock] camera_offset_s``: 0 for the simulations, whose true +12 ms offset in
@@ -79,6 +92,14 @@ TUM_SIZE = (224, 171)
 #: TUM's methods 3 and 4 also run with these source-subsample seeds (``FramePrepConfig.source_seed``;
 #: the default run is seed 0): its ATE moves by ±1–2 mm with the draw
 SEED_SPREAD = (1000, 2000)
+#: the hybrid flight: the real AR.Drone flight's navdata with ToF frames ray-cast at its
+#: motion-capture poses (``tofmap.sim.replay``), one row per camera-noise seed
+HYBRID_DEFAULT = REPO.parent / "shared" / "data" / "ardrone2" / "getExpData7_24_8.mat"
+HYBRID_SEEDS = {"hybrid s1": 1, "hybrid s2": 2}
+HYBRID_QUICK_FRAMES = 30
+#: the bundled demo recording, read as ``tofmap register data/demo`` reads it
+DEMO = REPO / "data" / "demo"
+SIMULATIONS = ("workspace", "hallway", "flight")
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
@@ -215,6 +236,17 @@ def _simulate_memory_workspace(work: Path, frames: int, still_s: float) -> Path:
     if REUSE and (out / "recording.toml").exists():
         return out
     return simulate("workspace", out, seed=SEEDS["workspace"], frames=frames, still_s=still_s)
+
+
+def _replay(name: str, source: Path, work: Path, quick: bool) -> Path:
+    """A hybrid recording of the real flight ``source`` (``tofmap.sim.replay.replay``) with
+    the camera-noise seed ``HYBRID_SEEDS[name]``; --quick: its first ``HYBRID_QUICK_FRAMES``."""
+    from tofmap.sim.replay import replay
+
+    out = work / name.replace(" ", "_")
+    if REUSE and (out / "recording.toml").exists():
+        return out
+    return replay(source, out, seed=HYBRID_SEEDS[name], frames=HYBRID_QUICK_FRAMES if quick else None)
 
 
 def _tum_subset(src: Path, dst: Path, n: int) -> Path:
@@ -570,6 +602,84 @@ def graph_targets(rows: list[dict], recs: list[dict]) -> list[str]:
     return lines
 
 
+def _seed_ates(rows: list[dict], rec: str, label: str) -> list[float]:
+    """ATE of ``label``'s cells on ``rec`` over the source subsample's seeds: the default
+    cell (seed 0) and the ``SEED_SPREAD`` cells there are (TUM)."""
+    return [x["ate"] for x in rows if x["recording"] == rec and x.get("ate") is not None
+            and (x["method"] == label or x["method"].startswith(label + ", seed"))]
+
+
+def issue24_targets(rows: list[dict], recs: list[dict]) -> list[str]:
+    """'met' / 'NOT met' lines for issue 24's targets, from the same run's cells: on every
+    row method 4's ATE ≤ the best of methods 1 and 3 (TUM, without method 1: method 3;
+    a difference within the seed spread counts as a tie, met); ≤ 0.7 × that on the
+    simulations and the hybrid rows; the hybrid rows' ATE < 3 cm and drift < 1 %; the
+    demo's ATE < 2 cm; TUM's method 4 within 3 % of method 3 or better; and
+    method 4 + graph ≤ method 4 wherever both ran."""
+    lines = []
+
+    def verdict(ok):
+        return "n/a" if ok is None else ("met" if ok else "NOT met")
+
+    cm = lambda v, f=".2f": _fmt(None if v is None else 100 * v, f)  # noqa: E731
+    ate = lambda rec, label: (_get(rows, rec, label) or {}).get("ate")  # noqa: E731
+    judged = [r["name"] for r in recs if r.get("evaluate") is not False]
+    hybrid = [n for n in judged if n.startswith("hybrid")]
+
+    def refs(name):  # method 1 and method 3 where the row ran them (door-loop: neither)
+        return {lab: ate(name, lab) for lab in ("method 1", "method 3") if _get(rows, name, lab)}
+
+    def best(ref):
+        return None if not ref or None in ref.values() else min(ref.values())
+
+    for name in judged:
+        ref = refs(name)
+        if not ref:
+            continue
+        m4, b = ate(name, "method 4"), best(ref)
+        ok = None if m4 is None or b is None else m4 <= b
+        tie = ""
+        s3, s4 = _seed_ates(rows, name, "method 3"), _seed_ates(rows, name, "method 4")
+        if ok is False and name.startswith("tum") and len(s3) > 1 and len(s4) > 1:
+            spread = max(max(s3) - min(s3), max(s4) - min(s4))
+            ok = m4 - b <= spread
+            tie = (f"; {cm(m4 - b)} cm above, the seed spread (seeds 0, {', '.join(map(str, SEED_SPREAD))}) "
+                   f"{cm(spread)} cm: " + ("a tie" if ok else "beyond it"))
+        label = "min(" + ", ".join(ref) + ")" if len(ref) > 1 else next(iter(ref))
+        lines.append(f"[24] {name} method 4 ATE ≤ {label}: {cm(m4)} cm vs "
+                     + ", ".join(f"{k} {cm(v)} cm" for k, v in ref.items()) + f"{tie} -> {verdict(ok)}")
+    for name in [n for n in judged if n in SIMULATIONS or n in hybrid]:
+        ref = refs(name)
+        if len(ref) < 2:
+            continue
+        m4, b = ate(name, "method 4"), best(ref)
+        share = None if m4 is None or not b else m4 / b
+        lines.append(f"[24] {name} method 4 ATE ≤ 0.7 × min(method 1, method 3): {cm(m4)} vs 0.7 × {cm(b)} cm "
+                     f"({_fmt(None if share is None else 100 * share, '.0f')} % of it) -> "
+                     f"{verdict(None if share is None else m4 <= 0.7 * b)}")
+    for name in hybrid:
+        r = _get(rows, name, "method 4") or {}
+        a, d = r.get("ate"), r.get("drift")
+        lines.append(f"[24] {name} method 4 ATE < 3 cm and end-point drift < 1 % of the path: ATE {cm(a)} cm, "
+                     f"drift {_fmt(d, '.2f')} % -> {verdict(None if a is None or d is None else a < 0.03 and d < 1.0)}")
+    if "demo" in judged:
+        a = ate("demo", "method 4")
+        lines.append(f"[24] demo method 4 ATE < 2 cm: {cm(a)} cm -> {verdict(None if a is None else a < 0.02)}")
+    for name in [n for n in judged if n.startswith("tum")]:
+        a, b = ate(name, "method 4"), ate(name, "method 3")
+        more = None if a is None or not b else a / b - 1.0
+        lines.append(f"[24] {name} method 4 ATE within 3 % of method 3 or better: {cm(a)} vs {cm(b)} cm "
+                     f"({_fmt(None if more is None else 100 * more, '+.1f')} %) -> "
+                     f"{verdict(None if more is None else a <= 1.03 * b)}")
+    for name in judged:
+        if not _get(rows, name, "method 4") or not _get(rows, name, GRAPH):
+            continue
+        a, g = ate(name, "method 4"), ate(name, GRAPH)
+        lines.append(f"[24] {name} {GRAPH} ATE ≤ method 4: {cm(g)} vs {cm(a)} cm -> "
+                     f"{verdict(None if a is None or g is None else g <= a)}")
+    return lines
+
+
 def graph_comparison(rows: list[dict]) -> list[str]:
     """Per recording, method 4 without and with the graph: what deciding on ``--global``
     as the default needs (accuracy and the time it costs)."""
@@ -615,6 +725,12 @@ def _has_body_nav(path: Path) -> bool:
     return nav is not None and nav.axes == "body" and all(c in nav.table for c in ("gx", "gy", "gz"))
 
 
+def _selected(only: list[str] | None, name: str) -> bool:
+    """Whether the default set's row ``name`` is in --only's selection: a row's name, or the
+    first word(s) of several (``hybrid``: both hybrid rows; ``tum``: both TUM sizes)."""
+    return not only or any(name == o or name.startswith(o + " ") for o in only)
+
+
 def build_set(args, work: Path, log=print) -> list[dict]:
     recs = []
     if args.recs:
@@ -623,30 +739,54 @@ def build_set(args, work: Path, log=print) -> list[dict]:
             nav = _has_body_nav(p)
             recs.append({"name": p.name, "path": p, "size": "", "cells": _cells(nav, tum=not nav)})
         return recs
+    only = getattr(args, "only", None)
+    keep = lambda name: _selected(only, name)  # noqa: E731
     t0 = time.perf_counter()
     paths = {}
-    for name in SEEDS:
+    for name in [n for n in SEEDS if keep(n)]:
         paths[name] = _simulate(name, work, args.quick)
         log(f"simulated {name} (seed {SEEDS[name]}) -> {paths[name]}")
-    log(f"simulation took {time.perf_counter() - t0:.0f} s")
-    for name in ("workspace", "hallway", "flight"):
+    if paths:
+        log(f"simulation took {time.perf_counter() - t0:.0f} s")
+    for name in [n for n in SIMULATIONS if n in paths]:
         cells = _cells(True)
         if name == "workspace":  # the planarity a map from the true poses has (same preprocessing, map)
             cells += [("GT poses", {"kind": "gtmap"}), ("GT poses voxel", {"kind": "gtmap", "map": "voxel"})]
         recs.append({"name": name, "path": paths[name], "size": "224×171", "cells": cells,
                      "walls": name == "workspace"})
-    recs.append({"name": "door-loop", "path": paths["door-loop"], "size": "224×171",
-                 "cells": [("method 4", {"kind": "tofmap", "method": 4}), GRAPH_CELL]})
+    if "door-loop" in paths:
+        recs.append({"name": "door-loop", "path": paths["door-loop"], "size": "224×171",
+                     "cells": [("method 4", {"kind": "tofmap", "method": 4}), GRAPH_CELL]})
+    hybrids = [n for n in HYBRID_SEEDS if keep(n)]
+    source = Path(getattr(args, "hybrid_source", HYBRID_DEFAULT))
+    if hybrids and source.is_file():
+        for name in hybrids:
+            t0 = time.perf_counter()
+            path = _replay(name, source, work, args.quick)
+            log(f"replayed {source.name} as {name} (seed {HYBRID_SEEDS[name]}"
+                + (f", {HYBRID_QUICK_FRAMES} frames" if args.quick else "") + f") -> {path} "
+                f"({time.perf_counter() - t0:.0f} s)")
+            recs.append({"name": name, "path": path, "size": "224×171", "cells": _cells(True)})
+    elif hybrids:
+        log(f"skipped the hybrid flight: {source} not found (the AR.Drone export getExpData7_24_8.mat)")
+    if keep("demo"):
+        if (DEMO / "recording.toml").exists():
+            recs.append({"name": "demo", "path": DEMO, "size": "224×171", "cells": _cells(True)})
+        else:
+            log(f"skipped the demo: {DEMO} not found")
     tum = Path(args.tum)
-    if (tum / "depth.txt").exists():
+    sizes = [(n, kw) for n, kw in (("tum fr1_xyz", {"size": "640×480"}),
+                                   ("tum fr1_xyz 224", {"size": "224×171", "resize": list(TUM_SIZE)})) if keep(n)]
+    if sizes and (tum / "depth.txt").exists():
         if args.quick:
             tum = _tum_subset(tum, work / "tum_subset", 60)
-        recs.append({"name": "tum fr1_xyz", "path": tum, "size": "640×480", "cells": _cells(False, tum=True)})
-        recs.append({"name": "tum fr1_xyz 224", "path": tum, "size": "224×171", "resize": list(TUM_SIZE),
-                     "cells": _cells(False, tum=True)})
-    else:
+        for name, kw in sizes:
+            recs.append({"name": name, "path": tum, **kw, "cells": _cells(False, tum=True)})
+    elif sizes:
         log(f"skipped TUM: {tum} not found (expected depth.txt there)")
     for frames, still in MEMORY[args.quick]:
+        if not keep(f"memory {frames}"):
+            continue
         path = _simulate_memory_workspace(work, frames, still)
         log(f"simulated the memory test's {frames}-frame workspace ({still:g} s still) -> {path}")
         recs.append({"name": f"memory {frames}", "path": path, "size": "224×171", "evaluate": False,
@@ -665,17 +805,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown")
     ap.add_argument("--work", type=Path, default=None, help="keep recordings and outputs here (default: temp)")
     ap.add_argument("--tum", default=str(TUM_DEFAULT), help="TUM RGB-D folder (default: %(default)s)")
+    ap.add_argument("--hybrid-source", default=str(HYBRID_DEFAULT),
+                    help="the real flight the hybrid rows replay (default: %(default)s)")
+    ap.add_argument("--only", action="append", default=None, metavar="ROW",
+                    help="run only these rows of the default set (repeatable; a row's name, or its first word(s): "
+                         "hybrid, tum, memory)")
     ap.add_argument("--reuse", action="store_true",
                     help="with --work: take the recordings and cells an earlier run left there and only evaluate "
                          "them again (for changed metrics); frames/s and memory are that run's")
     args = ap.parse_args(argv)
     if args.reuse and args.work is None:
         ap.error("--reuse needs --work (the folder an earlier run kept)")
+    if args.only and args.recs:
+        ap.error("--only selects rows of the default set; recordings named on the command line replace it")
     global REUSE
     REUSE = args.reuse
     started = time.perf_counter()
     print(f"tofmap registration benchmark ({'quick' if args.quick else 'full'}), seeds {SEEDS}, "
-          f"{os.cpu_count()} cores")
+          f"hybrid seeds {HYBRID_SEEDS}, {os.cpu_count()} cores")
     tmp = None
     if args.work is None:
         tmp = tempfile.mkdtemp(prefix="tofmap-regbench-")
@@ -699,6 +846,9 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     print("\nissue 7, the pose graph (`register --global`; method 4 + graph):")
     for line in graph_targets(rows, recs):
+        print(line)
+    print("\nissue 24, method 4 against methods 1 and 3 and the graph against method 4, every row:")
+    for line in issue24_targets(rows, recs):
         print(line)
     print("\nmethod 4 → method 4 + graph, per recording (for deciding whether --global becomes the default):")
     for line in graph_comparison(rows):

@@ -100,3 +100,97 @@ def test_frames_per_second_verdict_names_the_slow_cells_and_the_hosts_steal(benc
     assert line.endswith("the host took 21 % of the CPU time at most in these cells (steal)")
     table = bench.format_table(cells, markdown=True).splitlines()
     assert "| host steal % |" in table[0] and "| 18.7 | 21 |" in table[2] and "| 25.0 | – |" in table[4]
+
+
+def issue_24_rows(bench) -> list[dict]:
+    """Made-up cells for issue 24's verdicts (ATE in m, drift in %)."""
+    cell = lambda rec, method, ate, **kw: {"recording": rec, "method": method, "ate": ate, "fps": 20.0, **kw}  # noqa: E731
+    g = bench.GRAPH
+    return [
+        cell("hallway", "method 1", 0.050), cell("hallway", "method 3", 0.040),
+        cell("hallway", "method 4", 0.020), cell("hallway", g, 0.019),
+        cell("flight", "method 1", 0.030), cell("flight", "method 3", 0.025),
+        cell("flight", "method 4", 0.020), cell("flight", g, 0.025),            # 80 % of method 3; the graph worse
+        cell("hybrid s1", "method 1", 0.060), cell("hybrid s1", "method 3", 0.050),
+        cell("hybrid s1", "method 4", 0.020, drift=0.6), cell("hybrid s1", g, 0.020),
+        cell("hybrid s2", "method 1", 0.040), cell("hybrid s2", "method 3", 0.050),
+        cell("hybrid s2", "method 4", 0.045, drift=1.2),                          # above method 1
+        cell("demo", "method 1", 0.020), cell("demo", "method 3", 0.015), cell("demo", "method 4", 0.012),
+        # TUM: method 4 0.5 mm above method 3, the seeds spread method 3 over 2.2 mm: a tie
+        cell("tum fr1_xyz", "method 3", 0.0250), cell("tum fr1_xyz", "method 4", 0.0255),
+        cell("tum fr1_xyz", "method 3, seed 1000", 0.0240), cell("tum fr1_xyz", "method 3, seed 2000", 0.0262),
+        cell("tum fr1_xyz", "method 4, seed 1000", 0.0249), cell("tum fr1_xyz", "method 4, seed 2000", 0.0258),
+        # 1.5 mm above, the seeds spread 0.3 mm: no tie; 7.5 % above method 3
+        cell("tum fr1_xyz 224", "method 3", 0.0200), cell("tum fr1_xyz 224", "method 4", 0.0215),
+        cell("tum fr1_xyz 224", "method 3, seed 1000", 0.0202), cell("tum fr1_xyz 224", "method 3, seed 2000", 0.0199),
+        cell("tum fr1_xyz 224", "method 4, seed 1000", 0.0214), cell("tum fr1_xyz 224", "method 4, seed 2000", 0.0216),
+        cell("door-loop", "method 4", 0.030), cell("door-loop", g, 0.010),
+        cell("memory 60", "method 4", None),
+    ]
+
+
+RECS_24 = [{"name": n} for n in ("hallway", "flight", "hybrid s1", "hybrid s2", "demo", "tum fr1_xyz",
+                                 "tum fr1_xyz 224", "door-loop")] + [{"name": "memory 60", "evaluate": False}]
+
+
+def test_issue_24_targets_are_judged_from_the_same_runs_cells(bench):
+    lines = bench.issue24_targets(issue_24_rows(bench), RECS_24)
+    verdict = {ln.split(":")[0]: ln.rsplit("-> ", 1)[1] for ln in lines}
+    best = "method 4 ATE ≤ min(method 1, method 3)"
+    share = "method 4 ATE ≤ 0.7 × min(method 1, method 3)"
+    assert verdict == {
+        f"[24] hallway {best}": "met", f"[24] flight {best}": "met", f"[24] hybrid s1 {best}": "met",
+        f"[24] hybrid s2 {best}": "NOT met", f"[24] demo {best}": "met",
+        "[24] tum fr1_xyz method 4 ATE ≤ method 3": "met",               # a tie within the seed spread
+        "[24] tum fr1_xyz 224 method 4 ATE ≤ method 3": "NOT met",
+        f"[24] hallway {share}": "met", f"[24] flight {share}": "NOT met",
+        f"[24] hybrid s1 {share}": "met", f"[24] hybrid s2 {share}": "NOT met",
+        "[24] hybrid s1 method 4 ATE < 3 cm and end-point drift < 1 % of the path": "met",
+        "[24] hybrid s2 method 4 ATE < 3 cm and end-point drift < 1 % of the path": "NOT met",
+        "[24] demo method 4 ATE < 2 cm": "met",
+        "[24] tum fr1_xyz method 4 ATE within 3 % of method 3 or better": "met",
+        "[24] tum fr1_xyz 224 method 4 ATE within 3 % of method 3 or better": "NOT met",
+        f"[24] hallway {bench.GRAPH} ATE ≤ method 4": "met", f"[24] flight {bench.GRAPH} ATE ≤ method 4": "NOT met",
+        f"[24] hybrid s1 {bench.GRAPH} ATE ≤ method 4": "met",           # equal counts
+        f"[24] door-loop {bench.GRAPH} ATE ≤ method 4": "met",
+    }   # door-loop has no method 1 or 3, hybrid s2 and the demo no graph cell, the memory rows are not evaluated
+    text = "\n".join(lines)
+    assert "[24] hybrid s2 method 4 ATE ≤ min(method 1, method 3): 4.50 cm vs method 1 4.00 cm, method 3 5.00 cm" in text
+    assert "tum fr1_xyz method 4 ATE ≤ method 3: 2.55 cm vs method 3 2.50 cm; 0.05 cm above, the seed spread " \
+           "(seeds 0, 1000, 2000) 0.22 cm: a tie -> met" in text
+    assert "0.15 cm above, the seed spread (seeds 0, 1000, 2000) 0.03 cm: beyond it -> NOT met" in text
+    assert "flight method 4 ATE ≤ 0.7 × min(method 1, method 3): 2.00 vs 0.7 × 2.50 cm (80 % of it)" in text
+    assert "hybrid s2 method 4 ATE < 3 cm and end-point drift < 1 % of the path: ATE 4.50 cm, drift 1.20 %" in text
+    assert "tum fr1_xyz 224 method 4 ATE within 3 % of method 3 or better: 2.15 vs 2.00 cm (+7.5 %)" in text
+
+
+def test_issue_24_verdicts_without_a_result_are_not_judged_and_tum_without_seeds_has_no_tie(bench):
+    rows = [{"recording": "hybrid s1", "method": "method 1", "ate": None, "note": "failed: x"},
+            {"recording": "hybrid s1", "method": "method 3", "ate": 0.05},
+            {"recording": "hybrid s1", "method": "method 4", "ate": 0.02, "drift": None},
+            {"recording": "tum fr1_xyz", "method": "method 3", "ate": 0.0250},
+            {"recording": "tum fr1_xyz", "method": "method 4", "ate": 0.0251}]
+    lines = bench.issue24_targets(rows, [{"name": "hybrid s1"}, {"name": "tum fr1_xyz"}])
+    verdict = {ln.split(":")[0]: ln.rsplit("-> ", 1)[1] for ln in lines}
+    assert verdict["[24] hybrid s1 method 4 ATE ≤ min(method 1, method 3)"] == "n/a"
+    assert verdict["[24] hybrid s1 method 4 ATE ≤ 0.7 × min(method 1, method 3)"] == "n/a"
+    assert verdict["[24] hybrid s1 method 4 ATE < 3 cm and end-point drift < 1 % of the path"] == "n/a"
+    assert verdict["[24] tum fr1_xyz method 4 ATE ≤ method 3"] == "NOT met"     # no seed cells: no spread
+    assert verdict["[24] tum fr1_xyz method 4 ATE within 3 % of method 3 or better"] == "met"
+
+
+def test_default_set_rows_and_only(bench, tmp_path):
+    import argparse
+
+    args = argparse.Namespace(recs=[], quick=True, tum=str(tmp_path / "no_tum"), only=["demo"],
+                              hybrid_source=str(tmp_path / "no.mat"))
+    log = []
+    recs = bench.build_set(args, tmp_path, log=log.append)
+    assert [r["name"] for r in recs] == ["demo"] and recs[0]["path"] == bench.DEMO
+    assert [c for c, _ in recs[0]["cells"]][:5] == ["method 1", "method 2", "method 3", "method 4", bench.GRAPH]
+    args.only = ["hybrid"]
+    assert bench.build_set(args, tmp_path, log=log.append) == []
+    assert log[-1].startswith("skipped the hybrid flight:")
+    assert bench._selected(["tum"], "tum fr1_xyz 224") and bench._selected(None, "hybrid s2")
+    assert not bench._selected(["hybrid s1"], "hybrid s2") and not bench._selected(["tum"], "tumble")
+    assert list(bench.HYBRID_SEEDS) == ["hybrid s1", "hybrid s2"]
