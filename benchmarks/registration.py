@@ -102,6 +102,7 @@ DEMO = REPO / "data" / "demo"
 SIMULATIONS = ("workspace", "hallway", "flight")
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
+BASELINES = True  # --no-baselines: leave out the KISS-ICP and open3d frame-to-frame cells
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
 
 
@@ -713,7 +714,8 @@ def _cells(with_nav: bool, tum: bool = False) -> list[tuple[str, object]]:
             # TUM's ATE target lies within what ICP's source subsample makes of it: the spread
             cells += [(f"method {m}, seed {seed}", {"kind": "tofmap", "method": m, "seed": seed})
                       for m in (3, 4) for seed in SEED_SPREAD]
-    cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
+    if BASELINES:
+        cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
     return cells
 
 
@@ -810,6 +812,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", action="append", default=None, metavar="ROW",
                     help="run only these rows of the default set (repeatable; a row's name, or its first word(s): "
                          "hybrid, tum, memory)")
+    ap.add_argument("--no-baselines", action="store_true",
+                    help="leave out the KISS-ICP and open3d frame-to-frame cells (tofmap's own cells only)")
     ap.add_argument("--reuse", action="store_true",
                     help="with --work: take the recordings and cells an earlier run left there and only evaluate "
                          "them again (for changed metrics); frames/s and memory are that run's")
@@ -818,8 +822,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--reuse needs --work (the folder an earlier run kept)")
     if args.only and args.recs:
         ap.error("--only selects rows of the default set; recordings named on the command line replace it")
-    global REUSE
-    REUSE = args.reuse
+    global REUSE, BASELINES
+    REUSE, BASELINES = args.reuse, not args.no_baselines
     started = time.perf_counter()
     print(f"tofmap registration benchmark ({'quick' if args.quick else 'full'}), seeds {SEEDS}, "
           f"hybrid seeds {HYBRID_SEEDS}, {os.cpu_count()} cores")

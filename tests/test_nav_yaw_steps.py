@@ -133,13 +133,20 @@ def test_simulated_flight_without_steps_reports_none(sim_flight):
     assert not any("step" in n for n in base.notes)
 
 
+#: (fixture, seconds after take-off of the mid-flight step, tolerance of the step's size °):
+#: the real firmware's own yaw changes by ~0.5° at its take-off (below the threshold), in the size
+FLIGHTS = {"sim_flight": (15.0, 0.3), "real_flight": (12.0, 0.7)}
+
+
+@pytest.mark.parametrize("flight", sorted(FLIGHTS))
 @pytest.mark.parametrize("deg", SIZES_DEG)
 @pytest.mark.parametrize("when", ["take-off", "mid-flight"])
-def test_firmware_yaw_step_in_a_simulated_flight(sim_flight, deg, when):
-    rec, base = sim_flight
-    at = takeoff_s(rec) + (0.0 if when == "take-off" else 15.0)
+def test_firmware_yaw_step_in_a_flight(request, flight, deg, when):
+    rec, base = request.getfixturevalue(flight)
+    later, tol = FLIGHTS[flight]
+    at = takeoff_s(rec) + (0.0 if when == "take-off" else later)
     res = estimate_navigation(with_step(rec, firmware_step(deg), at))
-    check_one_step(res, FIRMWARE, deg, at)
+    check_one_step(res, FIRMWARE, deg, at, tol_deg=tol)
     assert yaw_rmse_deg(res, base) < 0.5
 
 
@@ -169,17 +176,6 @@ def test_real_flight_without_steps_reports_none(real_flight):
     rec, base = real_flight
     assert base.inputs.yaw_steps == []
     assert not any("step" in n for n in base.notes)
-
-
-@pytest.mark.parametrize("deg", SIZES_DEG)
-@pytest.mark.parametrize("when", ["take-off", "mid-flight"])
-def test_firmware_yaw_step_in_the_real_flight(real_flight, deg, when):
-    rec, base = real_flight
-    at = takeoff_s(rec) + (0.0 if when == "take-off" else 12.0)
-    res = estimate_navigation(with_step(rec, firmware_step(deg), at))
-    # the firmware's own yaw changes by ~0.5° at this take-off (below the threshold): it is in the size
-    check_one_step(res, FIRMWARE, deg, at, tol_deg=0.7)
-    assert yaw_rmse_deg(res, base) < 0.5
 
 
 def test_the_ekf_gets_the_step_free_firmware_yaw(real_flight):

@@ -432,10 +432,11 @@ def test_the_run_keeps_the_navigation_states_but_not_its_per_sample_inputs(fligh
     assert run.nav.inputs.calibration.sensors.keys() == full.inputs.calibration.sensors.keys()
     assert run.nav.inputs.still == full.inputs.still and run.nav.notes == full.notes
     assert run.nav.known == full.known and run.nav.method == full.method
-    gated = int((run.frames["source"] == "nav (icp gated)").sum())
-    assert [n for n in run.notes if n.startswith("innovation gate")] == [
-        f"innovation gate (χ² quantile 0.999): {gated} frames kept the navigation's relative motion "
-        "(frames.csv source 'nav (icp gated)')"]
+    # the rotation fused by information (the default): no gate; the prior check says what it found
+    assert not [n for n in run.notes if n.startswith("innovation gate")]
+    for who in ("navigation prior", "ICP"):
+        for block in ("rotation", "translation"):
+            assert sum(n.startswith(f"{who}'s {block}") for n in run.notes) == 1, (who, block, run.notes)
 
 
 def test_a_run_given_its_folder_writes_the_navigation_early_and_holds_no_states(flight, tmp_path, monkeypatch):

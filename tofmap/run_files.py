@@ -103,8 +103,27 @@ def write_run(out: Path, run: RegistrationRun, rec: Recording, cfg: Registration
         "path_length_m": round(run.trajectory.path_length(), 3),
         "config": asdict(cfg), "map_config": asdict(map_cfg), "files": written, "notes": run.notes,
     }
+    weights = prior_weights(fr)
+    if weights:
+        summary["prior_weight"] = weights
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
     return summary
+
+
+def prior_weights(frames) -> dict:
+    """How much method 4's navigation prior counted against ICP (frames.csv
+    ``prior_weight_*``, β/α of ``tofmap.registration.prior_check``), per block: the median,
+    the least and the frames where it counted for less than stated; {} without the columns."""
+    out = {}
+    for name in ("rotation", "translation"):
+        column = f"prior_weight_{name}"
+        if column in frames:
+            w = frames[column].to_numpy(dtype=float)
+            w = w[np.isfinite(w)]
+            if len(w):
+                out[name] = {"median": round(float(np.median(w)), 4), "min": round(float(w.min()), 6),
+                             "frames_down_weighted": int((w < 1.0).sum()), "frames": len(w)}
+    return out
 
 
 def recording_day(trajectory: Trajectory) -> datetime.date:

@@ -127,11 +127,13 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
                        nav_noise: NavNoise | None = None, fov_deg: tuple[float, float] = (62.0, 45.0),
                        range_m: tuple[float, float] = (0.1, 4.0), extra_loops: list[LoopResult] | None = None,
                        wall_points: list[tuple[np.ndarray, np.ndarray | None]] | None = None,
-                       progress: bool = False) -> GraphResult:
+                       progress: bool = False, nav_scales: np.ndarray | None = None) -> GraphResult:
     """The graph stage on frames in memory: ``t`` (N,) s, ``poses`` (N, 4, 4) T_WC,
     ``keyframes`` frame indices with their camera-frame ``clouds``; navigation camera
     poses (N, 4, 4) with their covered mask and noise model add navigation information
-    to the odometry edges. ``extra_loops``: loop constraints given from outside (e.g.
+    to the odometry edges, each block's variance times the mean of ``nav_scales`` ((N, 2):
+    per frame the scale of the rotation's and the translation's, as the registration's
+    prior check found them; None: 1) over the frames the edge spans. ``extra_loops``: loop constraints given from outside (e.g.
     marked by hand, with their information) — not verified by ICP, the optimiser alone
     judges them. ``wall_points``: each keyframe's points and normals for the wall search
     (``tofmap.graph.walls.block_points``, camera frame), where the world's z is up (a
@@ -153,8 +155,11 @@ def optimise_keyframes(t: np.ndarray, poses: np.ndarray, keyframes: np.ndarray,
         graph.edges.append(o3d_registration.PoseGraphEdge(a + 1, a, T_ij, info + cfg.min_information * np.eye(6), uncertain=False))
         if use_nav and (nav_covered is None or (nav_covered[i] and nav_covered[j])):
             nav_ij = np.linalg.inv(nav_poses[i]) @ nav_poses[j]
-            graph.edges.append(o3d_registration.PoseGraphEdge(a + 1, a, nav_ij, nav_noise.information(nav_ij, t[j] - t[i]),
-                                                 uncertain=False))
+            nav_info = nav_noise.information(nav_ij, t[j] - t[i])
+            if nav_scales is not None:
+                d = np.repeat(np.nanmean(nav_scales[i + 1:j + 1], axis=0) ** -0.5, 3)
+                nav_info = nav_info * d[:, None] * d[None, :]
+            graph.edges.append(o3d_registration.PoseGraphEdge(a + 1, a, nav_ij, nav_info, uncertain=False))
     timings["odometry_edges"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()

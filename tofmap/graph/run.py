@@ -58,7 +58,8 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     noise = nav_noise_from(nav) if nav is not None else None
     result = optimise_keyframes(run.trajectory.t, poses, keyframes, clouds, cfg, nav_poses, covered, noise,
                                 tuple(rec.camera.fov_deg), tuple(rec.camera.range_m),
-                                wall_points=wall_points if vertical is True else None, progress=progress)
+                                wall_points=wall_points if vertical is True else None, progress=progress,
+                                nav_scales=prior_scales(run.frames))
     result.timings_s = {"keyframe_clouds": t_clouds, **result.timings_s}
     if vertical is not True and cfg.walls.enabled:
         result.notes.append(f"wall directions: not searched ({vertical})")
@@ -67,6 +68,17 @@ def optimise_run(rec: Recording, run: RegistrationRun, cfg: GraphConfig | None =
     else:
         result.notes.append(f"navigation noise from {noise.source}")
     return result
+
+
+def prior_scales(frames) -> np.ndarray | None:
+    """(N, 2) the scales (≥ 1) of the navigation prior's rotation and translation variance
+    per frame, as the registration's prior check found them (frames.csv
+    ``prior_scale_rotation``, ``prior_scale_translation``; 1 where a frame has none), or
+    None where the run has no such columns."""
+    columns = ["prior_scale_rotation", "prior_scale_translation"]
+    if not all(c in frames for c in columns):
+        return None
+    return np.nan_to_num(frames[columns].to_numpy(dtype=float), nan=1.0)
 
 
 def vertical_known(run: RegistrationRun, reg_cfg: RegistrationConfig) -> bool | str:

@@ -45,6 +45,9 @@ class Alignment:
     #: axes; the centroid's translation), systematic error included; zero where it gave none
     information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     centre: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # the centroid c (m, target frame)
+    #: the fit's own pose before its fusion with the prior (None: not kept); arbitrary along
+    #: the directions ``information`` says nothing of
+    fit_T: np.ndarray | None = None
 
 
 class Aligner(Protocol):

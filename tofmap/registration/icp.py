@@ -239,7 +239,7 @@ class Open3dPointToPlane:
             x = np.linalg.solve(kkt, np.concatenate([rhs, d]))[:6]
             est = from_twist_about(x, c, length) @ est
         return Alignment(est, fit.fitness, fit.rmse, lam_n, int(weak.sum()), True, vec[:, weak].T,
-                         _unscale(h_icp, to_a), c)
+                         _unscale(h_icp, to_a), c, T)
 
 
 def _unscale(h_a: np.ndarray, to_a: np.ndarray) -> np.ndarray:

@@ -48,7 +48,9 @@ from tofmap.mapping.clouds import merged_at_poses
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Alignment
 from tofmap.registration.icp import IcpConfig
+from tofmap.registration.prior_check import PriorCheck
 from tofmap.rigid import blend_se3, tilt_angle, up_rotation_to
+from tofmap.sync import format_runs, index_runs
 
 BACKENDS = ("open3d", "kiss-icp")
 #: what a method needs from the navigation (``RegistrationMethod.navigation``): nothing (a
@@ -78,15 +80,17 @@ class RegistrationConfig:
     local_map_spacing_s: float = 0.2
     local_map_voxel_m: float = 0.05
     stitch_voxel_m: float = 0.1        # segment clouds are voxelised this coarsely for stitching
-    #: method 4: True (default) keeps the navigation's rotation exactly (infinite information)
-    #: and fuses the translation only; False fuses the rotation by information too, which
-    #: lets ICP's small yaw bias leak in (workspace end yaw 0.95° against 0.53°: docs/registration.md)
-    nav_rotation: bool = True
+    #: method 4: False (default) fuses the navigation's rotation with ICP's by information (as
+    #: the prior check weighs it); True keeps it exactly and fuses the translation only
+    nav_rotation: bool = False
     #: method 4 (with nav_rotation): χ² quantile of the innovation gate (``innovation_gate``):
     #: beyond it the frame keeps the navigation's relative motion; None: no gate. 0.999: a
     #: false gate (one frame in 1,000 where both noise models hold) costs that frame only the
     #: navigation's own σ, a missed one puts an ICP jump into the map
     nav_gate_quantile: float | None = 0.999
+    #: method 4: the prior's stated noise checked against ICP's innovations over a sliding
+    #: window and scaled up where they say it is worse (``tofmap.registration.prior_check``)
+    adapt_prior: bool = True
     #: method 4 with a partial prior (accelerometer tilt): "fuse" by information, "keep" the
     #: prior's components exactly, or "guess" (initial guess only)
     tilt_prior: str = "fuse"
@@ -240,6 +244,10 @@ class RegistrationMethod:
         """Lines for the run's notes from its frames.csv table (a DataFrame)."""
         return []
 
+    def frame_columns(self) -> dict:
+        """frames.csv columns of its own for the frame just registered."""
+        return {}
+
 
 def icp_alone(step: FrameStep, align: AlignToMap, suffix: str = "") -> tuple[np.ndarray, str, Alignment]:
     """ICP from the constant-velocity guess, as method 3; ``suffix`` is added to the source."""
@@ -299,7 +307,7 @@ class NavigationThenIcp(RegistrationMethod):
     ``cfg.tilt_prior`` says (module docstring)."""
 
     number, name = 4, "navigation then ICP"
-    options = ("tilt_prior", "nav_rotation", "nav_gate_quantile")
+    options = ("tilt_prior", "nav_rotation", "nav_gate_quantile", "adapt_prior")
     navigation = FULL_OR_TILT
     kiss_prediction = "navigation"
 
@@ -310,6 +318,8 @@ class NavigationThenIcp(RegistrationMethod):
         self.nav_noise = nav_noise or NavNoise()
         self.gate_noise = self.nav_noise.with_bursts()   # the innovation gate's (``gates_icp``)
         self.cv_tilt_var: float | None = None            # partial prior: ``_guess_fraction``
+        self.prior_check = PriorCheck() if cfg.adapt_prior else None
+        self.frame_scales: dict[str, float] = {}        # the prior's scales used for the frame
 
     @property
     def stitch_keeps_rotation(self) -> bool:
@@ -327,10 +337,22 @@ class NavigationThenIcp(RegistrationMethod):
         info = self.nav_information[step.k]
         return towards_prior(step.constant_velocity, step.nav, info, self._guess_fraction(info))
 
-    def prior_information(self, step: FrameStep) -> np.ndarray:
+    def stated_information(self, step: FrameStep) -> np.ndarray:
+        """The prior's information as its noise model states it (6 × 6; 1/rad², 1/m²)."""
         if self.nav_information is not None:
             return self._prior_information(self.nav_information[step.k])
-        info = self.nav_noise.information(step.nav_motion, step.dt, step.frame.t)  # since the previous frame
+        return self.nav_noise.information(step.nav_motion, step.dt, step.frame.t)  # since the previous frame
+
+    def prior_information(self, step: FrameStep) -> np.ndarray:
+        info = self.stated_information(step)
+        if self.prior_check is not None:
+            check = self.prior_check
+            self.frame_scales = {**{f"prior_scale_{n}": check.prior_scale[n] for n in check.prior_scale},
+                                 **{f"aligner_scale_{n}": check.aligner_scale[n] for n in check.aligner_scale},
+                                 **{f"prior_weight_{n}": check.weight(n) for n in check.prior_scale}}
+            info = self.prior_check.scaled(info)
+        if self.nav_information is not None:
+            return info
         return info + ROTATION_KEPT if self.cfg.nav_rotation else info
 
     def align(self, align: AlignToMap, guess: np.ndarray, info: np.ndarray | None) -> Alignment:
@@ -343,6 +365,8 @@ class NavigationThenIcp(RegistrationMethod):
     def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
              res: Alignment) -> tuple[np.ndarray, str]:
         T = res.T
+        if self.prior_check is not None and not (self.nav_information is not None and self.cfg.tilt_prior != "fuse"):
+            self.prior_check.observe(res, guess, self.stated_information(step))
         if self.nav_information is not None:
             if res.accepted:  # how far the constant-velocity guess's tilt was off
                 miss = tilt_angle(step.constant_velocity[:3, :3], T[:3, :3]) ** 2
@@ -351,7 +375,11 @@ class NavigationThenIcp(RegistrationMethod):
             return T, "prior+icp" if res.accepted else "prior+constant velocity (icp rejected)"
         if res.accepted and self.gates_icp:
             gate_info = self.gate_noise.information(step.nav_motion, step.dt, step.frame.t)
+            if self.prior_check is not None:  # S = α·Σ_nav + β·H⁻¹ = β·(Σ_nav·α/β + H⁻¹)
+                gate_info = self.prior_check.scaled(gate_info)
             d2, _, limit = innovation_gate(res, guess, info[3:, 3:], gate_info[3:, 3:], self.cfg.nav_gate_quantile)
+            if self.prior_check is not None:
+                d2 /= self.prior_check.aligner_scale["translation"]
             if d2 > limit:
                 return guess.copy(), GATED_SOURCE
         if not res.accepted:
@@ -360,12 +388,25 @@ class NavigationThenIcp(RegistrationMethod):
             return T, f"nav+icp ({res.degenerate} directions from nav)"
         return T, "nav+icp"
 
+    def register_frame(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
+        self.frame_scales = {}
+        return super().register_frame(step, align)
+
+    def frame_columns(self) -> dict:
+        """Per block (rotation, translation), as the prior check (``tofmap.registration.prior_check``)
+        found them before the frame: ``prior_scale_*`` α and ``aligner_scale_*`` β (≥ 1, of the
+        stated variances) and ``prior_weight_*`` β/α, how much the prior counted."""
+        return dict(self.frame_scales)
+
     def notes(self, frames) -> list[str]:
-        if not self.gates_icp:
-            return []
-        return [f"innovation gate (χ² quantile {self.cfg.nav_gate_quantile:g}): "
-                f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative motion "
-                f"(frames.csv source '{GATED_SOURCE}')"]
+        lines = []
+        if self.gates_icp:
+            lines.append(f"innovation gate (χ² quantile {self.cfg.nav_gate_quantile:g}): "
+                         f"{int((frames['source'] == GATED_SOURCE).sum())} frames kept the navigation's relative "
+                         f"motion (frames.csv source '{GATED_SOURCE}')")
+        if self.prior_check is not None:
+            lines += prior_scale_notes(frames, "navigation" if self.nav_information is None else "tilt")
+        return lines
 
     def _guess_fraction(self, info: np.ndarray) -> float:
         """How far ICP's initial guess moves from the constant-velocity guess to a partial
@@ -388,6 +429,28 @@ class NavigationThenIcp(RegistrationMethod):
             return info
         projector = _range_projector(info)
         return EXACT_INFORMATION * projector if self.cfg.tilt_prior == "keep" else np.zeros((6, 6))
+
+
+def prior_scale_notes(frames, prior: str) -> list[str]:
+    """What the prior check did, from frames.csv's ``prior_scale_*`` and ``aligner_scale_*``
+    columns: per block, the frames where the prior or ICP was found noisier than stated."""
+    lines = []
+    blocks = ("rotation",) if prior == "tilt" else ("rotation", "translation")
+    for who, column_prefix, what in ((f"{prior} prior", "prior_scale", "its"), ("ICP", "aligner_scale", "its")):
+        for name in blocks:
+            column = f"{column_prefix}_{name}"
+            if column not in frames:
+                continue
+            scale = frames[column].to_numpy(dtype=float)
+            up = np.flatnonzero(scale > 1.0)
+            if not len(up):
+                lines.append(f"{who}'s {name}: the innovations fit {what} stated noise on every frame")
+                continue
+            lines.append(f"{who}'s {name} noisier than stated on {len(up)} of {int(np.isfinite(scale).sum())} frames "
+                         f"(variance × {np.nanmedian(scale[up]):.3g} median, × {np.nanmax(scale):.3g} at most; "
+                         f"{format_runs(index_runs(frames['frame'].to_numpy()[up]))}): weighed so "
+                         f"(frames.csv {column}, prior_weight_{name})")
+    return lines
 
 
 #: the registration methods by number: a new method is a ``RegistrationMethod`` and an entry here

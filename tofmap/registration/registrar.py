@@ -149,7 +149,7 @@ class Registrar:
             nav[k] if nav is not None else None, np.linalg.inv(nav[k - 1]) @ nav[k] if nav_ok else None,
             cov, frame.t - self.rows[-1]["t"])
         T, source, res = self.method.register_frame(step, self._align_to_map(frame))
-        return T, frame_row(k, frame, source, res, cov)
+        return T, {**frame_row(k, frame, source, res, cov), **self.method.frame_columns()}
 
     def _align_to_map(self, frame: PreparedFrame):
         """``align(guess, **keywords)``: ``frame``'s source aligned to the local map."""

@@ -96,22 +96,29 @@ def simulate(scenario: str, out: str | Path, seed: int = 0, frames: int | None =
 def _write_frames(folder: Path, motion: Motion, scene: scenes.Scene, cfg: SimConfig, seed: int, duration: float,
                   progress: bool) -> np.ndarray:
     """Render and write every frame at its true time; return the camera-clock stamps."""
-    folder.mkdir()
     tau = frame_times(duration, cfg.camera.fps)
-    poses = motion.trajectory(0.0, tau).matrices()
-    camera = ToFCamera(scene, cfg.camera)
-    intrinsics = (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy)  # frames are pinhole: store depth
-    names = []
-    for k in tqdm(range(len(tau)), disable=not progress, desc="simulating frames", unit="frame"):
-        img = camera.render(poses[k], np.random.default_rng([seed, 1, k]))
-        names.append(f"{k:06d}.npz")
-        amplitude = img.amplitude if cfg.camera.write_amplitude else None
-        write_npz_frame(folder / names[-1], img.xyz, img.confidence, amplitude, intrinsics=intrinsics)
     clk = cfg.clock
     jitter = np.random.default_rng([seed, 2]).standard_normal(len(tau)) * clk.camera_jitter_s
     stamps = clk.t0 + tau + clk.camera_offset_s + np.clip(jitter, -0.4 / cfg.camera.fps, 0.4 / cfg.camera.fps)
-    write_frame_index(folder, stamps, names)
+    render_frames(folder, scene, cfg, motion.trajectory(0.0, tau).matrices(), stamps, seed, progress)
     return stamps
+
+
+def render_frames(folder: Path, scene: scenes.Scene, cfg: SimConfig, T_WB: np.ndarray, stamps: np.ndarray,
+                  seed: int, progress: bool, desc: str = "simulating frames") -> None:
+    """Ray-cast frame k at the body pose ``T_WB[k]`` (4 × 4, world ← body) with the camera's
+    noise drawn from ``(seed, 1, k)``, and write the frames (npz: depth with the pinhole
+    intrinsics) and their index with ``stamps`` (s) into the new folder ``folder``."""
+    folder.mkdir()
+    camera = ToFCamera(scene, cfg.camera)
+    intrinsics = (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy)  # frames are pinhole: store depth
+    names = []
+    for k in tqdm(range(len(T_WB)), disable=not progress, desc=desc, unit="frame"):
+        img = camera.render(T_WB[k], np.random.default_rng([seed, 1, k]))
+        names.append(f"{k:06d}.npz")
+        amplitude = img.amplitude if cfg.camera.write_amplitude else None
+        write_npz_frame(folder / names[-1], img.xyz, img.confidence, amplitude, intrinsics=intrinsics)
+    write_frame_index(folder, stamps, names)
 
 
 def _metadata(scenario: str, seed: int, still_s: float, duration: float, n_frames: int, cfg: SimConfig,

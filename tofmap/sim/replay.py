@@ -29,7 +29,6 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from tofmap import __version__
 from tofmap.atomic import atomic_write_text
@@ -38,13 +37,12 @@ from tofmap.evaluation.attitude import align
 from tofmap.evaluation.navigation import overlap
 from tofmap.export import write_mesh
 from tofmap.nav.estimate import estimate_navigation
-from tofmap.read.frames_npz import write_frame_index, write_npz_frame
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import Recording, open_recording
 from tofmap.runfolder import run_folder
 import tofmap.sim.scenes as scenes
-from tofmap.sim.camera import ToFCamera
 from tofmap.sim.config import SimConfig
+from tofmap.sim.record import render_frames
 from tofmap.trajectory import Trajectory, write_tum
 
 #: horizontal clearance kept between the flight's box and the walls or furniture, and
@@ -158,24 +156,10 @@ def replay(source: str | Path | Recording, out: str | Path, seed: int = 0, confi
             f"ground truth of {rec.path} (motion capture) as the body's: world (scene) <- body\n"
             "scene = motion-capture world + mocap_to_scene_m; body = marker x T_body_marker^-1; source clock"))
         write_mesh(tmp / "scene.ply", scene.mesh)
-        _write_frames(tmp / "frames", scene, cfg, T_SG @ T_GB, t_frames, seed, progress)
+        render_frames(tmp / "frames", scene, cfg, T_SG @ T_GB, t_frames, seed, progress, "ray-casting frames")
         atomic_write_text(tmp / "recording.toml", tomli_w.dumps(_metadata(
             rec, cfg, seed, t_frames, placement, R_BM, held, in_dropout)))
     return Path(out)
-
-
-def _write_frames(folder: Path, scene: scenes.Scene, cfg: SimConfig, T_SB: np.ndarray, t: np.ndarray, seed: int,
-                  progress: bool) -> None:
-    folder.mkdir()
-    camera = ToFCamera(scene, cfg.camera)
-    intrinsics = (cfg.camera.fx, cfg.camera.fy, cfg.camera.cx, cfg.camera.cy)
-    names = []
-    for k in tqdm(range(len(t)), disable=not progress, desc="ray-casting frames", unit="frame"):
-        img = camera.render(T_SB[k], np.random.default_rng([seed, 1, k]))
-        names.append(f"{k:06d}.npz")
-        amplitude = img.amplitude if cfg.camera.write_amplitude else None
-        write_npz_frame(folder / names[-1], img.xyz, img.confidence, amplitude, intrinsics=intrinsics)
-    write_frame_index(folder, t, names)
 
 
 def _metadata(rec: Recording, cfg: SimConfig, seed: int, t_frames: np.ndarray, placement: Placement,
