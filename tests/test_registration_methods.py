@@ -47,7 +47,9 @@ def test_every_method_in_the_table_answers_the_protocol(number):
     assert (m.navigation, m.every_frame, m.stitches, m.keeps_vertical, m.kiss_prediction) == EXPECTED[number]
     assert not m.own_map
     assert m.stitch_weight == pytest.approx(0.7 if number == 2 else 1.0)
-    assert m.stitch_keeps_rotation == m.gates_icp == (number == 4)
+    assert m.stitch_keeps_rotation == (number == 4) and not m.gates_icp  # the rotation fused: no gate
+    if number == 4:
+        assert method_class(4)(RegistrationConfig(method=4, nav_rotation=True)).gates_icp
     T, source = m.first_pose(None, np.stack([pose(t=(1.0, 2.0, 3.0))]), True)
     assert source == "nav" and T[1, 3] == 2.0
     T, source = m.first_pose(None, None, False)
@@ -60,9 +62,19 @@ def test_method_4_with_a_partial_prior_or_no_gate_says_so():
     assert not partial.stitch_keeps_rotation and not partial.gates_icp
     assert not method_class(4)(RegistrationConfig(method=4, nav_gate_quantile=None)).gates_icp
     frames = pd.DataFrame({"source": [GATED_SOURCE, "nav+icp", GATED_SOURCE]})
-    (note,) = method_class(4)(cfg).notes(frames)
+    kept = RegistrationConfig(method=4, nav_rotation=True, adapt_prior=False)
+    (note,) = method_class(4)(kept).notes(frames)
     assert "2 frames kept the navigation's relative motion" in note
-    assert partial.notes(frames) == [] and method_class(3)(RegistrationConfig(method=3)).notes(frames) == []
+    unchecked = RegistrationConfig(method=4, adapt_prior=False)
+    assert method_class(4)(unchecked, tilt_information(np.array([0.05]))).notes(frames) == []
+    assert method_class(3)(RegistrationConfig(method=3)).notes(frames) == []
+    # the prior check says what it found, per block (here: no frame with its columns)
+    frames = frames.assign(frame=[0, 1, 2], prior_scale_rotation=[np.nan, 4.0, 1.0],
+                           aligner_scale_rotation=[np.nan, 1.0, 1.0])
+    notes = method_class(4)(cfg).notes(frames)
+    assert any(n.startswith("navigation prior's rotation noisier than stated on 1 of 2 frames (variance × 4")
+               for n in notes), notes
+    assert any(n.startswith("ICP's rotation: the innovations fit") for n in notes), notes
 
 
 def test_the_kiss_icp_backend_answers_the_protocol():

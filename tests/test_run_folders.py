@@ -61,7 +61,7 @@ main(sys.argv[4:])
 #: where a register run is stopped: navigation, registration (the 4th frame), export (map.ply and .pcd written)
 STAGES = {"navigation": ("tofmap.registration.pipeline:estimate_navigation", 0),
           "registration": ("tofmap.registration.registrar:Registrar.add", 3),
-          "export": ("tofmap.registration.pipeline:write_meshes", 0)}
+          "export": ("tofmap.run_files:write_meshes", 0)}
 
 
 def tofmap_hooked(target: str, action: str, after: int, *args: str) -> subprocess.CompletedProcess:

@@ -364,9 +364,14 @@ class NavigationThenIcp(RegistrationMethod):
 
     def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
              res: Alignment) -> tuple[np.ndarray, str]:
-        T = res.T
+        T, source = self._fuse(step, guess, info, res)
         if self.prior_check is not None and not (self.nav_information is not None and self.cfg.tilt_prior != "fuse"):
-            self.prior_check.observe(res, guess, self.stated_information(step))
+            self.prior_check.observe(res, guess, self.stated_information(step))   # for the frames after this
+        return T, source
+
+    def _fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
+              res: Alignment) -> tuple[np.ndarray, str]:
+        T = res.T
         if self.nav_information is not None:
             if res.accepted:  # how far the constant-velocity guess's tilt was off
                 miss = tilt_angle(step.constant_velocity[:3, :3], T[:3, :3]) ** 2
