@@ -69,19 +69,32 @@ def plot_registration_frames(frames: pd.DataFrame, positions: np.ndarray, path: 
     """Per frame (``frames.csv``): ICP fitness and inlier RMSE (cm) over the frame
     index, with frames whose ICP result was rejected (the fallback pose used), frames
     with a direction kept from the navigation (degenerate) and frames the navigation
-    did not cover marked; beside them the camera path (x–y, m) coloured by fitness,
-    rejected frames as red crosses."""
+    did not cover marked; where the run has them, method 4's prior weights
+    (``prior_weight_*``: how much the navigation counted against ICP, 1 as stated);
+    beside them the camera path (x–y, m) coloured by fitness, rejected frames as red
+    crosses."""
     k = frames["frame"].to_numpy()
     fitness = pd.to_numeric(frames["fitness"], errors="coerce").to_numpy(float)
     rmse_cm = 100 * pd.to_numeric(frames["rmse_m"], errors="coerce").to_numpy(float)
     rejected = (frames["icp_accepted"].astype(str) == "False").to_numpy()
     degenerate = (pd.to_numeric(frames["degenerate_directions"], errors="coerce").fillna(0) > 0).to_numpy()
     uncovered = (frames["nav_covered"].astype(str) == "False").to_numpy()
+    weights = {name: pd.to_numeric(frames[f"prior_weight_{name}"], errors="coerce").to_numpy(float)
+               for name in ("rotation", "translation") if f"prior_weight_{name}" in frames}
     fig = Figure(figsize=FIGSIZE_FRAMES)
-    grid = fig.add_gridspec(2, 2, width_ratios=[1.6, 1])
+    grid = fig.add_gridspec(3 if weights else 2, 2, width_ratios=[1.6, 1])
     ax_f, ax_r = fig.add_subplot(grid[0, 0]), fig.add_subplot(grid[1, 0])
     ax_p = fig.add_subplot(grid[:, 1])
     ax_r.sharex(ax_f)
+    if weights:
+        ax_w = fig.add_subplot(grid[2, 0], sharex=ax_f)
+        for (name, w), colour in zip(weights.items(), ("tab:green", "tab:brown")):
+            ax_w.plot(k, w, color=colour, linewidth=1.0, label=f"navigation prior's {name}")
+        ax_w.set_yscale("log")
+        ax_w.axhline(1.0, color="0.5", linewidth=0.8, linestyle="--")
+        ax_w.set_ylabel("prior weight (1: as stated)")
+        ax_w.legend(loc="lower left", fontsize=8)
+        ax_w.grid(alpha=0.3)
     for ax, y, label in ((ax_f, fitness, "ICP fitness"), (ax_r, rmse_cm, "ICP inlier RMSE [cm]")):
         ax.plot(k, y, color="tab:blue", linewidth=1.0, marker=".", markersize=3, label=label)
         for mask, colour, name in ((degenerate, "tab:orange", "degenerate direction kept from navigation"),
@@ -94,7 +107,7 @@ def plot_registration_frames(frames: pd.DataFrame, positions: np.ndarray, path: 
         ax.grid(alpha=0.3)
     ax_f.set_ylim(0, 1.05)
     ax_f.legend(loc="lower left", fontsize=8)
-    ax_r.set_xlabel("frame")
+    (ax_w if weights else ax_r).set_xlabel("frame")
     p = np.asarray(positions, float)
     ax_p.plot(p[:, 0], p[:, 1], color="0.7", linewidth=0.8, zorder=1)
     has = np.isfinite(fitness)
