@@ -240,8 +240,7 @@ def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **
 
     started = time.perf_counter()
     ctx = click.get_current_context()  # the options, read with their sources: those given override the file
-    given = {name: key for name, key in REGISTER_OPTIONS.items()
-             if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
+    given = {name: REGISTER_OPTIONS[name] for name in _given(ctx, REGISTER_OPTIONS)}
     overrides = {key: _config_value(name, ctx.params[name]) for name, key in given.items()}
     names = {key: _option_flag(ctx, name) for name, key in given.items()}
     config = RunConfig.load(config_path, overrides, names) if config_path is not None else \
@@ -275,6 +274,12 @@ REGISTER_OPTIONS = {
     "navdata_profile": "read.navdata_profile", "start": "read.start", "max_frames": "read.max_frames",
     "stride": "read.stride", "rate_hz": "read.rate_hz",
 }
+
+
+def _given(ctx: click.Context, names) -> list[str]:
+    """Those of the parameters ``names`` the user gave (not left at their defaults)."""
+    return [name for name in names
+            if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)]
 
 
 def _option_flag(ctx: click.Context, name: str) -> str:
@@ -430,9 +435,7 @@ def simulate(scenario: str, out: Path, replay_out: Path | None, seed: int, frame
     config = SimConfig()
     if no_amplitude:
         config = replace(config, camera=replace(config.camera, write_amplitude=False))
-    ctx = click.get_current_context()
-    given = {name for name in ("still_s", "navdata_layout", "scene")
-             if ctx.get_parameter_source(name) not in (None, click.core.ParameterSource.DEFAULT)}
+    given = set(_given(click.get_current_context(), ("still_s", "navdata_layout", "scene")))
     if scenario == "replay":
         from tofmap.sim.replay import replay
 
@@ -510,10 +513,9 @@ def scan2d(log: Path, out: Path, matcher: str, fmt: str | None, odom_noise: str 
     layout = SCAN_LAYOUTS.layout(fmt) if fmt else (SCAN_LAYOUTS.detect(log) if log.exists() else None)
     values = {"max_range_m": max_range, "band_m": band, "angle_step_rad": math.radians(bearing_step),
               "progress": True}
-    source = click.get_current_context().get_parameter_source
+    given = _given(click.get_current_context(), ("max_range", "band", "bearing_step"))
     for name, option in (("max_range", "max_range_m"), ("band", "band_m"), ("bearing_step", "angle_step_rad")):
-        if source(name) != click.core.ParameterSource.DEFAULT and layout is not None \
-                and option not in layout.accepts:
+        if name in given and layout is not None and option not in layout.accepts:
             raise TofmapError(f"--{name.replace('_', '-')} applies to {SCAN_LAYOUTS.accepting(option).description} "
                               f"only, not to {layout.description}", path=log)
     options = {"lenient": lenient, **{k: v for k, v in values.items() if layout is not None and k in layout.accepts}}

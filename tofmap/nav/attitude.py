@@ -66,11 +66,11 @@ def heading_from_mag(m: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.n
     return np.arctan2(-mh[:, 1], mh[:, 0])
 
 
-def attitude_from_accel_mag(f: np.ndarray, m: np.ndarray | None, yaw_offset: float = 0.0,
+def attitude_from_accel_mag(f: np.ndarray, m: np.ndarray | None, yaw_offset: float | np.ndarray = 0.0,
                             yaw_fallback: np.ndarray | None = None) -> Rotation:
     """The long-term-stable attitude: roll and pitch from gravity, yaw from the
-    tilt-compensated magnetometer + ``yaw_offset`` (rad), or ``yaw_fallback`` when there
-    is no magnetometer."""
+    tilt-compensated magnetometer + ``yaw_offset`` (rad; one, or one per sample), or
+    ``yaw_fallback`` when there is no magnetometer."""
     roll, pitch = tilt_from_accel(f)
     if m is not None:
         yaw = heading_from_mag(m, roll, pitch) + yaw_offset

@@ -146,12 +146,8 @@ def complementary_estimate(inp: NavInputs, cfg: NavConfig) -> NavResult:
             if yaw0 is None:
                 ref_yaw = heading  # without firmware, world yaw zero is magnetic north
             yaw_offset = float(np.angle(np.mean(np.exp(1j * (ref_yaw - heading)))))
-        if mag_corr is None:
-            r_meas = att.attitude_from_accel_mag(f, m, yaw_offset or 0.0, yaw_fallback=yaw_fallback)
-        else:  # the same, from the step-free heading
-            roll_f, pitch_f = att.tilt_from_accel(f)
-            yaw_meas = att.heading_from_mag(m, roll_f, pitch_f) - mag_corr + (yaw_offset or 0.0)
-            r_meas = att.attitude_from_accel_mag(f, None, yaw_fallback=yaw_meas)
+        offset = (yaw_offset or 0.0) if mag_corr is None else (yaw_offset or 0.0) - mag_corr  # step-free heading
+        r_meas = att.attitude_from_accel_mag(f, m, offset, yaw_fallback=yaw_fallback)
         trust = att.accel_trust(f, cfg.accel_trust_width_g)
         r_imu = att.complementary(r_gyro, r_meas, x, cfg.zero_phase, trust)
         q["gyro"][seg], q["accel_mag"][seg], q["imu"][seg] = r_gyro.as_quat(), r_meas.as_quat(), r_imu.as_quat()

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from numpy.lib.stride_tricks import sliding_window_view
 
+from tofmap.nav.still_stats import MAD_TO_SIGMA
 from tofmap.units import wrap_angle
 
 #: samples compared on either side of a candidate step (s)
@@ -90,11 +91,11 @@ def find_yaw_steps(t: np.ndarray, yaw: np.ndarray, ref: np.ndarray, segments: li
 
 
 def local_sigma(x: np.ndarray, window: int) -> np.ndarray:
-    """Robust σ of ``x`` around each sample: 1.4826 × the running median absolute
+    """Robust σ of ``x`` around each sample: ``MAD_TO_SIGMA`` × the running median absolute
     deviation from the running median, over ``window`` samples (centred)."""
     s = pd.Series(x)
     centre = s.rolling(window, center=True, min_periods=1).median()
-    return 1.4826 * (s - centre).abs().rolling(window, center=True, min_periods=1).median().to_numpy()
+    return MAD_TO_SIGMA * (s - centre).abs().rolling(window, center=True, min_periods=1).median().to_numpy()
 
 
 def _change_point(d: np.ndarray, lo: int, hi: int) -> int:

@@ -319,7 +319,10 @@ class NavigationThenIcp(RegistrationMethod):
         self.gate_noise = self.nav_noise.with_bursts()   # the innovation gate's (``gates_icp``)
         self.cv_tilt_var: float | None = None            # partial prior: ``_guess_fraction``
         self.prior_check = PriorCheck() if cfg.adapt_prior else None
-        self.frame_scales: dict[str, float] = {}        # the prior's scales used for the frame
+        #: the check learns from the frames where the prior is fused by its information
+        self.learns = self.prior_check is not None and (nav_information is None or cfg.tilt_prior == "fuse")
+        self.frame_scales: dict[str, float] = {}        # the check's scales used for the frame
+        self.frame_stated: np.ndarray | None = None      # the frame's prior information as stated
 
     @property
     def stitch_keeps_rotation(self) -> bool:
@@ -344,12 +347,9 @@ class NavigationThenIcp(RegistrationMethod):
         return self.nav_noise.information(step.nav_motion, step.dt, step.frame.t)  # since the previous frame
 
     def prior_information(self, step: FrameStep) -> np.ndarray:
-        info = self.stated_information(step)
+        info = self.frame_stated = self.stated_information(step)
         if self.prior_check is not None:
-            check = self.prior_check
-            self.frame_scales = {**{f"prior_scale_{n}": check.prior_scale[n] for n in check.prior_scale},
-                                 **{f"aligner_scale_{n}": check.aligner_scale[n] for n in check.aligner_scale},
-                                 **{f"prior_weight_{n}": check.weight(n) for n in check.prior_scale}}
+            self.frame_scales = self.prior_check.columns()
             info = self.prior_check.scaled(info)
         if self.nav_information is not None:
             return info
@@ -365,8 +365,8 @@ class NavigationThenIcp(RegistrationMethod):
     def fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
              res: Alignment) -> tuple[np.ndarray, str]:
         T, source = self._fuse(step, guess, info, res)
-        if self.prior_check is not None and not (self.nav_information is not None and self.cfg.tilt_prior != "fuse"):
-            self.prior_check.observe(res, guess, self.stated_information(step))   # for the frames after this
+        if self.learns:
+            self.prior_check.observe(res, guess, self.frame_stated)   # for the frames after this
         return T, source
 
     def _fuse(self, step: FrameStep, guess: np.ndarray, info: np.ndarray | None,
@@ -394,7 +394,7 @@ class NavigationThenIcp(RegistrationMethod):
         return T, "nav+icp"
 
     def register_frame(self, step: FrameStep, align: AlignToMap) -> tuple[np.ndarray, str, Alignment | None]:
-        self.frame_scales = {}
+        self.frame_scales, self.frame_stated = {}, None
         return super().register_frame(step, align)
 
     def frame_columns(self) -> dict:
@@ -441,7 +441,7 @@ def prior_scale_notes(frames, prior: str) -> list[str]:
     columns: per block, the frames where the prior or ICP was found noisier than stated."""
     lines = []
     blocks = ("rotation",) if prior == "tilt" else ("rotation", "translation")
-    for who, column_prefix, what in ((f"{prior} prior", "prior_scale", "its"), ("ICP", "aligner_scale", "its")):
+    for who, column_prefix in ((f"{prior} prior", "prior_scale"), ("ICP", "aligner_scale")):
         for name in blocks:
             column = f"{column_prefix}_{name}"
             if column not in frames:
@@ -449,7 +449,7 @@ def prior_scale_notes(frames, prior: str) -> list[str]:
             scale = frames[column].to_numpy(dtype=float)
             up = np.flatnonzero(scale > 1.0)
             if not len(up):
-                lines.append(f"{who}'s {name}: the innovations fit {what} stated noise on every frame")
+                lines.append(f"{who}'s {name}: the innovations fit its stated noise on every frame")
                 continue
             lines.append(f"{who}'s {name} noisier than stated on {len(up)} of {int(np.isfinite(scale).sum())} frames "
                          f"(variance × {np.nanmedian(scale[up]):.3g} median, × {np.nanmax(scale):.3g} at most; "

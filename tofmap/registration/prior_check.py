@@ -55,6 +55,13 @@ class PriorCheck:
         """How much the prior's block ``name`` counts against the aligner's, β/α."""
         return self.aligner_scale[name] / self.prior_scale[name]
 
+    def columns(self) -> dict[str, float]:
+        """frames.csv's columns of the scales now: ``prior_scale_*`` α, ``aligner_scale_*`` β and
+        ``prior_weight_*`` β/α, per block."""
+        return {**{f"prior_scale_{n}": self.prior_scale[n] for n in BLOCKS},
+                **{f"aligner_scale_{n}": self.aligner_scale[n] for n in BLOCKS},
+                **{f"prior_weight_{n}": self.weight(n) for n in BLOCKS}}
+
     def scaled(self, information: np.ndarray) -> np.ndarray:
         """``information`` (6 × 6 over (ω, v)) weighed as the fusion uses it: each block's
         times ``weight`` (the aligner's own information stays as it states it)."""

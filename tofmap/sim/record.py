@@ -121,16 +121,22 @@ def render_frames(folder: Path, scene: scenes.Scene, cfg: SimConfig, T_WB: np.nd
     write_frame_index(folder, stamps, names)
 
 
+def camera_table(cam) -> dict:
+    """recording.toml's [camera] of a simulated Pico Flexx (``CameraConfig``): size, field of
+    view, range, rate, the pinhole intrinsics the frames were rendered with and T_body_camera."""
+    return {"model": "pmd Pico Flexx", "width": cam.width, "height": cam.height,
+            "fov_deg": list(cam.fov_deg), "range_m": list(cam.range_m), "fps": cam.fps,
+            "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+            "T_body_camera": [list(row) for row in cam.T_body_camera]}
+
+
 def _metadata(scenario: str, seed: int, still_s: float, duration: float, n_frames: int, cfg: SimConfig,
               motion: Motion, nav: sensors.Navdata) -> dict:
     cam, clk = cfg.camera, cfg.clock
     return {
         "recording": {"name": scenario, "description": _DESCRIPTIONS[scenario],
                       "created_by": f"tofmap simulate {__version__}"},
-        "camera": {"model": "pmd Pico Flexx", "width": cam.width, "height": cam.height,
-                   "fov_deg": list(cam.fov_deg), "range_m": list(cam.range_m), "fps": cam.fps,
-                   "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-                   "T_body_camera": [list(row) for row in cam.T_body_camera]},
+        "camera": camera_table(cam),
         "clock": {"camera_offset_s": 0.0,
                   "notes": "simulated; no offset is known — the true one is [simulation] camera_offset_s"},
         "ground_truth": {"file": "groundtruth.tum", "frame": "world <- body", "clock": "true time (navdata)"},

@@ -42,7 +42,7 @@ from tofmap.read.recording import Recording, open_recording
 from tofmap.runfolder import run_folder
 import tofmap.sim.scenes as scenes
 from tofmap.sim.config import SimConfig
-from tofmap.sim.record import render_frames
+from tofmap.sim.record import camera_table, frame_times, render_frames
 from tofmap.trajectory import Trajectory, write_tum
 
 #: horizontal clearance kept between the flight's box and the walls or furniture, and
@@ -133,13 +133,10 @@ def replay(source: str | Path | Recording, out: str | Path, seed: int = 0, confi
     body = Trajectory(gt.t, gt.positions, gt.rotations * R_BM.inv())      # T_GB = T_GM · T_MB
     start, stop = max(t_nav[0], gt.t[0]), min(t_nav[-1], gt.t[-1])
     fps = cfg.camera.fps
-    n = int(np.floor((stop - start) * fps + 1e-9))
-    if frames is not None:
-        n = min(n, frames)
-    if n < 2:
+    t_frames = start + frame_times(max(stop - start, 0.0), fps)[:frames]
+    if len(t_frames) < 2:
         raise TofmapError(f"the navdata and the ground truth overlap for {max(stop - start, 0):.2f} s: "
                           f"fewer than 2 frames at {fps:g} Hz", path=rec.path)
-    t_frames = start + (np.arange(n) + 0.5) / fps
     T_GB = body.interpolate(t_frames).matrices()
     T_BC = np.asarray(cfg.camera.T_body_camera, float)
     scene, placement = place_flight((T_GB @ T_BC)[:, :3, 3])
@@ -171,10 +168,7 @@ def _metadata(rec: Recording, cfg: SimConfig, seed: int, t_frames: np.ndarray, p
         "recording": {"name": f"replay of {Path(rec.path).name}",
                       "description": "real navdata, ToF frames ray-cast at the motion-capture poses",
                       "created_by": f"tofmap simulate replay {__version__}"},
-        "camera": {"model": "pmd Pico Flexx", "width": cam.width, "height": cam.height,
-                   "fov_deg": list(cam.fov_deg), "range_m": list(cam.range_m), "fps": cam.fps,
-                   "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-                   "T_body_camera": [list(row) for row in cam.T_body_camera]},
+        "camera": camera_table(cam),
         "clock": {"camera_offset_s": 0.0, "notes": "frames are stamped at the instants they are ray-cast"},
         "ground_truth": {"file": "groundtruth.tum", "frame": "world <- body", "clock": "source clock"},
         "replay": {
