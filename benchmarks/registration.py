@@ -102,7 +102,11 @@ DEMO = REPO / "data" / "demo"
 SIMULATIONS = ("workspace", "hallway", "flight")
 ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
-BASELINES = True  # --no-baselines: leave out the KISS-ICP and open3d frame-to-frame cells
+BASELINES = True  # --no-baselines: leave out the KISS-ICP and the frame-to-frame cells
+#: --aligner: the aligner of tofmap's cells (``RegistrationConfig.aligner``)
+ALIGNER = "open3d"
+#: --reference: cells of methods 3 and 4 with the other aligner beside the default's
+REFERENCE = False
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
 
 
@@ -153,6 +157,36 @@ def open3d_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
     return np.asarray(times), np.stack(poses), failed
 
 
+def small_gicp_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
+    """The baseline: small_gicp's own odometry recipe, frame to frame — each frame's raw points
+    in the range limits, voxel-grid sampled at 3 cm with covariances from 10 neighbours
+    (``small_gicp.preprocess_points``), GICP to the previous frame from the constant-velocity
+    guess (2 threads), chained. Returns (times, poses T_WC, failed count)."""
+    import small_gicp
+
+    poses, times = [np.eye(4)], []
+    prev, rel, failed = None, np.eye(4), 0
+    lo, hi = cfg.frames.min_range_m, cfg.frames.max_range_m
+    for frame in frames:
+        pts = frame.points().astype(np.float64)
+        r = np.linalg.norm(pts, axis=1)
+        cloud, tree = small_gicp.preprocess_points(pts[(r >= lo) & (r <= hi)], 0.03, 10, 2)
+        times.append(frame.t)
+        if prev is not None:
+            if cloud.size() >= 10 and prev[0].size() >= 10:
+                res = small_gicp.align(prev[0], cloud, prev[1], rel, registration_type="GICP",
+                                       max_correspondence_distance=cfg.icp.max_correspondence_m, num_threads=2)
+                if res.num_inliers >= 10:
+                    rel = np.asarray(res.T_target_source).copy()
+                else:
+                    failed += 1  # keep the constant-velocity guess
+            else:
+                failed += 1
+            poses.append(poses[-1] @ rel)
+        prev = (cloud, tree)
+    return np.asarray(times), np.stack(poses), failed
+
+
 def _open(spec: dict):
     from tofmap.read.recording import open_recording
 
@@ -177,7 +211,7 @@ def run_one(spec: dict) -> None:
         from tofmap.mapping.build import MapConfig
 
         rec = _open(spec)
-        cfg = RegistrationConfig(method=int(spec["method"]))
+        cfg = RegistrationConfig(method=int(spec["method"]), aligner=spec.get("aligner", ALIGNER))
         cfg.frames.source_seed = int(spec.get("seed", 0))
         config = RunConfig(registration=cfg, map=MapConfig(mesh="none"), global_graph=bool(spec.get("graph")))
         register(rec, config, nav_folder=out, started=started).write(out)
@@ -214,6 +248,10 @@ def run_one(spec: dict) -> None:
         rec = _open(spec)
         times, poses, failed = open3d_frame_to_frame(rec.frames, RegistrationConfig())
         _write_summary(out, rec, "open3d f2f", times, poses, started, {"icp_failed": failed})
+    elif kind == "small_gicp":
+        rec = _open(spec)
+        times, poses, failed = small_gicp_frame_to_frame(rec.frames, RegistrationConfig())
+        _write_summary(out, rec, "small_gicp f2f", times, poses, started, {"icp_failed": failed})
     else:
         raise ValueError(kind)
 
@@ -399,6 +437,8 @@ def benchmark(recs: list[dict], work: Path, log=print) -> list[dict]:
                 continue
             out = work / "out" / f"{r['name']}_{label}".replace(" ", "_")
             spec = {**spec, "rec": str(r["path"]), "out": str(out)}
+            if spec["kind"] == "tofmap":
+                spec.setdefault("aligner", ALIGNER)
             if r.get("resize"):
                 spec["resize"] = r["resize"]
             t0 = time.perf_counter()
@@ -714,8 +754,12 @@ def _cells(with_nav: bool, tum: bool = False) -> list[tuple[str, object]]:
             # TUM's ATE target lies within what ICP's source subsample makes of it: the spread
             cells += [(f"method {m}, seed {seed}", {"kind": "tofmap", "method": m, "seed": seed})
                       for m in (3, 4) for seed in SEED_SPREAD]
+    if REFERENCE:  # the other aligner, methods 3 and 4
+        other = next(a for a in ("small-gicp", "open3d") if a != ALIGNER)
+        cells += [(f"method {m} {other}", {"kind": "tofmap", "method": m, "aligner": other}) for m in (3, 4)]
     if BASELINES:
-        cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"})]
+        cells += [("KISS-ICP", {"kind": "kiss"}), ("open3d f2f", {"kind": "open3d"}),
+                  ("small_gicp f2f", {"kind": "small_gicp"})]
     return cells
 
 
@@ -813,7 +857,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="run only these rows of the default set (repeatable; a row's name, or its first word(s): "
                          "hybrid, tum, memory)")
     ap.add_argument("--no-baselines", action="store_true",
-                    help="leave out the KISS-ICP and open3d frame-to-frame cells (tofmap's own cells only)")
+                    help="leave out the KISS-ICP and frame-to-frame cells (tofmap's own cells only)")
+    ap.add_argument("--aligner", choices=("small-gicp", "open3d"), default="open3d",
+                    help="the aligner of tofmap's cells (default: %(default)s)")
+    ap.add_argument("--reference", action="store_true",
+                    help="add cells of methods 3 and 4 with the other aligner")
     ap.add_argument("--reuse", action="store_true",
                     help="with --work: take the recordings and cells an earlier run left there and only evaluate "
                          "them again (for changed metrics); frames/s and memory are that run's")
@@ -822,8 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--reuse needs --work (the folder an earlier run kept)")
     if args.only and args.recs:
         ap.error("--only selects rows of the default set; recordings named on the command line replace it")
-    global REUSE, BASELINES
-    REUSE, BASELINES = args.reuse, not args.no_baselines
+    global REUSE, BASELINES, ALIGNER, REFERENCE
+    REUSE, BASELINES, ALIGNER, REFERENCE = args.reuse, not args.no_baselines, args.aligner, args.reference
     started = time.perf_counter()
     print(f"tofmap registration benchmark ({'quick' if args.quick else 'full'}), seeds {SEEDS}, "
           f"hybrid seeds {HYBRID_SEEDS}, {os.cpu_count()} cores")

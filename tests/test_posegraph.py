@@ -330,7 +330,8 @@ def test_loop_icp_keeps_a_close_estimate_out_of_a_look_alike():
     from tofmap.frames.prepare import prepare_frame
     from tofmap.graph.loops import VERIFICATION_ICP, LoopConfig, refine_icp
     from tofmap.read.tum_rgbd import TumDepthFrames
-    from tofmap.registration.icp import Open3dPointToPlane, Stage
+    from tofmap.registration.aligner import Stage
+    from tofmap.registration.icp import Open3dPointToPlane
     from tofmap.trajectory import read_tum
 
     frames = TumDepthFrames(TUM_FR1, resize_to=(224, 171))

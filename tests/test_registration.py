@@ -18,7 +18,8 @@ from tofmap.frames.prepare import FramePrepConfig, depth_edge_mask, knn_denoise_
 from tofmap.nav.priors import navigation_camera_poses
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import ROTATION_KEPT
-from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
+from tofmap.registration.aligner import IcpConfig
+from tofmap.registration.icp import Open3dPointToPlane
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.registration.registrar import register_frames
 from tofmap.mapping.build import MapConfig

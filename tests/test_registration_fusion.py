@@ -12,7 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tofmap.registration.aligner import EXACT_INFORMATION
-from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
+from tofmap.registration.aligner import IcpConfig
+from tofmap.registration.icp import Open3dPointToPlane
 from planes import planes
 from poses import pose
 

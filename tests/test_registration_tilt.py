@@ -17,7 +17,8 @@ from tofmap.nav.tilt import estimate_tilt, up_rotation
 from tofmap.read.navdata_text import write_navdata_text
 from tofmap.read.recording import open_recording
 from tofmap.registration.aligner import EXACT_INFORMATION
-from tofmap.registration.icp import IcpConfig, Open3dPointToPlane
+from tofmap.registration.aligner import IcpConfig
+from tofmap.registration.icp import Open3dPointToPlane
 from tofmap.registration.methods import RegistrationConfig
 from tofmap.mapping.build import MapConfig
 from tofmap.registration.pipeline import register_recording

@@ -185,8 +185,13 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @click.option("--method", type=click.IntRange(1, 4), default=4, show_default=True,
               help="1 navigation only, 2 weighted navigation + ICP, 3 ICP only, 4 navigation then ICP.")
 @click.option("--backend", type=click.Choice(CHOICES["registration.backend"]), default="open3d", show_default=True,
-              help="ICP engine for methods 3 and 4: tofmap's point-to-plane ICP with degeneracy handling "
-                   "(open3d), or KISS-ICP's odometry (fed the navigation's motion as its prediction in method 4).")
+              help="ICP engine for methods 3 and 4: tofmap's registration with degeneracy handling "
+                   "(open3d; its aligner --aligner), or KISS-ICP's odometry (fed the navigation's motion as its "
+                   "prediction in method 4).")
+@click.option("--aligner", type=click.Choice(CHOICES["registration.aligner"]), default="open3d",
+              show_default=True,
+              help="What registers frames to the local map and segments to each other: small_gicp's GICP, or "
+                   "open3d's point-to-plane ICP (the reference).")
 @click.option("--nav-weight", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Method 2: weight W_n of the navigation (W_ICP = 1 − W_n).")
 @click.option("--segment", type=click.IntRange(min=2), default=100, show_default=True,
@@ -263,7 +268,8 @@ def register(rec: Path, out: Path, config_path: Path | None, overwrite: bool, **
 
 #: register's options → the configuration's dotted keys (docs/runs.md, "The configuration of a run")
 REGISTER_OPTIONS = {
-    "method": "registration.method", "backend": "registration.backend", "nav_weight": "registration.nav_weight",
+    "method": "registration.method", "backend": "registration.backend", "aligner": "registration.aligner",
+    "nav_weight": "registration.nav_weight",
     "segment": "registration.segment", "stitch": "registration.stitch", "time_offset": "registration.time_offset_s",
     "estimate_time_offset": "estimate_time_offset", "global_graph": "global_graph",
     "walls": "graph.walls.enabled", "knn_k": "registration.frames.knn_k",

@@ -32,7 +32,7 @@ from tofmap.read.config import ReadConfig
 from tofmap.read.recording import FORMATS
 from tofmap.read.rosbag import ROLES
 from tofmap.text import read_toml
-from tofmap.registration.methods import BACKENDS, METHODS, RegistrationConfig, RegistrationMethod, methods_where
+from tofmap.registration.methods import ALIGNERS, BACKENDS, METHODS, RegistrationConfig, RegistrationMethod, methods_where
 from tofmap.mapping.build import MapConfig
 
 #: config.toml: the configuration a run used, in its folder
@@ -146,6 +146,8 @@ CHOICES: dict[str, tuple] = {
     "navigation.method": ("complementary", "ekf"),
     "registration.method": METHODS,
     "registration.backend": BACKENDS,
+    "registration.aligner": ALIGNERS,
+    "registration.icp.gicp_cost": ("gicp", "point-to-plane"),
     "registration.tilt_prior": ("fuse", "keep", "guess"),
     "map.map": ("tsdf", "voxel"),
     "map.mesh": ("tsdf", "poisson", "none"),
@@ -164,6 +166,7 @@ POSITIVE = frozenset({
     "registration.frames.knn_window_px", "registration.frames.voxel_m", "registration.frames.source_points",
     "registration.frames.normal_radius_m", "registration.frames.normal_max_nn",
     "registration.icp.max_correspondence_m", "registration.icp.max_iterations",
+    "registration.icp.gicp_neighbours", "registration.icp.gicp_threads",
     "graph.keyframe_max_gap", "graph.icp_sigma_m", "graph.icp_max_correspondence_m", "graph.loop_chi2",
     "graph.loops.near_m", "graph.loops.far_m", "graph.loops.overlap_points", "graph.loops.segment_voxel_m",
     "graph.loops.icp_distances_m", "graph.loops.icp_iterations", "graph.loops.fpfh_voxel_m",
@@ -212,6 +215,16 @@ APPLIES = (
     _for_methods(("registration.backend",), lambda method: method.kiss_prediction is not None),
     *(_for_methods((f"registration.{option}",), lambda method, option=option: option in method.options)
       for option in sorted({o for method in METHODS.values() for o in method.options})),
+    Applies(("registration.aligner",), lambda c: c.registration.backend == "open3d",
+            ('registration.backend = "open3d"', "{option} needs --backend open3d"), ("registration.backend",)),
+    Applies(tuple(f"registration.icp.{key}" for key in ("gicp_cost", "gicp_neighbours", "gicp_rotation_epsilon_rad",
+                                                      "gicp_translation_epsilon_m", "gicp_source_points",
+                                                      "gicp_threads")),
+            lambda c: c.registration.aligner == "small-gicp",
+            ('registration.aligner = "small-gicp"', "{option} needs --aligner small-gicp"), ("registration.aligner",)),
+    Applies(("registration.icp.huber_m", "registration.icp.converged_fitness", "registration.icp.converged_rmse_m"),
+            lambda c: c.registration.aligner == "open3d",
+            ('registration.aligner = "open3d"', "{option} needs --aligner open3d"), ("registration.aligner",)),
     Applies(("map.voxel_m", "map.min_voxel_count"), lambda c: c.map.map == "voxel",
             ('map.map = "voxel"', "{option} needs --map voxel"), ("map.map",)),
     Applies(("map.tsdf_voxel_m", "map.tsdf_trunc_m"), lambda c: "tsdf" in (c.map.map, c.map.mesh),

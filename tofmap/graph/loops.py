@@ -20,7 +20,8 @@ import open3d as o3d
 
 from tofmap.graph.information import point_to_plane_information
 from tofmap.mapping.clouds import merged_at_poses
-from tofmap.registration.icp import Fit, IcpConfig, Open3dPointToPlane, Stage
+from tofmap.registration.aligner import Fit, IcpConfig, Stage
+from tofmap.registration.icp import Open3dPointToPlane
 
 o3d_registration = o3d.pipelines.registration
 #: the verification's ICP: least squares (no robust kernel), open3d's own stopping rule

@@ -1,138 +1,66 @@
-"""Point-to-plane ICP (open3d), the first ``Aligner`` (tofmap.registration.aligner): it knows
-when the geometry cannot constrain the motion, and fuses its result with a prior by information.
-
-After ICP converges, the point-to-plane normal equations H = Σ JᵢᵀJᵢ (Jᵢ = [(pᵢ−c)×nᵢ / L, nᵢ],
-a rotation ω about the source centroid c, scaled by the cloud's size L into metres,
-and a translation v) tell which directions the correspondences constrain. An
-eigen-direction with λ / N below ``degenerate_eigen`` (N correspondences; λ / N is 1
-for a direction every normal points along) is degenerate, and so is a translation
-whose eigenvalue of the translation block H_vv is (weak even with the rotation held, as
-a gyro all but holds it): ICP gives no information there (Zhang, Kaess & Singh, "On degeneracy of optimization-based state estimation
-problems", ICRA 2016 — solution remapping). A wall and a floor leave the translation
-along both unconstrained; a corridor, the translation along its axis.
-
-ICP's result ξ_ICP (measured from the prior, in those coordinates) is fused with the
-prior by weighted least squares, ξ = (Λ_ICP + Λ)⁻¹ · Λ_ICP · ξ_ICP: Λ the prior's
-information (``prior_information``), Λ_ICP = V·(σ²·diag(1/λ) + Vᵀ·Σ_s·V)⁻¹·Vᵀ ICP's over its
-constrained eigen-directions V — the usual point-to-plane covariance σ²·H⁻¹ (σ the
-inlier RMSE), which ignores correlated errors of the map and the frame and so is
-optimistic, plus ``systematic`` Σ_s, the error ICP against a local map makes beyond it.
-Directions neither informs keep the prior. Without a prior's information (Λ = 0) the
-result is ICP's in the constrained directions and the prior's in the degenerate ones.
-"""
+"""open3d's point-to-plane ICP as an ``Aligner`` (tofmap.registration.aligner), the reference
+aligner: open3d fits in stages (robust Huber kernel), then the seam's degeneracy handling and
+fusion with the prior (``tofmap.registration.aligner.fuse``)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple, Sequence
+from collections import deque
+from typing import Sequence
 
 import numpy as np
 import open3d as o3d
 
-from tofmap.registration.aligner import (DEGENERATE_EIGEN, EXACT_INFORMATION, Alignment, degeneracy,
-                                         normal_equations)
-from tofmap.rigid import from_twist_about, twist_about, twist_shift
+from tofmap.frames.prepare import PreparedFrame
+from tofmap.mapping.clouds import merged_at_poses
+from tofmap.registration.aligner import (MIN_CORRESPONDENCES, Alignment, Fit, IcpConfig, Stage, fuse, icp_stages,
+                                         rejected)
 
 o3d_registration = o3d.pipelines.registration
-#: correspondences a fit needs at least (fewer: the prior, rejected)
-MIN_CORRESPONDENCES = 10
 
 
-@dataclass
-class IcpConfig:
-    """ICP settings (metres)."""
+class MergedLocalMap:
+    """The local map as the last ``frames`` keyframes' clouds (camera-frame clouds placed in
+    the world at their poses), merged and voxelised at ``voxel`` (m) when asked for after
+    they changed."""
 
-    max_correspondence_m: float = 0.15
-    #: after converging with max_correspondence_m, ICP goes on with this narrower gate (0: not):
-    #: a wide gate lets pairs across depth edges and into scene parts the map has not seen yet
-    #: pull the pose back toward the map (coarse to fine, as open3d's multi-scale ICP)
-    refine_correspondence_m: float = 0.05
-    #: iterations of the wide gate's stage, which only has to bring the fit within the narrow
-    #: gate, and of the narrow gate's, which converges (TUM fr1_xyz's method 4: 10 narrow-gate
-    #: iterations 2.68 cm ATE, 30: 2.45 cm; 15 wide-gate ones cost the simulations < 1 mm of ATE)
-    max_iterations: int = 15
-    refine_iterations: int = 30
-    #: the wide gate's stage registers every k-th source point, at most this many (0: all), where
-    #: the narrow stage follows with all of them and the directions ICP cannot constrain keep the
-    #: prior (``keep_prior_where_degenerate``: method 4, segment stitching): it only has to bring
-    #: the fit within the narrow gate, and an iteration costs in proportion to the points. A
-    #: frame's 2,500 give 834 (k = 3): ICP's CPU per frame −25 % on the hallway, method 4's ATE
-    #: within the spread of the source subsample's seed. ICP alone (methods 2, 3) keeps every
-    #: point: where it ends along a corridor's free axis is where the wide stage's path took it,
-    #: and with the subset the hallway's method 3 drifted 64 % instead of 25 %
-    #: (docs/registration.md, "When a stage stops")
-    coarse_source_points: int = 1000
-    #: each stage stops when an iteration changes the fitness by less than converged_fitness and
-    #: the inlier RMSE by less than converged_rmse_m (open3d's test). open3d's default 1e-6 for the
-    #: fitness asks for the very same number of correspondences (one of 2,500 source points is
-    #: 4e-4), so ICP went on while points crossed the gate at the cloud's edges, often for all its
-    #: iterations; 1e-3 lets two points do so. Method 4, one run each (docs/registration.md):
-    #: main-process CPU on the hallway 81 -> 62 s, TUM fr1_xyz ATE 2.45 -> 2.48 cm
-    converged_fitness: float = 1e-3
-    converged_rmse_m: float = 1e-6
-    huber_m: float = 0.03              # robust kernel width (0: none, least squares)
-    min_fitness: float = 0.3           # fraction of source points with a correspondence
-    max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected
-    degenerate_eigen: float = DEGENERATE_EIGEN  # λ / N below this: the direction is unconstrained
-    #: σ of frame-to-local-map ICP's own error per frame beyond σ²·H⁻¹ (rotation about the
-    #: source centroid, rad; the centroid's translation, m; isotropic), measured against ground
-    #: truth on the simulated hallway and flight (docs/registration.md); used where ICP is fused
-    systematic_rotation_rad: float = 1.1e-3
-    systematic_translation_m: float = 1.3e-3
+    def __init__(self, frames: int, voxel: float):
+        self.items: deque[list] = deque(maxlen=frames)   # [frame index, world-frame cloud]
+        self.voxel = voxel
+        self._merged: o3d.geometry.PointCloud | None = None
 
-    def criteria(self, iterations: int) -> "o3d_registration.ICPConvergenceCriteria":
-        """open3d's stopping rule for a stage of at most ``iterations`` iterations."""
-        return o3d_registration.ICPConvergenceCriteria(self.converged_fitness, self.converged_rmse_m, iterations)
+    def add(self, frame_index: int, frame: PreparedFrame, T_WC: np.ndarray) -> None:
+        self.items.append([frame_index, o3d.geometry.PointCloud(frame.cloud).transform(T_WC)])
+        self._merged = None
 
-    def systematic(self) -> np.ndarray:
-        """Σ_s (6 × 6; rad², m²) from the two σ."""
-        return np.diag([self.systematic_rotation_rad ** 2] * 3 + [self.systematic_translation_m ** 2] * 3)
+    def correct(self, correction: np.ndarray, from_frame: int) -> None:
+        """Apply a world-frame correction to the entries from ``from_frame`` on."""
+        for index, cloud in self.items:
+            if index >= from_frame:
+                cloud.transform(correction)
+        self._merged = None
 
-
-@dataclass(frozen=True)
-class Stage:
-    """One ICP stage: correspondences within ``distance_m`` (m), at most ``iterations``,
-    over every ``every``-th source point, from the previous stage's pose; its result
-    replaces the previous stage's only with at least ``min_correspondences``."""
-
-    distance_m: float
-    iterations: int
-    every: int = 1
-    min_correspondences: int = 0
-
-
-class Fit(NamedTuple):
-    """A staged ICP's own result: T (4 × 4, source → target), fitness, inlier RMSE (m),
-    the correspondences (K, 2: source index, target index) and the source points (M, 3,
-    source frame) the source indices refer to."""
-
-    T: np.ndarray
-    fitness: float
-    rmse: float
-    correspondences: np.ndarray
-    points: np.ndarray
+    def target(self) -> o3d.geometry.PointCloud:
+        if self._merged is None:
+            self._merged = merged_at_poses([c for _, c in self.items], None, self.voxel)
+        return self._merged
 
 
 class Open3dPointToPlane:
     """open3d's point-to-plane ICP in stages (robust kernel ``cfg.huber_m``), then the
-    degeneracy handling and the fusion with the prior (module docstring)."""
+    degeneracy handling and the fusion with the prior (``fuse``)."""
 
     def __init__(self, cfg: IcpConfig):
         self.cfg = cfg
         kernel = (o3d_registration.HuberLoss(cfg.huber_m),) if cfg.huber_m > 0 else ()
         self.estimation = o3d_registration.TransformationEstimationPointToPlane(*kernel)
 
-    def stages(self, n_source: int, keep_prior_where_degenerate: bool) -> list[Stage]:
-        """The wide gate's stage, then (``cfg.refine_correspondence_m``) the narrow one's;
-        the wide one over a subset of the ``n_source`` points where the prior keeps the
-        degenerate directions (``IcpConfig.coarse_source_points``)."""
-        cfg = self.cfg
-        refine = 0 < cfg.refine_correspondence_m < cfg.max_correspondence_m
-        every = 1
-        if refine and keep_prior_where_degenerate and 0 < cfg.coarse_source_points < n_source:
-            every = -(-n_source // cfg.coarse_source_points)  # k = ⌈n / N⌉
-        wide = Stage(cfg.max_correspondence_m, cfg.max_iterations, every)
-        return [wide, Stage(cfg.refine_correspondence_m, cfg.refine_iterations, 1, MIN_CORRESPONDENCES)] if refine \
-            else [wide]
+    def criteria(self, iterations: int) -> "o3d_registration.ICPConvergenceCriteria":
+        """open3d's stopping rule for a stage of at most ``iterations`` iterations."""
+        return o3d_registration.ICPConvergenceCriteria(self.cfg.converged_fitness, self.cfg.converged_rmse_m,
+                                                       iterations)
+
+    def local_map(self, frames: int, voxel: float) -> MergedLocalMap:
+        """An empty local map of ``frames`` keyframes, merged at ``voxel`` (m)."""
+        return MergedLocalMap(frames, voxel)
 
     def fit(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
             stages: Sequence[Stage]) -> Fit:
@@ -143,7 +71,7 @@ class Open3dPointToPlane:
         for stage in stages:
             cloud = source if stage.every == 1 else source.uniform_down_sample(stage.every)
             got = o3d_registration.registration_icp(cloud, target, stage.distance_m, T, self.estimation,
-                                       self.cfg.criteria(stage.iterations))
+                                                    self.criteria(stage.iterations))
             if result is None or len(got.correspondence_set) >= stage.min_correspondences:
                 result, registered = got, cloud
             T = result.transformation
@@ -154,94 +82,11 @@ class Open3dPointToPlane:
               prior_information: np.ndarray | None = None, systematic: np.ndarray | None = None,
               keep_prior_where_degenerate: bool = True) -> Alignment:
         """Register ``source`` to ``target`` (which needs normals) from the prior ``init``
-        (4 × 4, source → target) and fuse the result with it (module docstring).
-        ``prior_information``: Λ (6 × 6) of the prior over the world twist T =
-        Exp(δ)·prior, δ = (ω, v): ω the rotation (1/rad², target axes) about the source's
-        origin (the camera), v that origin's translation (1/m²); None: no information.
-        ``systematic``: Σ_s (6 × 6; rad², m²) of ICP's own error beyond σ²·H⁻¹, ω about
-        the source centroid and v the centroid's translation; None: none. With
-        ``keep_prior_where_degenerate`` ICP gives no information in its weakly
-        constrained directions (there the prior decides, or is kept where it says nothing
-        either), else ICP's result stands there unless the prior informs them. A result
-        failing fitness or RMSE is the prior."""
-        cfg, prior = self.cfg, init
+        (4 × 4, source → target) and fuse the result with it (``fuse``, which says what
+        the keywords mean)."""
         if len(source.points) < MIN_CORRESPONDENCES or len(target.points) < MIN_CORRESPONDENCES \
                 or not target.has_normals():
-            # nothing to register against (e.g. a blank or covered frame): the prior, rejected
-            return Alignment(prior.copy(), 0.0, float("inf"), np.zeros(6), 6, False, np.eye(6))
-        fit = self.fit(source, target, prior, self.stages(len(source.points), keep_prior_where_degenerate))
-        corr = fit.correspondences
-        if len(corr) < MIN_CORRESPONDENCES:
-            return Alignment(prior.copy(), fit.fitness, float("inf"), np.zeros(6), 6, False, np.eye(6))
-        T = fit.T
-        src = (fit.points[corr[:, 0]] @ T[:3, :3].T) + T[:3, 3]
-        normals = np.asarray(target.normals)[corr[:, 1]]
-        H, c, length = normal_equations(src, normals)
-        lam, lam_n, vec, weak = degeneracy(H, len(corr), cfg.degenerate_eigen)
-        accepted = fit.fitness >= cfg.min_fitness and fit.rmse <= cfg.max_rmse_m
-        if not accepted:
-            return Alignment(prior.copy(), fit.fitness, fit.rmse, lam_n, int(weak.sum()), False, vec[:, weak].T)
-        to_a = np.r_[np.full(3, 1.0 / length), np.ones(3)]              # (ω, v) -> (ω·L, v): divide rows by this
-        # ICP's information over its constrained eigen-directions, with the systematic error added
-        keep = ~weak if keep_prior_where_degenerate else np.ones(6, bool)
-        v = vec[:, keep]
-        sigma2 = max(fit.rmse, 1e-3) ** 2
-        cov = np.diag(sigma2 / np.maximum(lam[keep], 1e-12 * max(float(lam.max()), 1e-300)))
-        if systematic is not None:
-            sys_a = np.asarray(systematic, float) / to_a[:, None] / to_a[None, :]
-            cov = cov + v.T @ sys_a @ v
-        h_icp = v @ np.linalg.solve(cov, v.T)
-        if keep_prior_where_degenerate:
-            # translations weakly constrained even with the rotation held (the translation block's
-            # eigen-directions): where a prior fixes the rotation, ICP's translation there is noise too
-            translation = degeneracy(H[3:, 3:], len(corr), cfg.degenerate_eigen)
-            weak_t = translation.directions[:, translation.weak]
-            if weak_t.shape[1]:  # marginalise them out (Schur complement): the rest is ICP's, unbiased by them
-                u = np.vstack([np.zeros((3, weak_t.shape[1])), weak_t])
-                hu = h_icp @ u
-                m_lam, m_vec = np.linalg.eigh(u.T @ hu)
-                ok = m_lam > 1e-9 * max(float(np.abs(h_icp).max()), 1e-300)  # not already without information
-                w = hu @ m_vec[:, ok]
-                h_icp = h_icp - (w / m_lam[ok]) @ w.T
-        # the prior's information over its twist about the camera, in (ω·L, v): finite components
-        # weigh, components of at least EXACT_INFORMATION are constraints
-        info_p = np.zeros((6, 6)) if prior_information is None else np.asarray(prior_information, float)
-        lam_p, u_p = np.linalg.eigh(info_p)
-        exact = lam_p >= 0.5 * EXACT_INFORMATION
-        lam_f = to_a[:, None] * ((u_p[:, ~exact] * lam_p[~exact]) @ u_p[:, ~exact].T) * to_a[None, :]
-        c_exact = u_p[:, exact].T * to_a[None, :]                     # rows: exact components of (ω·L, v)
-
-        def prior_jacobian(est: np.ndarray) -> np.ndarray:
-            """The prior's twist (about the camera at ``est``) from the centroid twist (both (ω·L, v))."""
-            return twist_shift(est[:3, 3] - c) * to_a[None, :] / to_a[:, None]
-
-        # directions neither informs keep the prior
-        j0 = prior_jacobian(prior)
-        scale = max(float(np.abs(h_icp).max()), 1.0)                 # exact rows weigh like ICP's strongest
-        informed = h_icp + j0.T @ (lam_f + scale * c_exact.T @ c_exact) @ j0
-        lam_a, vec_a = np.linalg.eigh(informed / max(float(np.abs(informed).max()), 1e-300))
-        none = lam_a <= 1e-12
-        # weighted least squares on SE(3) under the exact components as constraints (KKT):
-        # Gauss-Newton steps, each linearised at the estimate, the prior's residual taken exactly
-        # about the camera (the first step from the prior is the linear fusion; the second removes
-        # its second-order error, ~½·|ω|²·|camera − c|)
-        est = prior
-        for _ in range(2):
-            inv = np.linalg.inv(est)
-            j = prior_jacobian(est)
-            r_p = twist_about(prior @ inv, est[:3, 3], length)
-            con = np.vstack([c_exact @ j, vec_a[:, none].T])
-            d = np.concatenate([c_exact @ r_p, vec_a[:, none].T @ twist_about(prior @ inv, c, length)])
-            a = h_icp + j.T @ lam_f @ j
-            rhs = h_icp @ twist_about(T @ inv, c, length) + j.T @ lam_f @ r_p
-            n = len(con)
-            kkt = np.block([[a, con.T], [con, np.zeros((n, n))]])
-            x = np.linalg.solve(kkt, np.concatenate([rhs, d]))[:6]
-            est = from_twist_about(x, c, length) @ est
-        return Alignment(est, fit.fitness, fit.rmse, lam_n, int(weak.sum()), True, vec[:, weak].T,
-                         _unscale(h_icp, to_a), c, T)
-
-
-def _unscale(h_a: np.ndarray, to_a: np.ndarray) -> np.ndarray:
-    """Information over (ω·L, v) as information over (ω, v)."""
-    return h_a * (1.0 / to_a)[:, None] * (1.0 / to_a)[None, :]
+            return rejected(init)  # nothing to register against (e.g. a blank or covered frame)
+        fit = self.fit(source, target, init, icp_stages(self.cfg, len(source.points), keep_prior_where_degenerate))
+        return fuse(init, fit, np.asarray(target.normals), self.cfg, prior_information=prior_information,
+                    systematic=systematic, keep_prior_where_degenerate=keep_prior_where_degenerate)

@@ -35,24 +35,22 @@ map of the last frames (world coordinates).
 """
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame
-from tofmap.mapping.clouds import merged_at_poses
 from tofmap.nav.noise import NavNoise
-from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Alignment
-from tofmap.registration.icp import IcpConfig
+from tofmap.registration.aligner import EXACT_INFORMATION, ROTATION_KEPT, Alignment, IcpConfig
 from tofmap.registration.prior_check import PriorCheck
 from tofmap.rigid import blend_se3, tilt_angle, up_rotation_to
 from tofmap.sync import format_runs, index_runs
 
 BACKENDS = ("open3d", "kiss-icp")
+#: the aligners of the open3d backend (``tofmap.registration.registrar.aligner_of``)
+ALIGNERS = ("small-gicp", "open3d")
 #: what a method needs from the navigation (``RegistrationMethod.navigation``): nothing (a
 #: navigation only places the first frame), a full navigation (gyroscope and accelerometer
 #: in body axes), or that or an accelerometer-only tilt prior
@@ -70,6 +68,9 @@ class RegistrationConfig:
 
     method: int = 4
     backend: str = "open3d"            # or "kiss-icp" (methods 3 and 4: KISS-ICP's own odometry)
+    #: what registers frames to the local map and segments to each other (``ALIGNERS``):
+    #: small_gicp's GICP, or open3d's point-to-plane ICP
+    aligner: str = "open3d"
     nav_weight: float = 0.5            # W_n of method 2 (W_ICP = 1 − W_n)
     segment: int = 100                 # frames per segment; segments are stitched by ICP
     stitch: bool = True
@@ -98,32 +99,6 @@ class RegistrationConfig:
     max_sync_gap_s: float = 0.05
     frames: FramePrepConfig = field(default_factory=FramePrepConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
-
-
-class LocalMap:
-    """The last few registered frames (camera-frame clouds placed in the world at their
-    poses), merged in world coordinates and voxelised on demand."""
-
-    def __init__(self, frames: int, voxel: float):
-        self.items: deque[list] = deque(maxlen=frames)   # [frame index, world-frame cloud]
-        self.voxel = voxel
-        self._merged: o3d.geometry.PointCloud | None = None
-
-    def add(self, frame_index: int, cloud_camera: o3d.geometry.PointCloud, T_WC: np.ndarray) -> None:
-        self.items.append([frame_index, o3d.geometry.PointCloud(cloud_camera).transform(T_WC)])
-        self._merged = None
-
-    def correct(self, correction: np.ndarray, from_frame: int) -> None:
-        """Apply a world-frame correction to the entries from ``from_frame`` on."""
-        for index, cloud in self.items:
-            if index >= from_frame:
-                cloud.transform(correction)
-        self._merged = None
-
-    def cloud(self) -> o3d.geometry.PointCloud:
-        if self._merged is None:
-            self._merged = merged_at_poses([c for _, c in self.items], None, self.voxel)
-        return self._merged
 
 
 def frame_row(k: int, frame: PreparedFrame, source: str, res: Alignment | None, covered: bool) -> dict:

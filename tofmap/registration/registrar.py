@@ -11,11 +11,21 @@ import numpy as np
 from tofmap.frames.prepare import PreparedFrame
 from tofmap.nav.noise import NavNoise
 from tofmap.registration.aligner import Aligner
-from tofmap.registration.icp import Open3dPointToPlane
-from tofmap.registration.methods import (FULL_OR_TILT, METHODS, NO_NAVIGATION, FrameStep, LocalMap,
+from tofmap.registration.methods import (FULL_OR_TILT, METHODS, NO_NAVIGATION, FrameStep,
                                          RegistrationConfig, RegistrationMethod, frame_row, method_class,
                                          method_list)
 from tofmap.registration.segments import stitch_correction
+
+
+def aligner_of(cfg: RegistrationConfig) -> Aligner:
+    """The aligner ``cfg.aligner`` names (``ALIGNERS``), with ``cfg.icp``'s settings."""
+    if cfg.aligner == "small-gicp":
+        from tofmap.registration.gicp import SmallGicp
+
+        return SmallGicp(cfg.icp)
+    from tofmap.registration.icp import Open3dPointToPlane
+
+    return Open3dPointToPlane(cfg.icp)
 
 
 def registration_method(cfg: RegistrationConfig, nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
@@ -44,7 +54,7 @@ class Registrar:
                  nav_information: np.ndarray | None = None, nav_noise: NavNoise | None = None,
                  aligner: Aligner | None = None):
         """``aligner`` registers frames to the local map and segments to each other (None:
-        ``Open3dPointToPlane(cfg.icp)``). ``nav_information``: (N, 6, 6) information of each navigation camera pose in
+        ``cfg.aligner``'s, ``aligner_of``). ``nav_information``: (N, 6, 6) information of each navigation camera pose in
         the world's rotation (1/rad²) and translation (1/m²) components, for a partial
         prior (method 4 only); None: a full navigation solution (methods 1, 2, 4).
         ``nav_noise``: the full navigation's noise model (method 4's fusion), usually
@@ -62,10 +72,10 @@ class Registrar:
         if method_type.every_frame and covered is not None and not np.all(covered):
             raise ValueError(f"method {method_type.number} ({method_type.name}) needs the navigation to cover every frame")
         self.method = registration_method(cfg, nav_T_WC, covered, nav_information, nav_noise)
-        self.aligner = aligner or Open3dPointToPlane(cfg.icp)
+        self.aligner = aligner or aligner_of(cfg)
         self.keyframe_every = 1                 # set by ``set_frame_period``
         self.nav, self.covered, self.on_final = nav_T_WC, covered, on_final
-        self.local = LocalMap(cfg.local_map_frames, cfg.local_map_voxel_m)
+        self.local = self.aligner.local_map(cfg.local_map_frames, cfg.local_map_voxel_m)
         self.poses: list[np.ndarray] = []
         self.rows: list[dict] = []
         self.stitches: list[dict] = []
@@ -88,7 +98,7 @@ class Registrar:
         self.poses.append(T)
         self.rows.append(row)
         if k % self.keyframe_every == 0:
-            self.local.add(k, frame.cloud, T)
+            self.local.add(k, frame, T)
         self.current.append(frame)
         self.current_idx.append(k)
 
@@ -153,7 +163,7 @@ class Registrar:
 
     def _align_to_map(self, frame: PreparedFrame):
         """``align(guess, **keywords)``: ``frame``'s source aligned to the local map."""
-        return lambda guess, **kw: self.aligner.align(frame.source, self.local.cloud(), guess, **kw)
+        return lambda guess, **kw: self.aligner.align(frame.source, self.local.target(), guess, **kw)
 
 
 def register_frames(frames: Iterable[PreparedFrame], nav_T_WC: np.ndarray | None, covered: np.ndarray | None,
