@@ -104,7 +104,7 @@ ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
 BASELINES = True  # --no-baselines: leave out the KISS-ICP and the frame-to-frame cells
 #: --aligner: the aligner of tofmap's cells (``RegistrationConfig.aligner``)
-ALIGNER = "open3d"
+ALIGNER = "small-gicp"
 #: --reference: cells of methods 3 and 4 with the other aligner beside the default's
 REFERENCE = False
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
@@ -858,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
                          "hybrid, tum, memory)")
     ap.add_argument("--no-baselines", action="store_true",
                     help="leave out the KISS-ICP and frame-to-frame cells (tofmap's own cells only)")
-    ap.add_argument("--aligner", choices=("small-gicp", "open3d"), default="open3d",
+    ap.add_argument("--aligner", choices=("small-gicp", "open3d"), default="small-gicp",
                     help="the aligner of tofmap's cells (default: %(default)s)")
     ap.add_argument("--reference", action="store_true",
                     help="add cells of methods 3 and 4 with the other aligner")

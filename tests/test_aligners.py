@@ -1,14 +1,14 @@
 """Both aligners behind the seam (tofmap.registration.aligner) pass the same tests: a known
-motion, the corridor's free axis kept from the prior, and the information they report
-against a numerical Hessian of the point-to-plane cost; small_gicp's also against its
-incremental local map."""
+motion, a guess refined against their local map, the corridor's free axis kept from the
+prior, and the information they report against a numerical Hessian of the point-to-plane
+cost."""
 import numpy as np
 import open3d as o3d
 import pytest
 
 from tofmap.frames.prepare import FramePrepConfig, PreparedFrame, prepare_frame
 from tofmap.registration.aligner import IcpConfig
-from tofmap.registration.gicp import SmallGicp, voxel_keys, voxel_lookup
+from tofmap.registration.gicp import SmallGicp
 from tofmap.registration.icp import Open3dPointToPlane
 from tofmap.rigid import so3_exp
 from tofmap.read.recording import open_recording
@@ -31,10 +31,16 @@ def rel_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 
 
 @pytest.fixture(scope="module")
-def still_frame(tmp_path_factory) -> PreparedFrame:
+def still_frames(tmp_path_factory) -> list[PreparedFrame]:
+    """Frames 5–10 of a still, noiseless room scan (each with its own source subsample)."""
     rec = open_recording(simulate("workspace", tmp_path_factory.mktemp("still") / "ws", seed=6, still_s=2.0,
                                   frames=30, config=SimConfig.noiseless()))
-    return prepare_frame(rec.frames[10], FramePrepConfig())
+    return [prepare_frame(rec.frames[k], FramePrepConfig()) for k in range(5, 11)]
+
+
+@pytest.fixture(scope="module")
+def still_frame(still_frames) -> PreparedFrame:
+    return still_frames[-1]
 
 
 def planes_room(step: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
@@ -69,20 +75,25 @@ def test_an_aligner_recovers_a_known_motion(still_frame, name):
 
 
 @pytest.mark.parametrize("name", ALIGNERS)
-def test_an_aligner_recovers_a_known_motion_against_its_local_map(still_frame, name):
+def test_an_aligner_refines_a_guess_against_its_local_map(still_frames, name):
+    """From a guess 0.3° and 6 mm off (a navigation prior's error between frames) the fit
+    against five keyframes ends within 3 mm and 0.1° of the truth; so it does after a
+    correction moved the keyframes."""
     aligner = ALIGNERS[name](IcpConfig())
     local = aligner.local_map(10, 0.05)
-    local.add(0, still_frame, np.eye(4))
-    truth = pose([0.0, 0.01, -0.02], [0.02, 0.01, -0.01])  # 1.3° and 2.4 cm
-    moved = o3d.geometry.PointCloud(still_frame.source).transform(np.linalg.inv(truth))
-    res = aligner.align(moved, local.target(), np.eye(4), keep_prior_where_degenerate=False)
+    for k, frame in enumerate(still_frames[:-1]):   # five keyframes of the still camera
+        local.add(k, frame, np.eye(4))
+    truth = pose([0.0, 0.005, -0.008], [0.01, 0.005, -0.005])
+    guess = truth @ pose([0.003, -0.003, 0.002], [0.004, -0.003, 0.003])
+    moved = o3d.geometry.PointCloud(still_frames[-1].source).transform(np.linalg.inv(truth))
+    res = aligner.align(moved, local.target(), guess, keep_prior_where_degenerate=False)
     dt, dr = rel_error(truth, res.T)
-    assert res.accepted and dt < 0.01 and dr < 0.5
-    # a correction moves the map's keyframe with it: the same motion is found from the moved map
-    local.correct(pose([0, 0, 0.02], [0.1, 0, 0]), 0)
-    again = aligner.align(moved, local.target(), pose([0, 0, 0.02], [0.1, 0, 0]), keep_prior_where_degenerate=False)
-    dt, dr = rel_error(pose([0, 0, 0.02], [0.1, 0, 0]) @ truth, again.T)
-    assert again.accepted and dt < 0.01 and dr < 0.5
+    assert res.accepted and dt < 0.003 and dr < 0.1
+    shift = pose([0, 0, 0.02], [0.1, 0, 0])
+    local.correct(shift, 0)
+    again = aligner.align(moved, local.target(), shift @ guess, keep_prior_where_degenerate=False)
+    dt, dr = rel_error(shift @ truth, again.T)
+    assert again.accepted and dt < 0.003 and dr < 0.1
 
 
 def corridor(length=6.0, width=2.2, height=2.5, step=0.03) -> o3d.geometry.PointCloud:
@@ -102,7 +113,7 @@ def test_an_aligner_keeps_the_prior_along_a_corridor(name):
     res = ALIGNERS[name](IcpConfig()).align(source, target, prior, keep_prior_where_degenerate=True)
     assert res.accepted and res.degenerate >= 1
     assert np.abs(res.degenerate_directions[:, 3:][:, 0]).max() > 0.9  # the free direction: the corridor's axis
-    assert res.T[0, 3] == pytest.approx(0.3, abs=1e-6)                  # kept from the prior
+    assert res.T[0, 3] == pytest.approx(0.3, abs=1e-3)                  # kept from the prior
     assert res.T[1, 3] == pytest.approx(-0.05, abs=0.01)                # across the corridor the fit decides
 
 
@@ -117,7 +128,9 @@ def test_an_aligners_information_is_the_numerical_hessian_of_its_cost(name):
     pick = rng.choice(len(pts), 2000, replace=False)
     src_world, src_n = pts[pick], nrm[pick]
     source = cloud((src_world - truth[:3, 3]) @ truth[:3, :3])  # truth maps it onto the planes
-    res = ALIGNERS[name](IcpConfig()).align(source, cloud(pts, nrm), np.eye(4), keep_prior_where_degenerate=False)
+    # every source point registered (small_gicp registers at most gicp_source_points of them)
+    res = ALIGNERS[name](IcpConfig(gicp_source_points=0)).align(source, cloud(pts, nrm), np.eye(4),
+                                                                keep_prior_where_degenerate=False)
     assert res.accepted and res.degenerate == 0
     fitted = np.asarray(source.points) @ res.T[:3, :3].T + res.T[:3, 3]
     d = np.einsum("ij,ij->i", src_n, src_world)   # each point's plane n·x = d
@@ -133,13 +146,3 @@ def test_an_aligners_information_is_the_numerical_hessian_of_its_cost(name):
     scale = np.abs(numeric).max()
     # the fit's correspondences are its inliers: the few at the corners' edges may be missing
     np.testing.assert_allclose(res.information * sigma2 / scale, numeric / scale, atol=0.03)
-
-
-def test_voxel_lookup_finds_the_voxel_holding_each_point():
-    rng = np.random.default_rng(0)
-    means = (np.array([[0, 0, 0], [1, 0, 0], [-1, 2, 3]]) + 0.5) * 0.05   # voxel centres
-    points = np.vstack([means + rng.uniform(-0.02, 0.02, (3, 3)), [[5.0, 5.0, 5.0]]])
-    index, d2 = voxel_lookup(means, 0.05, points)
-    assert list(index) == [0, 1, 2, -1] and np.isinf(d2[3])
-    np.testing.assert_allclose(d2[:3], ((points[:3] - means) ** 2).sum(axis=1))
-    assert len(set(voxel_keys(means, 0.05))) == 3

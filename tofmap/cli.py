@@ -188,7 +188,7 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
               help="ICP engine for methods 3 and 4: tofmap's registration with degeneracy handling "
                    "(open3d; its aligner --aligner), or KISS-ICP's odometry (fed the navigation's motion as its "
                    "prediction in method 4).")
-@click.option("--aligner", type=click.Choice(CHOICES["registration.aligner"]), default="open3d",
+@click.option("--aligner", type=click.Choice(CHOICES["registration.aligner"]), default="small-gicp",
               show_default=True,
               help="What registers frames to the local map and segments to each other: small_gicp's GICP, or "
                    "open3d's point-to-plane ICP (the reference).")

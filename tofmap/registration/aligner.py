@@ -117,8 +117,17 @@ class IcpConfig:
     #: small_gicp: registers every k-th of a frame's source points, at most this many (0: all):
     #: each point's covariance costs a nearest-neighbour search
     gicp_source_points: int = 1000
+    #: small_gicp: iterations of the wide gate's stage (max_iterations is open3d's). GICP's wide
+    #: stage only has to bring the fit within the narrow gate; left longer it follows pairs across
+    #: depth edges (method 4, one run each, 5 against 15: hallway ATE 0.78 against 2.49 cm, drift
+    #: 0.02 against 0.13 %; workspace 2.57 against 2.23 cm; docs/registration_benchmark.md)
+    gicp_wide_iterations: int = 5
+    #: small_gicp: the local map's KD-tree target is made again after this many new keyframes
+    #: (its normals and covariances cost a neighbour search a point; workspace, method 4: every
+    #: keyframe 2.95 cm at 24 frames/s, every 5th 2.23 cm at 30 frames/s)
+    gicp_map_refresh: int = 5
     #: small_gicp: threads of its C++ loops. One: the frame preparation has a process of its own
-    #: on the second core, and small_gicp's parallel voxel sampling is not deterministic
+    #: on the second core
     gicp_threads: int = 1
     min_fitness: float = 0.3           # fraction of source points with a correspondence
     max_rmse_m: float = 0.05           # inlier RMSE above this: the result is rejected

@@ -70,7 +70,7 @@ class RegistrationConfig:
     backend: str = "open3d"            # or "kiss-icp" (methods 3 and 4: KISS-ICP's own odometry)
     #: what registers frames to the local map and segments to each other (``ALIGNERS``):
     #: small_gicp's GICP, or open3d's point-to-plane ICP
-    aligner: str = "open3d"
+    aligner: str = "small-gicp"
     nav_weight: float = 0.5            # W_n of method 2 (W_ICP = 1 − W_n)
     segment: int = 100                 # frames per segment; segments are stitched by ICP
     stitch: bool = True
