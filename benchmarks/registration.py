@@ -104,7 +104,7 @@ ROOM = {"x": (-3.0, 3.0), "y": (-2.5, 2.5), "z": (0.0, 2.7)}
 RUN_TIMEOUT_S = 1800
 BASELINES = True  # --no-baselines: leave out the KISS-ICP and the frame-to-frame cells
 #: --aligner: the aligner of tofmap's cells (``RegistrationConfig.aligner``)
-ALIGNER = "small-gicp"
+ALIGNER = "open3d"
 #: --reference: cells of methods 3 and 4 with the other aligner beside the default's
 REFERENCE = False
 REUSE = False  # --reuse: evaluate the cells an earlier run left in --work instead of running them
@@ -516,12 +516,14 @@ def _get(rows, rec, method):
     return next((r for r in rows if r["recording"] == rec and r["method"] == method), None)
 
 
+def verdict(ok: bool | None) -> str:
+    """A target's verdict: met, NOT met, or n/a (no result)."""
+    return "n/a" if ok is None else ("met" if ok else "NOT met")
+
+
 def targets(rows: list[dict], recs: list[dict]) -> list[str]:
     """'met' / 'NOT met' lines for the stated targets."""
     lines = []
-
-    def verdict(ok):
-        return "n/a" if ok is None else ("met" if ok else "NOT met")
 
     names = {r["name"] for r in recs}
     if "hallway" in names:
@@ -543,14 +545,14 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
                          + ", ".join(f"{k} {100 * v:.1f} cm" for k, v in w.items())
                          + f" -> {verdict(bool(np.all(np.isfinite(list(w.values())))) and bool(max(w.values()) < 0.02))}")
     for rec in [r for r in recs if r["name"].startswith("tum")]:
-        base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in ("KISS-ICP", "open3d f2f")
+        base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in BASELINE_CELLS
                 and x.get("ate") is not None]
         for label in ("method 4", "method 3"):
             m = _get(rows, rec["name"], label)
             if not m or m.get("ate") is None:
                 lines.append(f"{rec['name']}: {label} has no result -> n/a")
                 continue
-            below = all(m["ate"] < b["ate"] for b in base) and len(base) == 2
+            below = len(base) >= 2 and all(m["ate"] < b["ate"] for b in base)  # KISS-ICP and open3d f2f at least
             seeds = [x["ate"] for x in rows if x["recording"] == rec["name"] and x.get("ate") is not None
                      and x["method"].startswith(label + ", seed")]
             spread = (f"; over the source subsample's seeds 0, {', '.join(map(str, SEED_SPREAD))}: mean "
@@ -597,14 +599,61 @@ def targets(rows: list[dict], recs: list[dict]) -> list[str]:
 
 GRAPH = "method 4 + graph"
 GRAPH_CELL = (GRAPH, {"kind": "tofmap", "method": 4, "graph": True})
+#: the baseline cells' labels (``_cells``)
+BASELINE_CELLS = ("KISS-ICP", "open3d f2f", "small_gicp f2f")
+
+
+def issue25_targets(rows: list[dict], recs: list[dict]) -> list[str]:
+    """Issue 25's targets (the aligner's speed and accuracy) from this run: method 4's
+    frames/s end to end ≥ 100 on the simulated workspace, hallway and flight and ≥ 60 on
+    TUM fr1_xyz at 640 × 480, ≥ 5× KISS-ICP's; TUM's methods 3 and 4 below every baseline
+    cell (small_gicp's included), < 1.5 cm aimed at; the hallway's method 4 drift < 0.5 %;
+    the memory test's peaks below 780 MB; and, with ``--reference``, each recording's
+    methods 3 and 4 with the one aligner against the other."""
+    lines = []
+    for name, floor in (("workspace", 100), ("hallway", 100), ("flight", 100), ("tum fr1_xyz", 60)):
+        m, kiss = _get(rows, name, "method 4"), _get(rows, name, "KISS-ICP")
+        if not m or "fps" not in m:
+            continue
+        lines.append(f"[25] {name} method 4 ≥ {floor} frames/s end to end: {m['fps']:.1f} -> {verdict(m['fps'] >= floor)}")
+        if kiss and "fps" in kiss:
+            lines.append(f"[25] {name} method 4 ≥ 5× KISS-ICP's frames/s: {m['fps']:.1f} vs {kiss['fps']:.1f} "
+                         f"({m['fps'] / kiss['fps']:.1f}×) -> {verdict(m['fps'] >= 5 * kiss['fps'])}")
+    for rec in [r for r in recs if r["name"].startswith("tum")]:
+        base = [x for x in rows if x["recording"] == rec["name"] and x["method"] in BASELINE_CELLS
+                and x.get("ate") is not None]
+        for label in ("method 3", "method 4"):
+            m = _get(rows, rec["name"], label)
+            if not m or m.get("ate") is None or len(base) < len(BASELINE_CELLS):
+                continue
+            best = min(base, key=lambda b: b["ate"])
+            lines.append(f"[25] {rec['name']} {label} ATE below every baseline: {100 * m['ate']:.2f} cm vs "
+                         f"{best['method']} {100 * best['ate']:.2f} cm (the best of them) -> "
+                         f"{verdict(m['ate'] < best['ate'])}; < 1.5 cm -> {verdict(m['ate'] < 0.015)}")
+    h = _get(rows, "hallway", "method 4")
+    if h and h.get("drift") is not None:
+        lines.append(f"[25] hallway method 4 drift < 0.5 % without the graph: {h['drift']:.2f} % -> "
+                     f"{verdict(h['drift'] < 0.5)}")
+    mem = [x for x in rows if x["recording"].startswith("memory") and "rss" in x]
+    if mem:
+        lines.append("[25] peak memory below 780 MB: " + ", ".join(f"{x['recording']} {x['rss']:.0f} MB" for x in mem)
+                     + f" -> {verdict(all(x['rss'] < 780 for x in mem))}")
+    for rec in recs:
+        for label in ("method 3", "method 4"):
+            ref = next((x for x in rows if x["recording"] == rec["name"] and x["method"].startswith(label + " ")
+                        and x["method"] != GRAPH and "fps" in x), None)
+            m = _get(rows, rec["name"], label)
+            if ref is None or not m or "fps" not in m:
+                continue
+            lines.append(f"    {rec['name']} {label}: {ALIGNER} ATE {_fmt(None if m.get('ate') is None else 100 * m['ate'], '.2f')}"
+                         f" cm at {m['fps']:.1f} frames/s; {ref['method'][len(label) + 1:]} "
+                         f"{_fmt(None if ref.get('ate') is None else 100 * ref['ate'], '.2f')} cm at {ref['fps']:.1f}")
+    return lines
 
 
 def graph_targets(rows: list[dict], recs: list[dict]) -> list[str]:
     """'met' / 'NOT met' lines for issue 7's targets (the pose graph, method 4 + graph)."""
     lines = []
-
-    def verdict(ok):
-        return "n/a" if ok is None else ("met" if ok else "NOT met")
 
     names = {r["name"] for r in recs}
     g = lambda rec: _get(rows, rec, GRAPH) or {}  # noqa: E731
@@ -658,9 +707,6 @@ def issue24_targets(rows: list[dict], recs: list[dict]) -> list[str]:
     demo's ATE < 2 cm; TUM's method 4 within 3 % of method 3 or better; and
     method 4 + graph ≤ method 4 wherever both ran."""
     lines = []
-
-    def verdict(ok):
-        return "n/a" if ok is None else ("met" if ok else "NOT met")
 
     cm = lambda v, f=".2f": _fmt(None if v is None else 100 * v, f)  # noqa: E731
     ate = lambda rec, label: (_get(rows, rec, label) or {}).get("ate")  # noqa: E731
@@ -858,7 +904,7 @@ def main(argv: list[str] | None = None) -> int:
                          "hybrid, tum, memory)")
     ap.add_argument("--no-baselines", action="store_true",
                     help="leave out the KISS-ICP and frame-to-frame cells (tofmap's own cells only)")
-    ap.add_argument("--aligner", choices=("small-gicp", "open3d"), default="small-gicp",
+    ap.add_argument("--aligner", choices=("small-gicp", "open3d"), default="open3d",
                     help="the aligner of tofmap's cells (default: %(default)s)")
     ap.add_argument("--reference", action="store_true",
                     help="add cells of methods 3 and 4 with the other aligner")
@@ -901,6 +947,9 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
     print("\nissue 24, method 4 against methods 1 and 3 and the graph against method 4, every row:")
     for line in issue24_targets(rows, recs):
+        print(line)
+    print(f"\nissue 25, speed and the aligner ({ALIGNER}; --reference: the other beside it):")
+    for line in issue25_targets(rows, recs):
         print(line)
     print("\nmethod 4 → method 4 + graph, per recording (for deciding whether --global becomes the default):")
     for line in graph_comparison(rows):

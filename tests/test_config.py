@@ -63,6 +63,14 @@ def test_relative_paths_in_a_file_are_taken_from_its_folder(tmp_path):
     ("[registration.icp]\nhuber = 0.1\n", ["unknown key 'huber'", "[registration.icp]", "huber_m"]),
     ('[map]\nmap = "octree"\n', ["[map] map", '"octree"', "tsdf, voxel"]),              # no such choice
     ('[registration]\nbackend = "icp"\n', ["[registration] backend", "open3d, kiss-icp"]),
+    ('[registration]\naligner = "gicp"\n', ["[registration] aligner", "small-gicp, open3d"]),
+    ('[registration]\naligner = "small-gicp"\n[registration.icp]\nhuber_m = 0.1\n',
+     ["[registration.icp] huber_m", 'registration.aligner = "open3d"']),
+    ("[registration.icp]\ngicp_neighbours = 20\n", ["[registration.icp] gicp_neighbours",
+                                                    'registration.aligner = "small-gicp"']),
+    ('[registration]\nmethod = 3\nbackend = "kiss-icp"\naligner = "small-gicp"\n',
+     ["[registration] aligner", 'backend = "open3d"']),
+    ("[registration.icp]\ngicp_threads = 0\n", ["[registration.icp] gicp_threads", "must be > 0"]),
     ("[map]\nvoxel_m = 0.05\n", ["[map] voxel_m", 'map.map = "voxel"']),                # not applicable
     ("[registration]\nnav_weight = 0.25\n", ["[registration] nav_weight", "registration.method = 2"]),
     ('[registration]\nmethod = 1\nbackend = "kiss-icp"\n', ["[registration] backend", "method = 3 or 4"]),

@@ -188,10 +188,11 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
               help="ICP engine for methods 3 and 4: tofmap's registration with degeneracy handling "
                    "(open3d; its aligner --aligner), or KISS-ICP's odometry (fed the navigation's motion as its "
                    "prediction in method 4).")
-@click.option("--aligner", type=click.Choice(CHOICES["registration.aligner"]), default="small-gicp",
+@click.option("--aligner", type=click.Choice(CHOICES["registration.aligner"]), default="open3d",
               show_default=True,
-              help="What registers frames to the local map and segments to each other: small_gicp's GICP, or "
-                   "open3d's point-to-plane ICP (the reference).")
+              help="What registers frames to the local map and segments to each other: open3d's "
+                   "point-to-plane ICP, or small_gicp's GICP (17-39 % faster for method 4; docs/registration.md, "
+                   "\"The aligner\").")
 @click.option("--nav-weight", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Method 2: weight W_n of the navigation (W_ICP = 1 − W_n).")
 @click.option("--segment", type=click.IntRange(min=2), default=100, show_default=True,
@@ -206,7 +207,7 @@ def _frames_config(cfg, knn_k: int, knn_radius: float):
 @click.option("--global/--no-global", "global_graph", default=False, show_default=True,
               help="After registration, optimise a pose graph of keyframes with navigation, ICP, loop-closure "
                    "and wall-direction edges, and map at the corrected poses (docs/posegraph.md); also writes "
-                   "loops.json. Off by default: it makes TUM's hand-held desk sequence worse, and costs 13-50 %% "
+                   "loops.json. Off by default: it makes TUM's hand-held desk sequence worse, and costs 13-50 % "
                    "more time.")
 @click.option("--walls/--no-walls", default=True, show_default=True,
               help="With --global: wall-direction edges (walls seen again, or parallel or perpendicular to "

@@ -4,9 +4,9 @@ keyframe) from an initial guess, and say how well the fit constrains each direct
 An ``Aligner`` returns an ``Alignment``: the pose T (4 × 4, source → target, metres), the
 fitness and inlier RMSE (m), the 6 × 6 information of the fit and its degenerate
 directions. Twists and information are in (rotation, translation) order, as the whole
-registration stage uses them. Two aligners implement it: ``tofmap.registration.gicp.SmallGicp``
-(small_gicp's GICP, the default) and ``tofmap.registration.icp.Open3dPointToPlane`` (open3d's
-point-to-plane ICP, the reference). Each fits in its own way (``Fit``); what follows the fit is
+registration stage uses them. Two aligners implement it: ``tofmap.registration.icp.Open3dPointToPlane``
+(open3d's point-to-plane ICP, the default) and ``tofmap.registration.gicp.SmallGicp`` (small_gicp's
+GICP). Each fits in its own way (``Fit``); what follows the fit is
 here, the same for both (``fuse``).
 
 After the fit converges, the point-to-plane normal equations H = Σ JᵢᵀJᵢ (Jᵢ = [(pᵢ−c)×nᵢ / L, nᵢ],

@@ -1,4 +1,4 @@
-"""small_gicp's GICP as an ``Aligner`` (tofmap.registration.aligner).
+"""small_gicp's GICP as an ``Aligner`` (tofmap.registration.aligner), chosen by ``--aligner small-gicp``.
 
 small_gicp (Koide, "small_gicp: Efficient and parallel algorithms for point cloud
 registration", JOSS 2024; MIT) fits in C++: Generalized-ICP (Segal, Haehnel & Thrun, RSS

@@ -1,4 +1,4 @@
-"""open3d's point-to-plane ICP as an ``Aligner`` (tofmap.registration.aligner), the reference
+"""open3d's point-to-plane ICP as an ``Aligner`` (tofmap.registration.aligner), the default
 aligner: open3d fits in stages (robust Huber kernel), then the seam's degeneracy handling and
 fusion with the prior (``tofmap.registration.aligner.fuse``)."""
 from __future__ import annotations

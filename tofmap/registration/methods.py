@@ -69,8 +69,9 @@ class RegistrationConfig:
     method: int = 4
     backend: str = "open3d"            # or "kiss-icp" (methods 3 and 4: KISS-ICP's own odometry)
     #: what registers frames to the local map and segments to each other (``ALIGNERS``):
-    #: small_gicp's GICP, or open3d's point-to-plane ICP
-    aligner: str = "small-gicp"
+    #: open3d's point-to-plane ICP, or small_gicp's GICP (faster, better on some recordings
+    #: and worse on others: docs/registration_benchmark.md)
+    aligner: str = "open3d"
     nav_weight: float = 0.5            # W_n of method 2 (W_ICP = 1 − W_n)
     segment: int = 100                 # frames per segment; segments are stitched by ICP
     stitch: bool = True
