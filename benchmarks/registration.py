@@ -128,9 +128,31 @@ def _write_summary(out: Path, rec, kind: str, times: np.ndarray, poses: np.ndarr
     return summary
 
 
+def chained(frames, prepare, register) -> tuple[np.ndarray, np.ndarray, int]:
+    """Frame-to-frame odometry: each frame's ``prepare(frame)`` (a cloud with a ``size``
+    of points) registered to the previous one's from the constant-velocity guess by
+    ``register(cloud, previous, guess)`` (the relative pose, or None where it found fewer
+    than 10 correspondences: the guess is kept, counted as failed), chained. Returns
+    (times, poses T_WC, failed count)."""
+    poses, times = [np.eye(4)], []
+    prev, rel, failed = None, np.eye(4), 0
+    for frame in frames:
+        cloud, size = prepare(frame)
+        times.append(frame.t)
+        if prev is not None:
+            got = register(cloud, prev[0], rel) if size >= 10 and prev[1] >= 10 else None
+            if got is None:
+                failed += 1
+            else:
+                rel = got
+            poses.append(poses[-1] @ rel)
+        prev = (cloud, size)
+    return np.asarray(times), np.stack(poses), failed
+
+
 def open3d_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
     """The baseline: prepared frames, point-to-plane ICP to the previous frame from the
-    constant-velocity guess, chained. Returns (times, poses T_WC, failed count)."""
+    constant-velocity guess, chained (``chained``)."""
     import open3d as o3d
 
     from tofmap.frames.prepare import prepare_frame
@@ -138,53 +160,39 @@ def open3d_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
     reg = o3d.pipelines.registration
     est = reg.TransformationEstimationPointToPlane()
     crit = reg.ICPConvergenceCriteria(max_iteration=30)  # open3d's default
-    poses, times = [np.eye(4)], []
-    prev, rel, failed = None, np.eye(4), 0
-    for frame in frames:
-        p = prepare_frame(frame, cfg.frames)
-        times.append(p.t)
-        if prev is not None:
-            if len(p.cloud.points) >= 10 and len(prev.points) >= 10:
-                res = reg.registration_icp(p.cloud, prev, cfg.icp.max_correspondence_m, rel, est, crit)
-                if len(res.correspondence_set) >= 10:
-                    rel = np.asarray(res.transformation).copy()
-                else:
-                    failed += 1  # keep the constant-velocity guess
-            else:
-                failed += 1
-            poses.append(poses[-1] @ rel)
-        prev = p.cloud
-    return np.asarray(times), np.stack(poses), failed
+
+    def prepare(frame):
+        cloud = prepare_frame(frame, cfg.frames).cloud
+        return cloud, len(cloud.points)
+
+    def register(cloud, previous, guess):
+        res = reg.registration_icp(cloud, previous, cfg.icp.max_correspondence_m, guess, est, crit)
+        return np.asarray(res.transformation).copy() if len(res.correspondence_set) >= 10 else None
+
+    return chained(frames, prepare, register)
 
 
 def small_gicp_frame_to_frame(frames, cfg) -> tuple[np.ndarray, np.ndarray, int]:
     """The baseline: small_gicp's own odometry recipe, frame to frame — each frame's raw points
     in the range limits, voxel-grid sampled at 3 cm with covariances from 10 neighbours
     (``small_gicp.preprocess_points``), GICP to the previous frame from the constant-velocity
-    guess (2 threads), chained. Returns (times, poses T_WC, failed count)."""
+    guess (2 threads), chained (``chained``)."""
     import small_gicp
 
-    poses, times = [np.eye(4)], []
-    prev, rel, failed = None, np.eye(4), 0
     lo, hi = cfg.frames.min_range_m, cfg.frames.max_range_m
-    for frame in frames:
+
+    def prepare(frame):
         pts = frame.points().astype(np.float64)
         r = np.linalg.norm(pts, axis=1)
         cloud, tree = small_gicp.preprocess_points(pts[(r >= lo) & (r <= hi)], 0.03, 10, 2)
-        times.append(frame.t)
-        if prev is not None:
-            if cloud.size() >= 10 and prev[0].size() >= 10:
-                res = small_gicp.align(prev[0], cloud, prev[1], rel, registration_type="GICP",
-                                       max_correspondence_distance=cfg.icp.max_correspondence_m, num_threads=2)
-                if res.num_inliers >= 10:
-                    rel = np.asarray(res.T_target_source).copy()
-                else:
-                    failed += 1  # keep the constant-velocity guess
-            else:
-                failed += 1
-            poses.append(poses[-1] @ rel)
-        prev = (cloud, tree)
-    return np.asarray(times), np.stack(poses), failed
+        return (cloud, tree), cloud.size()
+
+    def register(cloud, previous, guess):
+        res = small_gicp.align(previous[0], cloud[0], previous[1], guess, registration_type="GICP",
+                               max_correspondence_distance=cfg.icp.max_correspondence_m, num_threads=2)
+        return np.asarray(res.T_target_source).copy() if res.num_inliers >= 10 else None
+
+    return chained(frames, prepare, register)
 
 
 def _open(spec: dict):
