@@ -127,8 +127,9 @@ class SmallGicp:
     def fit(self, source: SourceCloud, target: TreeTarget, init: np.ndarray, stages: Sequence[Stage]) -> Fit:
         """small_gicp's fit of ``source`` to ``target`` from ``init`` (4 × 4, source →
         target), one ``stages`` entry after the other (a stage on a subset estimates the
-        subset's covariances; of two, the wide one stops after ``gicp_wide_iterations``); its correspondences are the nearest target points within the
-        last stage's gate at the final pose."""
+        subset's covariances; of two, the wide one stops after ``gicp_wide_iterations``);
+        its correspondences are the nearest target points within the last stage's gate at
+        the final pose."""
         cfg = self.cfg
         T, gate, used = init, stages[0].distance_m, source.points
         for k, stage in enumerate(stages):
@@ -139,7 +140,7 @@ class SmallGicp:
                                    max_iterations=cfg.gicp_wide_iterations if wide else stage.iterations,
                                    rotation_epsilon=cfg.gicp_rotation_epsilon_rad,
                                    translation_epsilon=cfg.gicp_translation_epsilon_m)
-            if stage is stages[0] or got.num_inliers >= stage.min_correspondences:
+            if k == 0 or got.num_inliers >= stage.min_correspondences:
                 T, gate, used = np.asarray(got.T_target_source), stage.distance_m, sub.points
         moved = used @ T[:3, :3].T + T[:3, 3]
         nearest, d2 = target.tree.batch_nearest_neighbor_search(moved, cfg.gicp_threads)
